@@ -1,0 +1,60 @@
+"""quadjax: batched, differentiable multirotor simulation in JAX on MuJoCo MJX.
+
+Modules, in pipeline order:
+
+* :mod:`quadjax.vehicle`: airframe parameters (:class:`Vehicle`, :data:`IRIS`, :data:`HEXACOPTER`),
+  thrust curve, allocation (:func:`force_and_torques_to_velocities`).
+* :mod:`quadjax.state`: the :class:`State` backends see (ENU/FLU, quaternion [x, y, z, w]).
+* :mod:`quadjax.scene` and :mod:`quadjax.physics`: MJCF scene and the MJX engine.
+* :mod:`quadjax.trajectories`: Pegasus CSVs, the built-in curve, sampling rules.
+* :mod:`quadjax.minsnap`: the project's own minimum-snap trajectory generator.
+* :mod:`quadjax.controllers`: backends, the geometric controller (:func:`NonlinearController`).
+* :mod:`quadjax.sim`: :func:`step`, :func:`rollout`, :class:`Multirotor`, statistics npz.
+"""
+
+from quadjax import controllers, physics, rotations, scene, sim, state, trajectories, vehicle
+from quadjax._pytree import astype
+from quadjax.controllers import (
+    Backend,
+    ControllerModel,
+    Gains,
+    NonlinearController,
+    StepStatistics,
+    geometric_control,
+)
+from quadjax.physics import MjxEngine, get_engine
+from quadjax.scene import Scene
+from quadjax.sim import (
+    ROBOTS,
+    Multirotor,
+    MultirotorConfig,
+    Rollout,
+    SimState,
+    load_statistics,
+    rollout,
+    save_statistics,
+)
+from quadjax.state import State
+from quadjax.trajectories import Reference, Trajectory, TrajectoryError, load_csv, save_csv
+from quadjax.vehicle import (
+    GRAVITY,
+    HEXACOPTER,
+    IRIS,
+    Allocation,
+    Vehicle,
+    allocate,
+    force_and_torques_to_velocities,
+    hover_rotor_speeds,
+)
+
+__version__ = "0.1.0"
+
+__all__ = [
+    "Allocation", "Backend", "ControllerModel", "GRAVITY", "Gains", "HEXACOPTER", "IRIS",
+    "MjxEngine", "Multirotor", "MultirotorConfig", "NonlinearController", "ROBOTS", "Reference",
+    "Rollout", "Scene", "SimState", "State", "StepStatistics", "Trajectory", "TrajectoryError",
+    "Vehicle", "allocate", "astype", "controllers", "force_and_torques_to_velocities",
+    "geometric_control", "get_engine", "hover_rotor_speeds", "load_csv", "load_statistics",
+    "physics", "rollout", "rotations", "save_csv", "save_statistics", "scene", "sim", "state",
+    "trajectories", "vehicle",
+]

@@ -1,0 +1,272 @@
+"""Backends (control transforms) and the Mellinger–Kumar geometric controller.
+
+A backend is a pair of pure functions, in the style of an optax ``GradientTransformation``::
+
+    ctrl_state = backend.init(vehicle)
+    rotor_ref, ctrl_state = backend.update(state, sensors, ctrl_state, dt)
+
+``rotor_ref`` holds one rotor angular velocity (rad/s) per rotor. Everything the backend needs
+between calls lives in ``ctrl_state`` (a pytree): gains, the controller's own vehicle model,
+the trajectory, the integral term, the trajectory index. That is what lets ``vmap`` batch gains
+and trajectories and ``grad`` reach them: there is no hidden Python state.
+
+:func:`NonlinearController` is Pegasus' tutorial controller (Pinto et al. 2021, Mellinger & Kumar
+2011) as such a backend; :func:`geometric_control` is its control law as a plain function of
+(state, reference).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import os
+from typing import Any, Callable, NamedTuple, Sequence
+
+import jax
+import jax.numpy as jnp
+
+from quadjax import rotations, trajectories
+from quadjax._pytree import pytree_dataclass
+from quadjax.state import State
+from quadjax.trajectories import Reference, Trajectory
+from quadjax.vehicle import GRAVITY, Allocation, Vehicle, allocate
+
+Array = jax.Array
+
+#: The seed's default gains (diagonal entries).
+DEFAULT_GAINS = dict(Kp=10.0, Kd=8.5, Ki=1.5, Kr=3.5, Kw=0.5)
+
+
+@dataclasses.dataclass(frozen=True)
+class Backend:
+    """A control backend: ``init(vehicle) -> ctrl_state`` and
+    ``update(state, sensors, ctrl_state, dt) -> (rotor_ref, ctrl_state)``, both pure.
+
+    ``results_file`` (optional) is where :meth:`quadjax.Multirotor.stop` saves the statistics this
+    backend records, as Pegasus' ``stop()`` does.
+    """
+
+    init: Callable[[Vehicle], Any]
+    update: Callable[[State, Any, Any, Array], tuple[Array, Any]]
+    name: str = "backend"
+    results_file: str | None = None
+
+
+# ------------------------------------------------------------------------------- pytrees
+@pytree_dataclass
+class Gains:
+    """Diagonal gains of the geometric controller, each shape (3,)."""
+
+    Kp: Array
+    Kd: Array
+    Ki: Array
+    Kr: Array
+    Kw: Array
+
+    @classmethod
+    def create(cls, dtype=None, **gains: float | Sequence[float]) -> "Gains":
+        """Gains from scalars (all three axes) or 3-vectors; unnamed ones take the seed's values."""
+        unknown = set(gains) - set(DEFAULT_GAINS)
+        if unknown:
+            raise ValueError(f"unknown gain(s) {sorted(unknown)}; the gains are {list(DEFAULT_GAINS)}")
+        dtype = dtype or jnp.result_type(float)
+        out = {}
+        for name, default in DEFAULT_GAINS.items():
+            value = jnp.asarray(gains.get(name, default), dtype)
+            if value.ndim == 0:
+                value = jnp.full((3,), value)
+            if value.shape != (3,):
+                raise ValueError(f"gain {name} must be a scalar or 3 values; got shape {value.shape}")
+            out[name] = value
+        return cls(**out)
+
+
+@pytree_dataclass
+class ControllerModel:
+    """What the controller believes about the vehicle (may differ from the simulated one)."""
+
+    mass: Array
+    gravity: Array
+    allocation: Allocation
+
+    @classmethod
+    def from_vehicle(cls, vehicle: Vehicle, gravity: float = GRAVITY, mass: float | None = None):
+        m = vehicle.mass if mass is None else jnp.asarray(mass, jnp.asarray(vehicle.mass).dtype)
+        return cls(
+            mass=m, gravity=jnp.asarray(gravity, jnp.asarray(m).dtype),
+            allocation=Allocation.from_vehicle(vehicle),
+        )
+
+
+@pytree_dataclass
+class StepStatistics:
+    """What the seed records every step (its npz keys)."""
+
+    time: Array
+    p: Array
+    desired_p: Array
+    ep: Array
+    ev: Array
+    er: Array
+    ew: Array
+
+
+@pytree_dataclass
+class NonlinearControllerState:
+    """Everything :func:`NonlinearController` carries between steps."""
+
+    gains: Gains
+    model: ControllerModel
+    trajectory: Trajectory | None
+    time: Array
+    index: Array
+    integral: Array
+    statistics: StepStatistics
+
+
+class ControlOutput(NamedTuple):
+    """Result of :func:`geometric_control`."""
+
+    thrust: Array  # u1, N, along the current body z axis
+    torque: Array  # body torque, N m (FLU)
+    integral: Array  # updated integral of the position error
+    statistics: StepStatistics
+
+
+# ------------------------------------------------------------------------------ the law
+def _normalize(v: Array, eps: float = 1e-12) -> Array:
+    # v / |v|, finite (and with a finite gradient) at v = 0
+    return v / jnp.sqrt(jnp.maximum(jnp.sum(v * v), eps * eps))
+
+
+def geometric_control(
+    state: State, ref: Reference, integral: Array, gains: Gains, model: ControllerModel, dt: Array
+) -> ControlOutput:
+    """The Mellinger–Kumar law with an integral term, exactly as in Pegasus' tutorial.
+
+    ``F_des = -Kp e_p - Kd e_v - Ki int(e_p) + m g z + m a_ref``; ``u1 = F_des . Z_B``; the
+    desired attitude has ``Z_b = F_des / |F_des|`` and heading ``yaw_ref``;
+    ``e_R = 1/2 vee(R_d^T R - R^T R_d)``; ``w_des`` from the jerk reference (Mellinger eq. 7) and
+    ``yaw_rate_ref``; ``tau = -Kr e_R - Kw (w - w_des)``.
+
+    Degenerate points are handled without NaN: zero-length vectors normalise to zero, and the
+    ``m / u1`` factor of ``w_des`` is taken as 0 when ``|u1| < 1e-6`` N.
+    """
+    R = rotations.quat_xyzw_to_matrix(state.attitude)
+    p, v, w = state.position, state.linear_velocity, state.angular_velocity
+    m, g = model.mass, model.gravity
+
+    ep = p - ref.p
+    ev = v - ref.v
+    integral = integral + ep * dt
+    e3 = jnp.array([0.0, 0.0, 1.0], dtype=p.dtype)
+    F_des = -gains.Kp * ep - gains.Kd * ev - gains.Ki * integral + m * g * e3 + m * ref.a
+
+    Z_B = R[:, 2]
+    u1 = jnp.dot(F_des, Z_B)
+
+    Z_b_des = _normalize(F_des)
+    X_c_des = jnp.stack([jnp.cos(ref.yaw), jnp.sin(ref.yaw), jnp.zeros_like(ref.yaw)])
+    Y_b_des = _normalize(jnp.cross(Z_b_des, X_c_des))
+    X_b_des = jnp.cross(Y_b_des, Z_b_des)
+    R_des = jnp.stack([X_b_des, Y_b_des, Z_b_des], axis=1)
+
+    e_R = 0.5 * rotations.vee(R_des.T @ R - R.T @ R_des)
+
+    thrust_ok = jnp.abs(u1) > 1e-6
+    m_over_u1 = jnp.where(thrust_ok, m / jnp.where(thrust_ok, u1, 1.0), 0.0)
+    hw = m_over_u1 * (ref.j - jnp.dot(Z_b_des, ref.j) * Z_b_des)
+    w_des = jnp.stack([-jnp.dot(hw, Y_b_des), jnp.dot(hw, X_b_des), ref.yaw_rate * Z_b_des[2]])
+    e_w = w - w_des
+
+    tau = -gains.Kr * e_R - gains.Kw * e_w
+    stats = StepStatistics(time=jnp.zeros_like(m), p=p, desired_p=ref.p, ep=ep, ev=ev, er=e_R, ew=e_w)
+    return ControlOutput(thrust=u1, torque=tau, integral=integral, statistics=stats)
+
+
+# --------------------------------------------------------------------------- the backend
+def NonlinearController(
+    trajectory: str | os.PathLike | Trajectory | None = None,
+    results_file: str | None = None,
+    reverse: bool = False,
+    Kp: float | Sequence[float] = DEFAULT_GAINS["Kp"],
+    Kd: float | Sequence[float] = DEFAULT_GAINS["Kd"],
+    Ki: float | Sequence[float] = DEFAULT_GAINS["Ki"],
+    Kr: float | Sequence[float] = DEFAULT_GAINS["Kr"],
+    Kw: float | Sequence[float] = DEFAULT_GAINS["Kw"],
+    *,
+    sampling: str = "row",
+    model: Vehicle | None = None,
+    mass: float | None = None,
+    gravity: float = GRAVITY,
+    trajectory_file: str | os.PathLike | None = None,
+) -> Backend:
+    """Pegasus' tutorial controller as a pure backend.
+
+    Parameters
+    ----------
+    trajectory:
+        A Pegasus CSV path, a :class:`Trajectory`, or None for the seed's built-in Gaussian curve
+        (whose parameter starts at -5 s). ``trajectory_file`` is accepted as Pegasus' name for it.
+    results_file:
+        Where :meth:`quadjax.Multirotor.stop` writes the statistics npz.
+    reverse:
+        Mirror the built-in trajectory (ignored for tabulated trajectories).
+    Kp, Kd, Ki, Kr, Kw:
+        Scalars (all three axes) or 3-vectors; defaults are the seed's.
+    sampling:
+        ``"row"`` (the seed's one-row-per-step rule) or ``"linear"`` interpolation.
+    model, mass, gravity:
+        The controller's own vehicle model. By default the allocation and mass come from the
+        vehicle passed to ``init``; ``model`` gives another vehicle for the allocation (and the
+        mass), ``mass`` overrides the mass alone. Model mismatch is what Monte Carlo sweeps study.
+    """
+    if trajectory_file is not None:
+        if trajectory is not None:
+            raise ValueError("give either trajectory or trajectory_file, not both")
+        trajectory = trajectory_file
+    if sampling not in trajectories.SAMPLING_MODES:
+        raise ValueError(f"unknown sampling {sampling!r}; choose one of {trajectories.SAMPLING_MODES}")
+    if isinstance(trajectory, (str, os.PathLike)):
+        trajectory = trajectories.load_csv(trajectory)
+    elif trajectory is not None and not isinstance(trajectory, Trajectory):
+        raise TypeError(f"trajectory must be a CSV path, a Trajectory or None; got {type(trajectory)}")
+    gains0 = Gains.create(Kp=Kp, Kd=Kd, Ki=Ki, Kr=Kr, Kw=Kw)
+    builtin = trajectory is None
+
+    def init(vehicle: Vehicle) -> NonlinearControllerState:
+        dtype = jnp.asarray(vehicle.mass).dtype
+        ctrl_model = ControllerModel.from_vehicle(model if model is not None else vehicle, gravity, mass)
+        z3 = jnp.zeros(3, dtype)
+        traj = None if builtin else jax.tree_util.tree_map(
+            lambda x: x.astype(dtype) if jnp.issubdtype(x.dtype, jnp.floating) else x, trajectory
+        )
+        return NonlinearControllerState(
+            gains=jax.tree_util.tree_map(lambda x: x.astype(dtype), gains0),
+            model=ctrl_model,
+            trajectory=traj,
+            time=jnp.asarray(trajectories.GAUSSIAN_START_TIME if builtin else 0.0, dtype),
+            index=jnp.zeros((), jnp.int32),
+            integral=z3,
+            statistics=StepStatistics(
+                time=jnp.zeros((), dtype), p=z3, desired_p=z3, ep=z3, ev=z3, er=z3, ew=z3
+            ),
+        )
+
+    def update(state: State, sensors: Any, cs: NonlinearControllerState, dt: Array):
+        del sensors  # the tutorial controller reads the state directly
+        time = cs.time + dt
+        if builtin:
+            index = cs.index
+            ref = trajectories.gaussian(time, reverse=reverse)
+        elif sampling == "row":
+            index = trajectories.advance_index(cs.trajectory, cs.index, time)
+            ref = cs.trajectory.row(index)
+        else:
+            index = cs.index
+            ref = trajectories.interpolate(cs.trajectory, time)
+        out = geometric_control(state, ref, cs.integral, cs.gains, cs.model, dt)
+        rotor_ref = allocate(cs.model.allocation, out.thrust, out.torque)
+        stats = out.statistics.replace(time=time)
+        return rotor_ref, cs.replace(time=time, index=index, integral=out.integral, statistics=stats)
+
+    return Backend(init=init, update=update, name="NonlinearController", results_file=results_file)

@@ -1,0 +1,292 @@
+"""Reference trajectories: Pegasus CSV files, the seed's built-in Gaussian curve, and sampling.
+
+A tabulated trajectory is a :class:`Trajectory` pytree (time, position, velocity, acceleration,
+jerk, yaw, yaw rate; world frame ENU). It is data, not code, so a batch of worlds can fly a batch
+of trajectories: rows past ``length`` are padding and are never reached by the samplers.
+
+Pegasus' CSV format: 15 comma-separated columns and no header,
+``t, px, py, pz, vx, vy, vz, ax, ay, az, jx, jy, jz, yaw, yaw_rate``, 0.01 s between rows,
+rows stored **last time first** (the seed flips them when loading). :func:`load_csv` accepts
+either order and :func:`save_csv` writes Pegasus' order.
+
+Sampling, at controller time ``t``:
+
+* ``"row"`` (the seed's rule, default): keep a row index; each control step it advances by at
+  most one row, when ``t >= t[index + 1]``. See :func:`advance_index`.
+* ``"linear"``: linear interpolation between rows, clamped at both ends. See :func:`interpolate`.
+"""
+
+from __future__ import annotations
+
+import os
+from typing import Sequence
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from quadjax._pytree import pytree_dataclass
+
+Array = jax.Array
+
+CSV_COLUMNS = (
+    "t", "px", "py", "pz", "vx", "vy", "vz", "ax", "ay", "az", "jx", "jy", "jz", "yaw", "yaw_rate"
+)
+SAMPLING_MODES = ("row", "linear")
+
+
+class TrajectoryError(ValueError):
+    """A trajectory file or array is malformed; the message names the problem and where."""
+
+
+@pytree_dataclass
+class Reference:
+    """The reference for one control step (world frame ENU)."""
+
+    p: Array
+    v: Array
+    a: Array
+    j: Array
+    yaw: Array
+    yaw_rate: Array
+
+
+@pytree_dataclass
+class Trajectory:
+    """A tabulated reference: ``N`` rows in increasing time, of which the first ``length`` are real.
+
+    Attributes
+    ----------
+    t: (N,) s.   p, v, a, j: (N, 3) position, velocity, acceleration, jerk.
+    yaw, yaw_rate: (N,) rad, rad/s.   length: integer scalar, number of valid rows.
+    """
+
+    t: Array
+    p: Array
+    v: Array
+    a: Array
+    j: Array
+    yaw: Array
+    yaw_rate: Array
+    length: Array
+
+    @property
+    def duration(self) -> Array:
+        """Time of the last valid row."""
+        return self.t[self.length - 1]
+
+    @property
+    def num_rows(self) -> int:
+        """Allocated rows, padding included."""
+        return self.t.shape[-1]
+
+    def row(self, index: Array) -> Reference:
+        """The reference stored in row ``index``."""
+        return Reference(
+            p=self.p[index], v=self.v[index], a=self.a[index], j=self.j[index],
+            yaw=self.yaw[index], yaw_rate=self.yaw_rate[index],
+        )
+
+    def to_numpy(self) -> np.ndarray:
+        """The valid rows as an (length, 15) array in increasing time (CSV column order)."""
+        n = int(self.length)
+        cols = [np.asarray(self.t)[:n, None]]
+        cols += [np.asarray(getattr(self, k))[:n] for k in ("p", "v", "a", "j")]
+        cols += [np.asarray(self.yaw)[:n, None], np.asarray(self.yaw_rate)[:n, None]]
+        return np.concatenate(cols, axis=1)
+
+
+def from_array(rows: np.ndarray, *, source: str = "array", dtype=None) -> Trajectory:
+    """A trajectory from an (N, 15) array in increasing time, validated."""
+    rows = np.asarray(rows, dtype=float)
+    if rows.ndim != 2 or rows.shape[1] != len(CSV_COLUMNS):
+        raise TrajectoryError(
+            f"{source}: a trajectory needs {len(CSV_COLUMNS)} columns ({', '.join(CSV_COLUMNS)}); "
+            f"got shape {rows.shape}"
+        )
+    if rows.shape[0] == 0:
+        raise TrajectoryError(f"{source}: the trajectory has no rows")
+    bad = np.argwhere(~np.isfinite(rows))
+    if bad.size:
+        r, c = bad[0]
+        raise TrajectoryError(
+            f"{source}: row {r} column {c} ({CSV_COLUMNS[c]}) is {rows[r, c]}; "
+            f"{len(np.unique(bad[:, 0]))} row(s) contain NaN or inf"
+        )
+    dt = np.diff(rows[:, 0])
+    if np.any(dt <= 0):
+        r = int(np.argmax(dt <= 0))
+        raise TrajectoryError(
+            f"{source}: time is not strictly increasing: t[{r}] = {rows[r, 0]} is followed by "
+            f"t[{r + 1}] = {rows[r + 1, 0]}"
+        )
+    dtype = dtype or jnp.result_type(float)
+    a = lambda x: jnp.asarray(x, dtype)  # noqa: E731
+    return Trajectory(
+        t=a(rows[:, 0]), p=a(rows[:, 1:4]), v=a(rows[:, 4:7]), a=a(rows[:, 7:10]),
+        j=a(rows[:, 10:13]), yaw=a(rows[:, 13]), yaw_rate=a(rows[:, 14]),
+        length=jnp.asarray(rows.shape[0], jnp.int32),
+    )
+
+
+def from_arrays(
+    t: Sequence[float], p, v=None, a=None, j=None, yaw=None, yaw_rate=None, *, dtype=None
+) -> Trajectory:
+    """A trajectory from separate arrays; missing derivatives and yaw are zero."""
+    t = np.asarray(t, dtype=float).reshape(-1)
+    n = t.shape[0]
+    def vec(name, x):
+        x = np.zeros((n, 3)) if x is None else np.asarray(x, dtype=float)
+        if x.shape != (n, 3):
+            raise TrajectoryError(f"{name} must have shape ({n}, 3) to match t; got {x.shape}")
+        return x
+    def scal(name, x):
+        x = np.zeros((n,)) if x is None else np.asarray(x, dtype=float).reshape(-1)
+        if x.shape != (n,):
+            raise TrajectoryError(f"{name} must have {n} entries to match t; got {x.shape}")
+        return x
+    rows = np.concatenate(
+        [t[:, None], vec("p", p), vec("v", v), vec("a", a), vec("j", j),
+         scal("yaw", yaw)[:, None], scal("yaw_rate", yaw_rate)[:, None]],
+        axis=1,
+    )
+    return from_array(rows, dtype=dtype)
+
+
+def load_csv(path: str | os.PathLike, *, order: str = "auto", dtype=None) -> Trajectory:
+    """Load a Pegasus trajectory CSV (15 columns, no header).
+
+    Parameters
+    ----------
+    order:
+        ``"reversed"`` (Pegasus' files: last time first), ``"forward"``, or ``"auto"`` (default):
+        reversed when the first time is larger than the last.
+
+    Raises
+    ------
+    FileNotFoundError
+        If the file does not exist.
+    TrajectoryError
+        Wrong column count (naming the line), a value that is not a number, NaN/inf, an empty
+        file, or time that is not strictly monotonic.
+    """
+    path = os.fspath(path)
+    if order not in ("auto", "reversed", "forward"):
+        raise ValueError(f"order must be 'auto', 'reversed' or 'forward'; got {order!r}")
+    if not os.path.isfile(path):
+        raise FileNotFoundError(f"trajectory file not found: {path}")
+    rows: list[list[float]] = []
+    lines: list[int] = []
+    with open(path, "r", encoding="utf-8") as f:
+        for lineno, line in enumerate(f, start=1):
+            text = line.strip()
+            if not text or text.startswith("#"):
+                continue
+            fields = text.split(",")
+            if len(fields) != len(CSV_COLUMNS):
+                raise TrajectoryError(
+                    f"{path}, line {lineno}: {len(fields)} columns, expected {len(CSV_COLUMNS)} "
+                    f"({', '.join(CSV_COLUMNS)})"
+                )
+            try:
+                rows.append([float(x) for x in fields])
+            except ValueError:
+                raise TrajectoryError(
+                    f"{path}, line {lineno}: not all fields are numbers: {text!r}"
+                ) from None
+            lines.append(lineno)
+    if not rows:
+        raise TrajectoryError(f"{path}: the file holds no trajectory rows")
+    data = np.asarray(rows)
+    line_of = np.asarray(lines)
+    bad = np.argwhere(~np.isfinite(data))
+    if bad.size:
+        r, c = bad[0]
+        raise TrajectoryError(
+            f"{path}, line {line_of[r]}: column {c + 1} ({CSV_COLUMNS[c]}) is {data[r, c]}; "
+            f"{len(np.unique(bad[:, 0]))} line(s) contain NaN or inf"
+        )
+    reverse = order == "reversed" or (order == "auto" and data.shape[0] > 1 and data[0, 0] > data[-1, 0])
+    if reverse:
+        data, line_of = data[::-1], line_of[::-1]
+    dt = np.diff(data[:, 0])
+    if np.any(dt <= 0):
+        r = int(np.argmax(dt <= 0))
+        direction = "decreasing (last time first)" if reverse else "increasing"
+        raise TrajectoryError(
+            f"{path}: time is not strictly monotonic: expected {direction} time but line "
+            f"{line_of[r]} has t = {data[r, 0]} and line {line_of[r + 1]} has t = {data[r + 1, 0]}"
+        )
+    return from_array(data, source=path, dtype=dtype)
+
+
+def save_csv(path: str | os.PathLike, trajectory: Trajectory | np.ndarray, *, reverse: bool = True) -> None:
+    """Write a trajectory in Pegasus' CSV format (last time first unless ``reverse=False``)."""
+    rows = trajectory.to_numpy() if isinstance(trajectory, Trajectory) else np.asarray(trajectory)
+    from_array(rows, source=os.fspath(path))  # validate before writing
+    if reverse:
+        rows = rows[::-1]
+    directory = os.path.dirname(os.fspath(path))
+    if directory:
+        os.makedirs(directory, exist_ok=True)
+    np.savetxt(path, rows, delimiter=",", fmt="%.10g")
+
+
+def pad(trajectory: Trajectory, num_rows: int) -> Trajectory:
+    """Pad to ``num_rows`` rows by repeating the last row (``length`` is kept), for batching."""
+    n = trajectory.num_rows
+    if num_rows < n:
+        raise TrajectoryError(f"cannot pad a {n}-row trajectory to {num_rows} rows")
+    idx = jnp.minimum(jnp.arange(num_rows), trajectory.length - 1)
+    fields = {k: getattr(trajectory, k)[idx] for k in ("t", "p", "v", "a", "j", "yaw", "yaw_rate")}
+    return Trajectory(length=trajectory.length, **fields)
+
+
+# ---------------------------------------------------------------------------------- sampling
+def advance_index(trajectory: Trajectory, index: Array, time: Array) -> Array:
+    """The seed's row rule: move to the next row when ``time >= t[index + 1]`` (one row a call)."""
+    nxt = jnp.minimum(index + 1, trajectory.length - 1)
+    step = (index < trajectory.length - 1) & (time >= trajectory.t[nxt])
+    return jnp.where(step, index + 1, index)
+
+
+def interpolate(trajectory: Trajectory, time: Array) -> Reference:
+    """Linear interpolation between rows at ``time`` (clamped to the first and last valid rows)."""
+    n = trajectory.length
+    t = trajectory.t
+    # index of the row at or before `time`, within [0, n-2] so that i+1 is valid
+    i = jnp.clip(jnp.searchsorted(t, time, side="right") - 1, 0, jnp.maximum(n - 2, 0))
+    i1 = jnp.minimum(i + 1, n - 1)
+    span = t[i1] - t[i]
+    w = jnp.where(span > 0, jnp.clip((time - t[i]) / jnp.where(span > 0, span, 1.0), 0.0, 1.0), 0.0)
+    lo, hi = trajectory.row(i), trajectory.row(i1)
+    return jax.tree_util.tree_map(lambda a, b: a + w * (b - a), lo, hi)
+
+
+def gaussian(time: Array, s: float = 0.6, reverse: bool = False) -> Reference:
+    """The seed's built-in trajectory: ``x = t``, ``y = exp(-t^2 / 2s^2) / s``, ``z = y + 1``.
+
+    ``reverse`` mirrors ``y`` to ``4.5 - exp(-t^2 / 2s^2) / s`` (two vehicles flying it face each
+    other). Yaw is 0. Velocity, acceleration and jerk are the exact derivatives.
+    """
+    t = jnp.asarray(time)
+    g = jnp.exp(-0.5 * (t / s) ** 2)
+    y0 = g / s
+    y1 = -t * g / s**3
+    y2 = (t**2 / s**5 - 1.0 / s**3) * g
+    y3 = (3.0 * t / s**5 - t**3 / s**7) * g
+    sign = -1.0 if reverse else 1.0
+    offset = 4.5 if reverse else 0.0
+    zero, one = jnp.zeros_like(t), jnp.ones_like(t)
+    return Reference(
+        p=jnp.stack([t, offset + sign * y0, y0 + 1.0]),
+        v=jnp.stack([one, sign * y1, y1]),
+        a=jnp.stack([zero, sign * y2, y2]),
+        j=jnp.stack([zero, sign * y3, y3]),
+        yaw=zero,
+        yaw_rate=zero,
+    )
+
+
+#: The built-in trajectory's parameter value at the first control step is -5 + dt.
+GAUSSIAN_START_TIME = -5.0

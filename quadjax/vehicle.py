@@ -1,0 +1,336 @@
+"""Multirotor parameters, the rotor thrust curve and the control allocation.
+
+Everything a physics engine or a controller needs to know about an airframe lives in
+:class:`Vehicle`, a pytree with one row per rotor, so any rotor count works (see
+:data:`HEXACOPTER`) and every number can be batched with ``vmap`` or differentiated.
+
+The thrust curve (Pegasus' ``QuadraticThrustCurve``), for rotor ``i`` with speed ``omega_i``
+clipped to ``[min_rotor_speed_i, max_rotor_speed_i]``::
+
+    F_i   = thrust_coefficient_i * omega_i**2            along body +z, applied at rotor_positions[i]
+    M_z   = sum_i moment_coefficient_i * omega_i**2 * rotor_directions_i
+    F_drag = -diag(drag) @ v_body                         (linear drag, body frame, at the COM)
+
+:func:`body_wrench` turns rotor speeds into the body-frame force and torque, and
+:func:`force_and_torques_to_velocities` inverts it (Pegasus' allocation).
+"""
+
+from __future__ import annotations
+
+from typing import Any, Sequence
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from quadjax._pytree import pytree_dataclass
+
+Array = jax.Array
+
+GRAVITY = 9.81
+
+
+def _is_concrete(x: Any) -> bool:
+    return not isinstance(x, jax.core.Tracer)
+
+
+@pytree_dataclass
+class Vehicle:
+    """Physical parameters of a multirotor with ``n`` rotors (all SI units, body frame FLU).
+
+    Build it with :meth:`Vehicle.create`, which validates the values and broadcasts scalars to one
+    entry per rotor; the constructor itself does no checking (so it can run inside ``jit``).
+
+    Attributes
+    ----------
+    mass: scalar, kg.
+    inertia: (3,) principal moments about the body axes at the COM (the body origin), kg m^2.
+    rotor_positions: (n, 3) rotor hub positions in FLU, m.
+    rotor_directions: (n,) spin directions, +1 or -1 (sign of each rotor's yaw moment).
+    thrust_coefficient: (n,) ``k_T`` in N / (rad/s)^2.
+    moment_coefficient: (n,) ``k_M`` in N m / (rad/s)^2.
+    min_rotor_speed, max_rotor_speed: (n,) rad/s; commanded speeds are clipped to this range.
+    drag: (3,) linear drag coefficients along body x, y, z, N / (m/s).
+    rotor_time_constant: scalar first-order rotor lag, s; 0 means rotors reach the commanded
+        speed instantly (Pegasus' model).
+    """
+
+    mass: Array
+    inertia: Array
+    rotor_positions: Array
+    rotor_directions: Array
+    thrust_coefficient: Array
+    moment_coefficient: Array
+    min_rotor_speed: Array
+    max_rotor_speed: Array
+    drag: Array
+    rotor_time_constant: Array
+
+    @property
+    def num_rotors(self) -> int:
+        return self.rotor_positions.shape[-2]
+
+    @classmethod
+    def create(
+        cls,
+        *,
+        mass: float,
+        inertia: Sequence[float],
+        rotor_positions: Sequence[Sequence[float]],
+        rotor_directions: Sequence[float],
+        thrust_coefficient: float | Sequence[float],
+        moment_coefficient: float | Sequence[float],
+        max_rotor_speed: float | Sequence[float],
+        min_rotor_speed: float | Sequence[float] = 0.0,
+        drag: Sequence[float] = (0.0, 0.0, 0.0),
+        rotor_time_constant: float = 0.0,
+        dtype=None,
+    ) -> "Vehicle":
+        """Validate and build a vehicle; scalar rotor constants are shared by every rotor.
+
+        Raises
+        ------
+        ValueError
+            With a message naming the offending parameter (negative mass, rotor arrays of
+            different lengths, spin directions other than +-1, ...).
+        """
+        dtype = dtype or jnp.result_type(float)
+        positions = np.asarray(rotor_positions, dtype=float)
+        if positions.ndim != 2 or positions.shape[1] != 3 or positions.shape[0] < 1:
+            raise ValueError(
+                f"rotor_positions must have shape (n_rotors, 3); got shape {positions.shape}"
+            )
+        n = positions.shape[0]
+
+        def per_rotor(name: str, value: Any) -> np.ndarray:
+            arr = np.asarray(value, dtype=float)
+            if arr.ndim == 0:
+                return np.full((n,), float(arr))
+            if arr.shape != (n,):
+                raise ValueError(
+                    f"rotor count mismatch: rotor_positions has {n} rotors but {name} has "
+                    f"{arr.size} entries (shape {arr.shape})"
+                )
+            return arr
+
+        directions = np.asarray(rotor_directions, dtype=float)
+        if directions.shape != (n,):
+            raise ValueError(
+                f"rotor count mismatch: rotor_positions has {n} rotors but rotor_directions has "
+                f"{directions.size} entries"
+            )
+        if not np.all(np.isin(directions, (-1.0, 1.0))):
+            raise ValueError(f"rotor_directions must be +1 or -1 for every rotor; got {directions}")
+        k_t = per_rotor("thrust_coefficient", thrust_coefficient)
+        k_m = per_rotor("moment_coefficient", moment_coefficient)
+        w_max = per_rotor("max_rotor_speed", max_rotor_speed)
+        w_min = per_rotor("min_rotor_speed", min_rotor_speed)
+        inertia_arr = np.asarray(inertia, dtype=float)
+        drag_arr = np.asarray(drag, dtype=float)
+        vehicle = cls(
+            mass=jnp.asarray(mass, dtype),
+            inertia=jnp.asarray(inertia_arr, dtype),
+            rotor_positions=jnp.asarray(positions, dtype),
+            rotor_directions=jnp.asarray(directions, dtype),
+            thrust_coefficient=jnp.asarray(k_t, dtype),
+            moment_coefficient=jnp.asarray(k_m, dtype),
+            min_rotor_speed=jnp.asarray(w_min, dtype),
+            max_rotor_speed=jnp.asarray(w_max, dtype),
+            drag=jnp.asarray(drag_arr, dtype),
+            rotor_time_constant=jnp.asarray(rotor_time_constant, dtype),
+        )
+        validate(vehicle)
+        return vehicle
+
+
+def validate(vehicle: Vehicle) -> Vehicle:
+    """Check a vehicle's values (skipped for traced values); returns it unchanged.
+
+    Raises ``ValueError`` naming the problem: non-positive or non-finite mass or inertia,
+    inconsistent rotor array lengths, negative thrust or speed limits, negative drag or lag.
+    """
+    fields = {f: getattr(vehicle, f) for f in vehicle.__dataclass_fields__}
+    if not all(_is_concrete(v) for v in fields.values()):
+        return vehicle
+    v = {k: np.asarray(x, dtype=float) for k, x in fields.items()}
+    for k, x in v.items():
+        if not np.all(np.isfinite(x)):
+            raise ValueError(f"vehicle parameter {k} contains NaN or inf: {x}")
+    if v["mass"].shape != ():
+        raise ValueError(f"mass must be a scalar; got shape {v['mass'].shape}")
+    if v["mass"] <= 0:
+        raise ValueError(f"mass must be positive; got {float(v['mass'])} kg")
+    if v["inertia"].shape != (3,):
+        raise ValueError(
+            f"inertia must be the 3 principal moments (Ixx, Iyy, Izz); got shape {v['inertia'].shape}"
+        )
+    if np.any(v["inertia"] <= 0):
+        raise ValueError(f"inertia must be positive; got {v['inertia']} kg m^2")
+    i = v["inertia"]
+    if i[0] + i[1] < i[2] or i[1] + i[2] < i[0] or i[0] + i[2] < i[1]:
+        raise ValueError(f"inertia {i} violates the triangle inequality (not a physical body)")
+    if v["rotor_positions"].ndim != 2 or v["rotor_positions"].shape[1] != 3:
+        raise ValueError(
+            f"rotor_positions must have shape (n_rotors, 3); got {v['rotor_positions'].shape}"
+        )
+    n = v["rotor_positions"].shape[0]
+    for k in ("rotor_directions", "thrust_coefficient", "moment_coefficient", "min_rotor_speed",
+              "max_rotor_speed"):
+        if v[k].shape != (n,):
+            raise ValueError(
+                f"rotor count mismatch: rotor_positions has {n} rotors but {k} has shape {v[k].shape}"
+            )
+    if np.any(v["thrust_coefficient"] <= 0):
+        raise ValueError(f"thrust_coefficient must be positive; got {v['thrust_coefficient']}")
+    if np.any(v["moment_coefficient"] < 0):
+        raise ValueError(f"moment_coefficient must be non-negative; got {v['moment_coefficient']}")
+    if np.any(v["min_rotor_speed"] < 0) or np.any(v["max_rotor_speed"] <= v["min_rotor_speed"]):
+        raise ValueError(
+            "rotor speed limits must satisfy 0 <= min_rotor_speed < max_rotor_speed; got "
+            f"min {v['min_rotor_speed']}, max {v['max_rotor_speed']}"
+        )
+    if v["drag"].shape != (3,) or np.any(v["drag"] < 0):
+        raise ValueError(f"drag must be 3 non-negative coefficients (body x, y, z); got {v['drag']}")
+    if v["rotor_time_constant"].shape != () or v["rotor_time_constant"] < 0:
+        raise ValueError(
+            f"rotor_time_constant must be a non-negative scalar; got {v['rotor_time_constant']}"
+        )
+    return vehicle
+
+
+# --------------------------------------------------------------------------------- presets
+#: The Pegasus Iris (3DR Iris), with exactly the values of Pegasus' model files.
+IRIS = Vehicle.create(
+    mass=1.5,
+    inertia=(0.029125, 0.029125, 0.055225),
+    rotor_positions=(
+        (0.13799, -0.20672, 0.023),
+        (-0.12511, 0.21875, 0.023),
+        (0.13800, 0.20258, 0.023),
+        (-0.12415, -0.22235, 0.023),
+    ),
+    rotor_directions=(-1.0, -1.0, 1.0, 1.0),
+    thrust_coefficient=8.54858e-6,
+    moment_coefficient=1e-6,
+    min_rotor_speed=0.0,
+    max_rotor_speed=1100.0,
+    drag=(0.50, 0.30, 0.0),
+    rotor_time_constant=0.0,
+)
+
+
+def _hexacopter() -> Vehicle:
+    # A generic 550 mm-class hexacopter in "X" layout: rotors every 60 degrees at 0.275 m,
+    # alternating spin, Iris-like propellers. Not a Pegasus vehicle; it exists to show that
+    # nothing assumes four rotors.
+    angles = np.deg2rad(30.0 + 60.0 * np.arange(6))
+    radius = 0.275
+    positions = np.stack([radius * np.cos(angles), radius * np.sin(angles), np.full(6, 0.02)], -1)
+    return Vehicle.create(
+        mass=2.4,
+        inertia=(0.06, 0.06, 0.11),
+        rotor_positions=positions,
+        rotor_directions=(1.0, -1.0, 1.0, -1.0, 1.0, -1.0),
+        thrust_coefficient=8.54858e-6,
+        moment_coefficient=1e-6,
+        max_rotor_speed=1100.0,
+        drag=(0.4, 0.4, 0.0),
+    )
+
+
+#: A six-rotor vehicle (not from Pegasus) that proves the rotor count is not hard-coded.
+HEXACOPTER = _hexacopter()
+
+
+# --------------------------------------------------------------------------- thrust curve
+def clip_rotor_speeds(vehicle: Vehicle, omega: Array) -> Array:
+    """Clip rotor speeds to each rotor's ``[min_rotor_speed, max_rotor_speed]``."""
+    return jnp.clip(omega, vehicle.min_rotor_speed, vehicle.max_rotor_speed)
+
+
+def rotor_thrusts(vehicle: Vehicle, omega: Array) -> Array:
+    """Per-rotor thrust ``k_T * omega**2`` (N) of the clipped rotor speeds."""
+    omega = clip_rotor_speeds(vehicle, omega)
+    return vehicle.thrust_coefficient * omega**2
+
+
+def body_wrench(vehicle: Vehicle, omega: Array, linear_body_velocity: Array) -> tuple[Array, Array]:
+    """Total force and torque on the body, both in FLU, from rotor speeds and body velocity.
+
+    Rotor thrusts act along body +z at the rotor positions (their moment gives roll and pitch
+    torque), the rotors' drag moments give the yaw torque, and linear drag acts at the COM.
+    """
+    omega = clip_rotor_speeds(vehicle, omega)
+    thrust = vehicle.thrust_coefficient * omega**2
+    r = vehicle.rotor_positions
+    total = jnp.sum(thrust)
+    # r x (0, 0, F) = (y F, -x F, 0)
+    torque = jnp.stack(
+        [
+            jnp.sum(r[:, 1] * thrust),
+            -jnp.sum(r[:, 0] * thrust),
+            jnp.sum(vehicle.moment_coefficient * omega**2 * vehicle.rotor_directions),
+        ]
+    )
+    drag = -vehicle.drag * linear_body_velocity
+    force = drag + jnp.stack([jnp.zeros_like(total), jnp.zeros_like(total), total])
+    return force, torque
+
+
+# ------------------------------------------------------------------------------ allocation
+def allocation_matrix(vehicle: Vehicle) -> Array:
+    """The 4 x n matrix ``A`` with ``[F, tau_x, tau_y, tau_z] = A @ omega**2``.
+
+    Rows: ``k_T``, ``y_i k_T``, ``-x_i k_T``, ``k_M rot_dir_i``.
+    """
+    k_t = vehicle.thrust_coefficient
+    r = vehicle.rotor_positions
+    return jnp.stack(
+        [k_t, r[:, 1] * k_t, -r[:, 0] * k_t, vehicle.moment_coefficient * vehicle.rotor_directions]
+    )
+
+
+@pytree_dataclass
+class Allocation:
+    """Precomputed allocation: ``pinv(A)`` (n x 4) and the per-rotor speed limits."""
+
+    pinv: Array
+    max_rotor_speed: Array
+
+    @classmethod
+    def from_vehicle(cls, vehicle: Vehicle) -> "Allocation":
+        return cls(pinv=jnp.linalg.pinv(allocation_matrix(vehicle)), max_rotor_speed=vehicle.max_rotor_speed)
+
+
+def safe_sqrt(x: Array) -> Array:
+    """``sqrt(max(x, 0))`` whose gradient is 0 (not inf or NaN) at and below zero."""
+    positive = x > 0
+    return jnp.where(positive, jnp.sqrt(jnp.where(positive, x, 1.0)), 0.0)
+
+
+def allocate(allocation: Allocation, force: Array, torque: Array) -> Array:
+    """Rotor speeds (rad/s) that produce the body thrust ``force`` (scalar, N) and ``torque``.
+
+    Pegasus' rule: ``omega**2 = pinv(A) @ [F, tau]``; negative entries become 0; if any rotor
+    would exceed its maximum speed, all ``omega**2`` are divided by the largest ratio
+    ``omega_i**2 / max_i**2`` (this keeps the ratios between rotors); ``omega = sqrt(omega**2)``.
+    """
+    wrench = jnp.concatenate([jnp.reshape(force, (1,)), jnp.reshape(torque, (3,))])
+    omega_sq = jnp.maximum(allocation.pinv @ wrench, 0.0)
+    ratio = jnp.max(omega_sq / allocation.max_rotor_speed**2)
+    omega_sq = jnp.where(ratio >= 1.0, omega_sq / jnp.where(ratio >= 1.0, ratio, 1.0), omega_sq)
+    return safe_sqrt(omega_sq)
+
+
+def force_and_torques_to_velocities(vehicle: Vehicle, force: Array, torque: Array) -> Array:
+    """Pegasus' name for :func:`allocate`, computing the allocation from ``vehicle``.
+
+    In a hot loop, build :class:`Allocation` once (``Allocation.from_vehicle``) and call
+    :func:`allocate`; the controllers do that.
+    """
+    return allocate(Allocation.from_vehicle(vehicle), force, torque)
+
+
+def hover_rotor_speeds(vehicle: Vehicle, gravity: float = GRAVITY) -> Array:
+    """Rotor speeds that hold the vehicle still: thrust ``m g`` and zero torque."""
+    return force_and_torques_to_velocities(vehicle, vehicle.mass * gravity, jnp.zeros(3))
