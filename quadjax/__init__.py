@@ -16,6 +16,7 @@ from quadjax import controllers, physics, rotations, scene, sim, state, trajecto
 from quadjax._pytree import astype
 from quadjax.controllers import (
     Backend,
+    ConstantRotorSpeeds,
     ControllerModel,
     Gains,
     NonlinearController,
@@ -50,7 +51,7 @@ from quadjax.vehicle import (
 __version__ = "0.1.0"
 
 __all__ = [
-    "Allocation", "Backend", "ControllerModel", "GRAVITY", "Gains", "HEXACOPTER", "IRIS",
+    "Allocation", "Backend", "ConstantRotorSpeeds", "ControllerModel", "GRAVITY", "Gains", "HEXACOPTER", "IRIS",
     "MjxEngine", "Multirotor", "MultirotorConfig", "NonlinearController", "ROBOTS", "Reference",
     "Rollout", "Scene", "SimState", "State", "StepStatistics", "Trajectory", "TrajectoryError",
     "Vehicle", "allocate", "astype", "controllers", "force_and_torques_to_velocities",

@@ -270,3 +270,29 @@ def NonlinearController(
         return rotor_ref, cs.replace(time=time, index=index, integral=out.integral, statistics=stats)
 
     return Backend(init=init, update=update, name="NonlinearController", results_file=results_file)
+
+
+def ConstantRotorSpeeds(rotor_speeds: Sequence[float] | Array) -> Backend:
+    """An open-loop backend that commands the same rotor speeds (rad/s) every step.
+
+    Useful for identification flights and physics checks, e.g. hovering at
+    :func:`quadjax.hover_rotor_speeds`. The speeds live in the backend state (``ctrl_state``),
+    so they can be batched or differentiated like any other state.
+    """
+    speeds0 = jnp.asarray(rotor_speeds)
+    if speeds0.ndim != 1:
+        raise ValueError(f"rotor_speeds must be one value per rotor; got shape {speeds0.shape}")
+
+    def init(vehicle: Vehicle) -> Array:
+        if speeds0.shape[0] != vehicle.num_rotors:
+            raise ValueError(
+                f"rotor count mismatch: the vehicle has {vehicle.num_rotors} rotors but "
+                f"{speeds0.shape[0]} rotor speeds were given"
+            )
+        return speeds0.astype(jnp.asarray(vehicle.mass).dtype)
+
+    def update(state: State, sensors: Any, speeds: Array, dt: Array):
+        del state, sensors, dt
+        return speeds, speeds
+
+    return Backend(init=init, update=update, name="ConstantRotorSpeeds")

@@ -40,6 +40,8 @@ class Vehicle:
 
     Build it with :meth:`Vehicle.create`, which validates the values and broadcasts scalars to one
     entry per rotor; the constructor itself does no checking (so it can run inside ``jit``).
+    The presets hold exact float64 numpy values, which JAX uses in its default precision
+    (float32 unless ``jax_enable_x64`` is on); ``quadjax.astype(vehicle, dtype)`` fixes a dtype.
 
     Attributes
     ----------
@@ -94,7 +96,9 @@ class Vehicle:
             With a message naming the offending parameter (negative mass, rotor arrays of
             different lengths, spin directions other than +-1, ...).
         """
-        dtype = dtype or jnp.result_type(float)
+        # Without a dtype the values are kept as exact float64 numpy arrays: JAX converts them to
+        # the default precision where they are used (float32, or float64 under jax_enable_x64).
+        cast = (lambda x: np.asarray(x, dtype=float)) if dtype is None else (lambda x: jnp.asarray(x, dtype))
         positions = np.asarray(rotor_positions, dtype=float)
         if positions.ndim != 2 or positions.shape[1] != 3 or positions.shape[0] < 1:
             raise ValueError(
@@ -128,16 +132,16 @@ class Vehicle:
         inertia_arr = np.asarray(inertia, dtype=float)
         drag_arr = np.asarray(drag, dtype=float)
         vehicle = cls(
-            mass=jnp.asarray(mass, dtype),
-            inertia=jnp.asarray(inertia_arr, dtype),
-            rotor_positions=jnp.asarray(positions, dtype),
-            rotor_directions=jnp.asarray(directions, dtype),
-            thrust_coefficient=jnp.asarray(k_t, dtype),
-            moment_coefficient=jnp.asarray(k_m, dtype),
-            min_rotor_speed=jnp.asarray(w_min, dtype),
-            max_rotor_speed=jnp.asarray(w_max, dtype),
-            drag=jnp.asarray(drag_arr, dtype),
-            rotor_time_constant=jnp.asarray(rotor_time_constant, dtype),
+            mass=cast(mass),
+            inertia=cast(inertia_arr),
+            rotor_positions=cast(positions),
+            rotor_directions=cast(directions),
+            thrust_coefficient=cast(k_t),
+            moment_coefficient=cast(k_m),
+            min_rotor_speed=cast(w_min),
+            max_rotor_speed=cast(w_max),
+            drag=cast(drag_arr),
+            rotor_time_constant=cast(rotor_time_constant),
         )
         validate(vehicle)
         return vehicle
@@ -285,7 +289,8 @@ def allocation_matrix(vehicle: Vehicle) -> Array:
     """
     k_t = vehicle.thrust_coefficient
     r = vehicle.rotor_positions
-    return jnp.stack(
+    xp = np if all(isinstance(x, np.ndarray) for x in (k_t, r, vehicle.moment_coefficient)) else jnp
+    return xp.stack(
         [k_t, r[:, 1] * k_t, -r[:, 0] * k_t, vehicle.moment_coefficient * vehicle.rotor_directions]
     )
 
@@ -299,7 +304,27 @@ class Allocation:
 
     @classmethod
     def from_vehicle(cls, vehicle: Vehicle) -> "Allocation":
-        return cls(pinv=jnp.linalg.pinv(allocation_matrix(vehicle)), max_rotor_speed=vehicle.max_rotor_speed)
+        """The allocation of ``vehicle``.
+
+        For concrete (untraced) parameters the pseudo-inverse is computed in float64 numpy and
+        kept exact: a float32 ``pinv`` leaves a torque imbalance of ~1e-6 N m that tips an
+        open-loop hover over within seconds. Traced parameters (vmapped, differentiated) use
+        ``jnp.linalg.pinv`` in the working precision.
+        """
+        leaves = (vehicle.thrust_coefficient, vehicle.rotor_positions, vehicle.moment_coefficient,
+                  vehicle.rotor_directions)
+        if all(_is_concrete(x) for x in leaves):
+            A = np.asarray(allocation_matrix(jax.tree_util.tree_map(_as_float64, vehicle)))
+            pinv = np.linalg.pinv(A)
+            if not isinstance(vehicle.thrust_coefficient, np.ndarray):
+                pinv = jnp.asarray(pinv, jnp.asarray(vehicle.thrust_coefficient).dtype)
+        else:
+            pinv = jnp.linalg.pinv(allocation_matrix(vehicle))
+        return cls(pinv=pinv, max_rotor_speed=vehicle.max_rotor_speed)
+
+
+def _as_float64(x: Any) -> np.ndarray:
+    return np.asarray(x, dtype=np.float64)
 
 
 def safe_sqrt(x: Array) -> Array:
@@ -332,5 +357,13 @@ def force_and_torques_to_velocities(vehicle: Vehicle, force: Array, torque: Arra
 
 
 def hover_rotor_speeds(vehicle: Vehicle, gravity: float = GRAVITY) -> Array:
-    """Rotor speeds that hold the vehicle still: thrust ``m g`` and zero torque."""
-    return force_and_torques_to_velocities(vehicle, vehicle.mass * gravity, jnp.zeros(3))
+    """Rotor speeds that hold the vehicle still: thrust ``m g`` and zero torque.
+
+    For concrete parameters the result is computed in float64 numpy (exact to the last bit of
+    the working precision); traced parameters go through :func:`allocate`.
+    """
+    allocation = Allocation.from_vehicle(vehicle)
+    if isinstance(allocation.pinv, np.ndarray) and _is_concrete(vehicle.mass):
+        wrench = np.array([float(vehicle.mass) * gravity, 0.0, 0.0, 0.0])
+        return np.sqrt(np.maximum(allocation.pinv @ wrench, 0.0))
+    return allocate(allocation, vehicle.mass * gravity, jnp.zeros(3))
