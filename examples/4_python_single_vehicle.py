@@ -1,0 +1,79 @@
+#!/usr/bin/env python
+"""Pegasus' "Create a Custom Controller" tutorial, in quadjax.
+
+An Iris spawned on the ground at (2.3, -1.5, 0.07) flies the project's aggressive relay
+manoeuvre (it pitches close to 90 degrees) with the geometric controller (Ki = 0.5, Kr = 2.0),
+on MuJoCo MJX. Pegasus calls the backend from Isaac Sim's loop; here the whole flight is one
+compiled ``lax.scan``. Writes ``results/single_statistics.npz`` (the seed's keys) and a plot.
+
+    python examples/4_python_single_vehicle.py
+    python examples/4_python_single_vehicle.py --trajectory path/to/pitch_relay_90_deg_2.csv
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+from pathlib import Path
+
+HERE = Path(__file__).resolve().parent
+T_START = time.perf_counter()
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--trajectory", default=str(HERE.parent / "trajectories" / "relay_90deg.csv"),
+                        help="Pegasus-format CSV to fly (default: the project's relay manoeuvre)")
+    parser.add_argument("--results", default="results/single_statistics.npz")
+    parser.add_argument("--plot", default="results/single_statistics.png")
+    parser.add_argument("--duration", type=float, default=None,
+                        help="seconds to fly (default: the trajectory's length + 2 s)")
+    args = parser.parse_args()
+
+    import jax
+    import numpy as np
+
+    import quadjax as qj
+    from quadjax.plotting import plot_statistics
+
+    # The custom backend, with the tutorial's gains (Ki and Kr lowered from the defaults).
+    controller = qj.NonlinearController(
+        trajectory=args.trajectory,
+        results_file=args.results,
+        Ki=[0.5, 0.5, 0.5],
+        Kr=[2.0, 2.0, 2.0],
+    )
+    config = qj.MultirotorConfig(backends=[controller])
+
+    # Same arguments as Pegasus' Multirotor: prefix, robot, id, position (ENU), attitude [x, y, z, w].
+    drone = qj.Multirotor("/World/quadrotor1", qj.ROBOTS["Iris"], 0, [2.3, -1.5, 0.07],
+                          qj.rotations.from_rpy(0.0, 0.0, 0.0), config=config)
+
+    reference = qj.load_csv(args.trajectory)
+    duration = args.duration if args.duration is not None else float(reference.duration) + 2.0
+
+    sim_state = drone.start()                          # Pegasus: timeline.play() -> backend.start()
+    t0 = time.perf_counter()
+    _, result = drone.run(sim_state, duration=duration)  # compile + fly (one lax.scan)
+    jax.block_until_ready(result)
+    t_first = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    _, result = drone.run(sim_state, duration=duration)  # already compiled
+    jax.block_until_ready(result)
+    t_warm = time.perf_counter() - t0
+    paths = drone.stop(result)                         # Pegasus: timeline.stop() -> backend.stop()
+
+    stats = qj.sim.statistics_dict(result.statistics[0])
+    err = np.linalg.norm(stats["ep"], axis=1)
+    plot = plot_statistics(stats, args.plot, title=f"Iris, {Path(args.trajectory).name}")
+    steps = err.shape[0]
+    print(f"flew {steps} steps ({duration:.2f} s at {1 / drone.dt:.0f} Hz): "
+          f"RMS position error {np.sqrt(np.mean(err**2)):.3f} m, max {err.max():.3f} m, "
+          f"final {err[-1]:.3f} m, diverged: {bool(result.diverged)}")
+    print(f"first run (compile + fly) {t_first:.2f} s, warm run {t_warm * 1e3:.1f} ms "
+          f"({steps / t_warm:,.0f} steps/s), whole script {time.perf_counter() - T_START:.2f} s")
+    print(f"statistics: {', '.join(paths)}; plot: {plot}")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,67 @@
+"""Plots of flight statistics (matplotlib, imported only when a plot is made)."""
+
+from __future__ import annotations
+
+import os
+from typing import Mapping
+
+import numpy as np
+
+from quadjax.controllers import StepStatistics
+from quadjax.sim import statistics_dict
+
+
+def _as_dict(stats: StepStatistics | Mapping[str, np.ndarray]) -> dict[str, np.ndarray]:
+    if isinstance(stats, StepStatistics):
+        return statistics_dict(stats)
+    return {k: np.asarray(v) for k, v in stats.items()}
+
+
+def plot_statistics(stats: StepStatistics | Mapping[str, np.ndarray], path: str | os.PathLike | None = None,
+                    title: str = "quadjax flight"):
+    """Position vs reference per axis, and the histories of ``|e_p|``, ``|e_v|``, ``|e_R|``, ``|e_w|``.
+
+    ``stats`` is a :class:`StepStatistics` history or a loaded statistics npz. With ``path`` the
+    figure is saved (PNG by extension) and closed; otherwise it is returned.
+    """
+    import matplotlib
+
+    if path is not None:
+        matplotlib.use("Agg", force=False)
+    import matplotlib.pyplot as plt
+
+    s = _as_dict(stats)
+    t = s["time"]
+    fig, axes = plt.subplots(3, 2, figsize=(11, 8), sharex=True)
+    for i, name in enumerate("xyz"):
+        ax = axes[i, 0]
+        ax.plot(t, s["desired_p"][:, i], "k--", lw=1.2, label="reference")
+        ax.plot(t, s["p"][:, i], lw=1.5, label="vehicle")
+        ax.set_ylabel(f"{name} [m]")
+        ax.grid(alpha=0.3)
+    axes[0, 0].legend(loc="best")
+    axes[0, 0].set_title("position (ENU)")
+    err = [("ep", "|e_p| [m]"), ("ev", "|e_v| [m/s]")]
+    for ax, (k, label) in zip(axes[:2, 1], err):
+        ax.plot(t, np.linalg.norm(s[k], axis=1))
+        ax.set_ylabel(label)
+        ax.grid(alpha=0.3)
+    axes[0, 1].set_title("tracking errors")
+    ax = axes[2, 1]
+    ax.plot(t, np.linalg.norm(s["er"], axis=1), label="|e_R|")
+    ax.plot(t, np.linalg.norm(s["ew"], axis=1), label="|e_w| [rad/s]")
+    ax.legend(loc="best")
+    ax.grid(alpha=0.3)
+    for ax in axes[2]:
+        ax.set_xlabel("time [s]")
+    rms = float(np.sqrt(np.mean(np.sum(s["ep"] ** 2, axis=1))))
+    fig.suptitle(f"{title}  (RMS position error {rms:.3f} m)")
+    fig.tight_layout()
+    if path is None:
+        return fig
+    directory = os.path.dirname(os.fspath(path))
+    if directory:
+        os.makedirs(directory, exist_ok=True)
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return os.fspath(path)
