@@ -29,6 +29,7 @@ from quadjax.sim import (
     ROBOTS,
     Multirotor,
     MultirotorConfig,
+    Outcome,
     Rollout,
     SimState,
     load_statistics,
@@ -52,7 +53,7 @@ __version__ = "0.1.0"
 
 __all__ = [
     "Allocation", "Backend", "ConstantRotorSpeeds", "ControllerModel", "GRAVITY", "Gains", "HEXACOPTER", "IRIS",
-    "MjxEngine", "Multirotor", "MultirotorConfig", "NonlinearController", "ROBOTS", "Reference",
+    "MjxEngine", "Multirotor", "MultirotorConfig", "NonlinearController", "Outcome", "ROBOTS", "Reference",
     "Rollout", "Scene", "SimState", "State", "StepStatistics", "Trajectory", "TrajectoryError",
     "Vehicle", "allocate", "astype", "controllers", "force_and_torques_to_velocities",
     "geometric_control", "get_engine", "hover_rotor_speeds", "load_csv", "load_statistics",

@@ -50,19 +50,40 @@ class SimState:
 
 
 @pytree_dataclass
+class Outcome:
+    """Per-flight summary accumulated during :func:`rollout` (no per-step storage needed).
+
+    Position errors come from the first backend that records :class:`StepStatistics`
+    (``ep``); they are NaN when no backend does.
+    """
+
+    rms_position_error: Array
+    max_position_error: Array
+    final_position_error: Array
+    min_altitude: Array
+    saturation_fraction: Array  # fraction of steps with some rotor commanded at its limit
+    diverged: Array  # a non-finite state or command appeared
+
+
+@pytree_dataclass
 class Rollout:
-    """What :func:`rollout` records, one row per physics step (leading time axis).
+    """What :func:`rollout` returns besides the final state.
 
     ``statistics[i]`` is backend ``i``'s :class:`StepStatistics` history (None for a backend whose
-    state has no ``statistics``); ``states`` the vehicle state *before* each step (None unless
-    recorded); ``rotor_ref`` the commanded rotor speeds; ``diverged`` is True when a non-finite value
-    appeared in the state at any step.
+    state has no ``statistics``, or when not recorded); ``states`` the vehicle state *before* each
+    recorded step (None unless recorded); ``rotor_ref`` the commanded rotor speeds (None unless
+    states are recorded). Histories have a leading time axis with one row per ``record_every``
+    steps. ``outcome`` summarises the whole flight; ``diverged`` is ``outcome.diverged``.
     """
 
     statistics: tuple
     states: State | None
-    rotor_ref: Array
-    diverged: Array
+    rotor_ref: Array | None
+    outcome: Outcome
+
+    @property
+    def diverged(self) -> Array:
+        return self.outcome.diverged
 
 
 def _finite(tree: Any) -> Array:
@@ -100,6 +121,14 @@ def init(engine: Engine, model: Any, backends: Sequence[Backend], state: State) 
     )
 
 
+def _first_statistics(ctrl: tuple) -> StepStatistics | None:
+    for cs in ctrl:
+        stats = getattr(cs, "statistics", None)
+        if isinstance(stats, StepStatistics):
+            return stats
+    return None
+
+
 def rollout(
     engine: Engine,
     model: Any,
@@ -108,29 +137,83 @@ def rollout(
     num_steps: int,
     *,
     record_states: bool = True,
+    record_statistics: bool = True,
+    record_every: int = 1,
     checkpoint: bool = False,
 ) -> tuple[SimState, Rollout]:
     """Fly ``num_steps`` physics steps with ``lax.scan``; pure, jittable (``num_steps`` static).
 
-    ``checkpoint=True`` rematerialises each step in the backward pass (``jax.checkpoint``), which
-    trades a little compute for memory when differentiating long rollouts.
+    Parameters
+    ----------
+    record_states, record_statistics:
+        Keep the per-step vehicle states / backend statistics. Turn them off for large batches:
+        the :class:`Outcome` summary is accumulated either way.
+    record_every:
+        Keep one row every ``record_every`` steps (the last row of each block); ``num_steps`` must
+        be a multiple of it.
+    checkpoint:
+        Rematerialise each step in the backward pass (``jax.checkpoint``): far less memory when
+        differentiating long rollouts, same values.
     """
+    if num_steps < 1:
+        raise ValueError(f"num_steps must be at least 1; got {num_steps}")
+    if record_every < 1 or num_steps % record_every:
+        raise ValueError(
+            f"record_every ({record_every}) must be a positive divisor of num_steps ({num_steps})"
+        )
+    vehicle = model.vehicle
+    limit = vehicle.max_rotor_speed * (1.0 - 1e-6)
 
-    def body(carry, _):
-        sim_state, diverged = carry
+    def one_step(carry, _):
+        sim_state, acc = carry
         new_state, (state, rotor_ref) = step(engine, model, backends, sim_state)
-        diverged = diverged | ~_finite(state) | ~_finite(rotor_ref)
-        stats = tuple(getattr(cs, "statistics", None) for cs in new_state.ctrl)
-        out = (stats, state if record_states else None, rotor_ref)
-        return (new_state, diverged), out
+        stats = _first_statistics(new_state.ctrl)
+        err = jnp.linalg.norm(stats.ep) if stats is not None else jnp.nan
+        acc = dict(
+            sq=acc["sq"] + err**2,
+            max=jnp.maximum(acc["max"], err),
+            last=jnp.asarray(err, acc["last"].dtype),
+            zmin=jnp.minimum(acc["zmin"], state.position[2]),
+            sat=acc["sat"] + jnp.any(rotor_ref >= limit).astype(acc["sat"].dtype),
+            bad=acc["bad"] | ~_finite(state) | ~_finite(rotor_ref),
+        )
+        out = (
+            tuple(getattr(cs, "statistics", None) for cs in new_state.ctrl) if record_statistics else (),
+            state if record_states else None,
+            rotor_ref if record_states else None,
+        )
+        return (new_state, acc), out
 
     if checkpoint:
-        body = jax.checkpoint(body)
-    (final, diverged), (stats, states, rotor_ref) = jax.lax.scan(
-        body, (sim_state, jnp.asarray(False)), None, length=num_steps
+        one_step = jax.checkpoint(one_step)
+
+    def block(carry, _):
+        if record_every == 1:
+            return one_step(carry, None)
+        carry, outs = jax.lax.scan(one_step, carry, None, length=record_every)
+        return carry, jax.tree_util.tree_map(lambda x: x[-1], outs)
+
+    state0 = engine.read_state(model, sim_state.physics)
+    dtype = state0.position.dtype
+    acc0 = dict(
+        sq=jnp.zeros((), dtype), max=jnp.zeros((), dtype), last=jnp.zeros((), dtype),
+        zmin=jnp.asarray(jnp.inf, dtype), sat=jnp.zeros((), dtype), bad=jnp.asarray(False),
     )
-    diverged = diverged | ~_finite(engine.read_state(model, final.physics))
-    return final, Rollout(statistics=stats, states=states, rotor_ref=rotor_ref, diverged=diverged)
+    (final, acc), (stats, states, rotor_ref) = jax.lax.scan(
+        block, (sim_state, acc0), None, length=num_steps // record_every
+    )
+    diverged = acc["bad"] | ~_finite(engine.read_state(model, final.physics))
+    outcome = Outcome(
+        rms_position_error=jnp.sqrt(acc["sq"] / num_steps),
+        max_position_error=acc["max"],
+        final_position_error=acc["last"],
+        min_altitude=acc["zmin"],
+        saturation_fraction=acc["sat"] / num_steps,
+        diverged=diverged,
+    )
+    if not record_statistics:
+        stats = tuple(None for _ in backends)
+    return final, Rollout(statistics=stats, states=states, rotor_ref=rotor_ref, outcome=outcome)
 
 
 # ----------------------------------------------------------------------------- statistics

@@ -1,0 +1,74 @@
+"""The example script, the command line and the notebook run end to end."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+import quadjax as qj
+from quadjax import cli
+
+from conftest import PROJECT_DIR
+
+
+def test_cli_fly(tmp_path, capsys):
+    traj = PROJECT_DIR / "trajectories" / "ellipse.csv"
+    res, png = tmp_path / "run.npz", tmp_path / "run.png"
+    code = cli.main(["fly", "--trajectory", str(traj), "--duration", "3", "--gains", "Kp=10,Ki=0.5,Kr=2/2/3",
+                     "--results", str(res), "--plot", str(png), "--json"])
+    assert code == 0
+    summary = json.loads(capsys.readouterr().out)
+    stats = qj.load_statistics(res)
+    assert stats["time"].shape == (750,) and png.stat().st_size > 10_000
+    # --start defaults to the trajectory's first point
+    np.testing.assert_allclose(stats["p"][0], qj.load_csv(traj).p[0], atol=1e-5)
+    assert summary["steps"] == 750 and summary["rms_position_error_m"] < 0.2
+
+
+def test_cli_bad_input(tmp_path, capsys):
+    bad = tmp_path / "bad.csv"
+    bad.write_text("0,1,2\n")
+    assert cli.main(["fly", "--trajectory", str(bad)]) == 2
+    assert "3 columns, expected 15" in capsys.readouterr().err
+    assert cli.main(["fly", "--gains", "Kq=1"]) == 2
+    assert "unknown gain 'Kq'" in capsys.readouterr().err
+
+
+def test_parse_gains():
+    assert cli.parse_gains("Kp=10, Ki=0.5,Kr=1/2/3") == {"Kp": 10.0, "Ki": 0.5, "Kr": [1.0, 2.0, 3.0]}
+    with pytest.raises(ValueError, match="1 value"):
+        cli.parse_gains("Kp=1/2")
+    with pytest.raises(ValueError, match="NAME=VALUE"):
+        cli.parse_gains("Kp")
+
+
+def test_example_script(tmp_path):
+    env = {**os.environ, "PYTHONUNBUFFERED": "1"}
+    proc = subprocess.run(
+        [sys.executable, str(PROJECT_DIR / "examples" / "4_python_single_vehicle.py"),
+         "--results", str(tmp_path / "single_statistics.npz"), "--plot", str(tmp_path / "single.png")],
+        capture_output=True, text=True, env=env, timeout=600,
+    )
+    assert proc.returncode == 0, proc.stderr
+    stats = qj.load_statistics(tmp_path / "single_statistics.npz")
+    assert np.linalg.norm(stats["ep"][-1]) < 0.1
+    assert (tmp_path / "single.png").stat().st_size > 10_000
+
+
+def test_notebook_cells_run(tmp_path, monkeypatch):
+    nb = json.loads((PROJECT_DIR / "notebooks" / "quickstart.ipynb").read_text())
+    import matplotlib
+
+    matplotlib.use("Agg")
+    (tmp_path / "trajectories").symlink_to(PROJECT_DIR / "trajectories")
+    monkeypatch.chdir(tmp_path)  # the notebook writes results/ under the working directory
+    scope: dict = {}
+    for cell in nb["cells"]:
+        if cell["cell_type"] == "code":
+            exec(compile("".join(cell["source"]), "quickstart.ipynb", "exec"), scope)
+    assert "result2" in scope and (tmp_path / "results" / "notebook_statistics.npz").is_file()
