@@ -279,6 +279,14 @@ class PolynomialTrajectory:
             arr = np.array(getattr(self, name), dtype=np.float64)
             arr.setflags(write=False)
             object.__setattr__(self, name, arr)
+        k, m = self.knots, self.knots.size
+        if k.ndim != 1 or m < 2 or k[0] != 0.0 or np.any(np.diff(k) <= 0):
+            raise ValueError("knots must be a 1-D increasing array of >= 2 times starting at 0")
+        shape = self.coefficients.shape
+        if shape != (m - 1, _NCOEF, 4):
+            raise ValueError(f"coefficients must have shape ({m - 1}, {_NCOEF}, 4), got {shape}")
+        if self.waypoints.shape != (m, 3) or self.yaw_waypoints.shape != (m,):
+            raise ValueError(f"waypoints must be ({m}, 3) and yaw_waypoints ({m},)")
 
     @property
     def durations(self) -> FloatArray:
@@ -318,8 +326,8 @@ class PolynomialTrajectory:
         times = np.atleast_1d(np.asarray(t, dtype=np.float64))
         if times.ndim != 1:
             raise ValueError(f"t must be a scalar or a 1-D array, got shape {times.shape}")
-        if not np.all(np.isfinite(times)):
-            raise ValueError("t contains NaN or inf")
+        if np.any(np.isnan(times)):
+            raise ValueError("t contains NaN")
         if order > _DEGREE:
             return np.zeros((times.size, 4))
         times = np.clip(times, 0.0, self.duration)
@@ -340,14 +348,15 @@ class PolynomialTrajectory:
         Times are clamped to ``[0, duration]`` (the reference holds its end points outside).
         """
         d = [self.derivative(t, r) for r in range(5)]
+        xyz = [np.ascontiguousarray(x[:, :3]) for x in d]
         return TrajectorySample(
-            position=d[0][:, :3],
-            velocity=d[1][:, :3],
-            acceleration=d[2][:, :3],
-            jerk=d[3][:, :3],
-            snap=d[4][:, :3],
-            yaw=d[0][:, 3],
-            yaw_rate=d[1][:, 3],
+            position=xyz[0],
+            velocity=xyz[1],
+            acceleration=xyz[2],
+            jerk=xyz[3],
+            snap=xyz[4],
+            yaw=d[0][:, 3].copy(),
+            yaw_rate=d[1][:, 3].copy(),
         )
 
     def snap_cost(self) -> float:
@@ -385,7 +394,9 @@ def _sample_times(duration: float, dt: float) -> FloatArray:
         raise ValueError(f"dt must be positive and finite, got {dt!r}")
     n = int(round(duration / dt))
     if abs(n * dt - duration) <= 1e-9:
-        return np.arange(n + 1) * dt
+        t = np.arange(n + 1) * dt
+        t[-1] = duration
+        return t
     n = int(math.floor(duration / dt))
     return np.append(np.arange(n + 1) * dt, duration)
 
@@ -527,7 +538,8 @@ def _optimize_durations(
         if sy > 1e-12:
             rho = 1.0 / sy
             eye = np.eye(theta.size)
-            h_inv = (eye - rho * np.outer(s, y)) @ h_inv @ (eye - rho * np.outer(y, s)) + rho * np.outer(s, s)
+            left = eye - rho * np.outer(s, y)
+            h_inv = left @ h_inv @ left.T + rho * np.outer(s, s)
         improvement = f - f_new
         theta, f, g = cand, f_new, g_new
         if improvement < 1e-12:
@@ -581,7 +593,8 @@ def min_snap_trajectory(
     start_yaw_rate, end_yaw_rate : float
         Boundary yaw rates in rad/s (yaw acceleration and jerk are zero at both ends).
     optimize_times : bool
-        Keep the total time but redistribute it over the segments to minimise the snap cost.
+        Keep the total time (of the given or derived durations) but redistribute it over the
+        segments to minimise the snap cost.
     max_iterations, tolerance : int, float
         Limits of the time optimisation (gradient norm of ``log J`` w.r.t. the log-weights).
 
@@ -718,7 +731,8 @@ def write_pegasus_csv(path: str | Path, sampled: dict[str, FloatArray]) -> None:
     """Write a sampled trajectory in Pegasus' CSV format.
 
     15 comma-separated columns, no header: ``t, p(3), v(3), a(3), jerk(3), yaw, yaw_rate``;
-    rows in reverse time order (last time first), ``%.8g``.
+    rows in reverse time order (last time first), ``%.8g``; written by
+    :func:`quadjax.trajectories.save_csv`, which validates the rows first.
     """
     t = np.asarray(sampled["t"], dtype=np.float64)
     cols = [t[:, None]]
@@ -732,8 +746,9 @@ def write_pegasus_csv(path: str | Path, sampled: dict[str, FloatArray]) -> None:
         if arr.shape != (t.size,):
             raise ValueError(f"sampled[{key!r}] must have shape ({t.size},), got {arr.shape}")
         cols.append(arr[:, None])
-    table = np.concatenate(cols, axis=1)[::-1]
-    np.savetxt(Path(path), table, fmt="%.8g", delimiter=",")
+    from quadjax.trajectories import save_csv  # the one validated Pegasus writer
+
+    save_csv(path, np.concatenate(cols, axis=1), reverse=True, fmt="%.8g")
 
 
 # --------------------------------------------------------------------------------------------
@@ -743,20 +758,18 @@ def write_pegasus_csv(path: str | Path, sampled: dict[str, FloatArray]) -> None:
 _SAMPLED_KEYS = ("t", "p", "v", "a", "j", "yaw", "yaw_rate")
 
 
-def _smoothstep7(s: FloatArray) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray, FloatArray]:
-    """The rest-to-rest degree-7 step ``35s^4 - 84s^5 + 70s^6 - 20s^7`` on [0, 1], its integral
-    from 0 and its first three derivatives (all with respect to ``s``).
+def _smoothstep7(s: FloatArray) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray]:
+    """The rest-to-rest degree-7 step ``35s^4 - 84s^5 + 70s^6 - 20s^7`` on [0, 1].
 
     Returns
     -------
-    (integral, value, d1, d2, d3)
+    (integral from 0, value, first derivative, second derivative), all with respect to ``s``.
     """
     integral = 7 * s**5 - 14 * s**6 + 10 * s**7 - 2.5 * s**8
     value = 35 * s**4 - 84 * s**5 + 70 * s**6 - 20 * s**7
     d1 = 140 * s**3 - 420 * s**4 + 420 * s**5 - 140 * s**6
     d2 = 420 * s**2 - 1680 * s**3 + 2100 * s**4 - 840 * s**5
-    d3 = 840 * s - 5040 * s**2 + 8400 * s**3 - 4200 * s**4
-    return integral, value, d1, d2, d3
+    return integral, value, d1, d2
 
 
 def _phase_profile(t: FloatArray, rate: float, ramp_time: float, duration: float) -> FloatArray:
@@ -773,13 +786,13 @@ def _phase_profile(t: FloatArray, rate: float, ramp_time: float, duration: float
     down = t > duration - ramp_time
     mid = ~(up | down)
     s = t[up] / ramp_time
-    i, v, d1, d2, _ = _smoothstep7(s)
+    i, v, d1, d2 = _smoothstep7(s)
     out[:, up] = [rate * ramp_time * i, rate * v, rate * d1 / ramp_time, rate * d2 / ramp_time**2]
     out[0, mid] = rate * (t[mid] - ramp_time / 2)
     out[1, mid] = rate
     out[2:, mid] = 0.0
     s = (duration - t[down]) / ramp_time
-    i, v, d1, d2, _ = _smoothstep7(s)
+    i, v, d1, d2 = _smoothstep7(s)
     out[:, down] = [total - rate * ramp_time * i, rate * v, -rate * d1 / ramp_time,
                     rate * d2 / ramp_time**2]
     return out
@@ -854,7 +867,9 @@ def ellipse(
     if not isinstance(laps, (int, np.integer)) or laps < 1:
         raise ValueError(f"laps must be a positive integer, got {laps!r}")
     if not isinstance(z_cycles_per_lap, (int, np.integer)) or z_cycles_per_lap < 0:
-        raise ValueError(f"z_cycles_per_lap must be a non-negative integer, got {z_cycles_per_lap!r}")
+        raise ValueError(
+            f"z_cycles_per_lap must be a non-negative integer, got {z_cycles_per_lap!r}"
+        )
     lap_time = _positive(lap_time, "lap_time")
     ramp_time = _positive(ramp_time, "ramp_time")
     h = _as_scalar(z_amplitude, "z_amplitude")
@@ -895,7 +910,7 @@ def back_and_forth(
     (``2 * repetitions`` strokes), rest to rest, with a total time of ``2 * repetitions`` mean
     stroke times redistributed by the snap-optimal time allocation (``optimize_times``). That
     allocation gives the first and last strokes (from and to rest) about 1.37 times the interior
-    ones, and with it the vehicle turns round *at* each waypoint (velocity there ~1e-6 m/s)
+    ones, and with it the vehicle turns round *at* each waypoint (velocity there below 1e-6 m/s)
     instead of overshooting the first and last turns.
 
     Parameters
@@ -905,8 +920,8 @@ def back_and_forth(
     distance : float
         Stroke length, m (negative goes the other way).
     speed : {"slow", "fast"} or float
-        Mean stroke time: ``"slow"`` 2.5 s (for 2 m: about 1.3 m/s, 1.7 m/s^2, 10 deg tilt),
-        ``"fast"`` 1.0 s (for 2 m: about 3.5 m/s, 12.7 m/s^2, 52 deg tilt, 24 N for the Iris,
+        Mean stroke time: ``"slow"`` 2.5 s (for 2 m: about 1.4 m/s, 2.0 m/s^2, 12 deg tilt),
+        ``"fast"`` 1.0 s (for 2 m: about 3.5 m/s, 12.6 m/s^2, 52 deg tilt, 24 N for the Iris,
         58% of its maximum thrust), or a time in s.
     repetitions : int
         Number of out-and-back cycles, >= 1.
@@ -940,3 +955,89 @@ def back_and_forth(
     total = math.ceil(n_seg * stroke / dt - 1e-9) * dt  # whole samples
     tr = min_snap_trajectory(waypoints, np.full(n_seg, total / n_seg), optimize_times=True)
     return tr.sample(dt)
+
+
+# Relay: offsets from the start point and segment-duration proportions (see relay_manoeuvre).
+_RELAY_OFFSETS = ((0.0, 0.0, 0.0), (0.0, 0.0, 3.0), (2.5, 0.0, 2.2), (13.5, -3.0, -4.5))
+_RELAY_DURATION_SHARES = (1.6, 0.5, 3.0)
+
+
+def relay_manoeuvre(
+    start: ArrayLike = (2.3, -1.5, 8.0),
+    *,
+    mirror: bool = False,
+    mirror_plane_y: float = 0.0,
+    peak_tilt_deg: float = 87.0,
+    dt: float = 0.01,
+) -> dict[str, FloatArray]:
+    """An aggressive relay-style manoeuvre that pitches the thrust vector close to 90 degrees.
+
+    A minimum-snap trajectory, rest to rest, through four points relative to ``start``:
+    ``(0, 0, 0)``, a 3 m pop-up ``(0, 0, 3)``, the push-over point ``(2.5, 0, 2.2)`` and the end
+    ``(13.5, -3, -4.5)``, with the segment durations in the proportions 1.6 : 0.5 : 3.0. In words:
+    the vehicle climbs (winding back about half a metre in x), and as the climb is arrested at
+    the top its vertical acceleration approaches ``-g`` just when it accelerates hardest in +x
+    (about 8.4 m/s^2): the required thrust vector lies almost horizontal, pitched forward by
+    ``peak_tilt_deg``, with about 0.85 m g of thrust. It then dives along an 11 m dash in x
+    (peak speed about 9.5 m/s), brakes (the thrust peak, about 23 N, 56% of the Iris' 41.4 N,
+    pitched back about 21 degrees) and comes to rest 4.5 m below and 3 m to the side of the
+    start, about 5.2 s after it. The peak body rate the reference implies,
+    ``|jerk_perp| / |a + g z|``, is about 3 rad/s.
+
+    The total time is not fixed: it is the shortest whole number of samples for which the peak
+    tilt of the sampled reference does not exceed ``peak_tilt_deg``, found by bisection (the
+    tilt of every sample grows monotonically as the manoeuvre is sped up, since the
+    accelerations scale with ``1 / total_time^2`` and gravity does not). Staying below 90 degrees
+    keeps the vertical acceleration above ``-g``: the thrust never has to point downwards.
+
+    Parameters
+    ----------
+    start : (3,) m
+        Start point (ENU). The default is the Pegasus tutorial spawn point raised to 8 m.
+    mirror : bool
+        Reflect the whole trajectory in the plane ``y = mirror_plane_y`` (y velocity,
+        acceleration, jerk, yaw and yaw rate change sign). With the defaults, the mirrored copy
+        starts at (2.3, 1.5, 8) and the two vehicles stay at least 2.9 m apart throughout, which
+        is what a two-vehicle run needs.
+    mirror_plane_y : float
+        The y coordinate of the mirror plane, m.
+    peak_tilt_deg : float
+        Target peak tilt, strictly between 0 and 90 degrees.
+    dt : float
+        Sample spacing, s.
+
+    Returns
+    -------
+    dict with ``t, p, v, a, j, yaw, yaw_rate`` (yaw 0).
+    """
+    p0 = _as_vector3(start, "start")
+    target = _as_scalar(peak_tilt_deg, "peak_tilt_deg")
+    if not 0.0 < target < 90.0:
+        raise ValueError(f"peak_tilt_deg must lie strictly between 0 and 90, got {target}")
+    waypoints = p0 + np.asarray(_RELAY_OFFSETS)
+    shares = np.asarray(_RELAY_DURATION_SHARES) / np.sum(_RELAY_DURATION_SHARES)
+
+    def peak_tilt(total: float) -> float:
+        s = min_snap_trajectory(waypoints, shares * total).sample(dt)
+        return float(max_tilt_deg(s["a"]).max())
+
+    # The peak tilt falls monotonically as the manoeuvre is slowed down (accelerations scale
+    # with 1/total^2 while g does not), so bisect on the total time.
+    lo, hi = 1.0, 8.0
+    while peak_tilt(lo) <= target:
+        lo *= 0.5
+    while peak_tilt(hi) > target:
+        hi *= 2.0
+    for _ in range(60):
+        mid = 0.5 * (lo + hi)
+        lo, hi = (mid, hi) if peak_tilt(mid) > target else (lo, mid)
+    total = math.ceil(hi / dt - 1e-9) * dt  # whole samples; only slows it down (tilt <= target)
+    sampled = min_snap_trajectory(waypoints, shares * total).sample(dt)
+    if mirror:
+        y0 = _as_scalar(mirror_plane_y, "mirror_plane_y")
+        sampled["p"][:, 1] = 2.0 * y0 - sampled["p"][:, 1]
+        for key in ("v", "a", "j"):
+            sampled[key][:, 1] = 0.0 - sampled[key][:, 1]  # 0.0 - x: no negative zeros
+        sampled["yaw"] = 0.0 - sampled["yaw"]  # a reflection in y reverses headings
+        sampled["yaw_rate"] = 0.0 - sampled["yaw_rate"]
+    return sampled

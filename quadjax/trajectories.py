@@ -220,8 +220,13 @@ def load_csv(path: str | os.PathLike, *, order: str = "auto", dtype=None) -> Tra
     return from_array(data, source=path, dtype=dtype)
 
 
-def save_csv(path: str | os.PathLike, trajectory: Trajectory | np.ndarray, *, reverse: bool = True) -> None:
-    """Write a trajectory in Pegasus' CSV format (last time first unless ``reverse=False``)."""
+def save_csv(path: str | os.PathLike, trajectory: Trajectory | np.ndarray, *, reverse: bool = True,
+             fmt: str = "%.10g") -> None:
+    """Write a trajectory in Pegasus' CSV format (last time first unless ``reverse=False``).
+
+    ``trajectory`` is a :class:`Trajectory` or an (N, 15) array in increasing time; it is
+    validated (column count, finite values, increasing time) before anything is written.
+    """
     rows = trajectory.to_numpy() if isinstance(trajectory, Trajectory) else np.asarray(trajectory)
     from_array(rows, source=os.fspath(path))  # validate before writing
     if reverse:
@@ -229,7 +234,7 @@ def save_csv(path: str | os.PathLike, trajectory: Trajectory | np.ndarray, *, re
     directory = os.path.dirname(os.fspath(path))
     if directory:
         os.makedirs(directory, exist_ok=True)
-    np.savetxt(path, rows, delimiter=",", fmt="%.10g")
+    np.savetxt(path, rows, delimiter=",", fmt=fmt)
 
 
 def pad(trajectory: Trajectory, num_rows: int) -> Trajectory:
