@@ -962,6 +962,37 @@ _RELAY_OFFSETS = ((0.0, 0.0, 0.0), (0.0, 0.0, 3.0), (2.5, 0.0, 2.2), (13.5, -3.0
 _RELAY_DURATION_SHARES = (1.6, 0.5, 3.0)
 
 
+def concatenate(*pieces: dict[str, FloatArray], tol: float = 1e-6) -> dict[str, FloatArray]:
+    """Join sampled trajectories end to start (each piece's time restarts at 0).
+
+    Every piece must start where the previous one ended (position, velocity, acceleration,
+    jerk, yaw and yaw rate within ``tol``) and use the same sample spacing; the duplicate sample
+    at each join is dropped.
+    """
+    if not pieces:
+        raise ValueError("concatenate needs at least one sampled trajectory")
+    out = {k: np.asarray(v, dtype=np.float64) for k, v in pieces[0].items()}
+    dt = float(out["t"][1] - out["t"][0]) if out["t"].size > 1 else None
+    for i, piece in enumerate(pieces[1:], start=1):
+        piece = {k: np.asarray(v, dtype=np.float64) for k, v in piece.items()}
+        for key in ("p", "v", "a", "j", "yaw", "yaw_rate"):
+            gap = float(np.max(np.abs(piece[key][0] - out[key][-1])))
+            if gap > tol:
+                raise ValueError(f"piece {i} does not start where piece {i - 1} ends: {key} jumps by {gap:.3g}")
+        if dt is not None and piece["t"].size > 1 and abs(piece["t"][1] - piece["t"][0] - dt) > 1e-9:
+            raise ValueError(f"piece {i} has another sample spacing than piece 0 ({dt})")
+        t = out["t"][-1] + piece["t"][1:]
+        out = {k: np.concatenate([out[k], t if k == "t" else piece[k][1:]]) for k in out}
+    return out
+
+
+def takeoff(start: ArrayLike, end: ArrayLike, duration: float, dt: float = 0.01) -> dict[str, FloatArray]:
+    """A rest-to-rest minimum-snap segment from ``start`` to ``end`` (e.g. a vertical take-off)."""
+    traj = min_snap_trajectory(np.stack([_as_vector3(start, "start"), _as_vector3(end, "end")]),
+                               durations=[_positive(duration, "duration")])
+    return traj.sample(dt)
+
+
 def relay_manoeuvre(
     start: ArrayLike = (2.3, -1.5, 8.0),
     *,

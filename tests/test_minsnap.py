@@ -396,3 +396,17 @@ def test_polynomial_trajectory_checks_its_arrays():
     with pytest.raises(ValueError, match="coefficients must have shape"):
         PolynomialTrajectory(knots=[0.0, 1.0], coefficients=np.zeros((1, 7, 4)),
                              waypoints=np.zeros((2, 3)), yaw_waypoints=np.zeros(2))
+
+
+def test_concatenate_and_takeoff():
+    up = minsnap.takeoff((2.3, -1.5, 0.07), (2.3, -1.5, 8.0), 4.0)
+    assert up["t"][-1] == pytest.approx(4.0)
+    np.testing.assert_allclose(up["p"][0], [2.3, -1.5, 0.07], atol=1e-12)
+    np.testing.assert_allclose(up["v"][[0, -1]], 0.0, atol=1e-12)
+    relay = minsnap.relay_manoeuvre()
+    joined = minsnap.concatenate(up, relay)
+    assert joined["t"].size == up["t"].size + relay["t"].size - 1
+    np.testing.assert_allclose(np.diff(joined["t"]), 0.01, atol=1e-9)
+    np.testing.assert_allclose(joined["p"][-1], relay["p"][-1])
+    with pytest.raises(ValueError, match="does not start where piece 0 ends: p jumps"):
+        minsnap.concatenate(relay, up)

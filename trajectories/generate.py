@@ -6,8 +6,9 @@ Run from anywhere::
 
 It writes, next to this script,
 
-* ``relay_90deg.csv`` / ``relay_90deg_mirrored.csv``: the aggressive relay manoeuvre that pitches
-  the Iris to about 87 degrees, and its reflection in the plane y = 0 (for a second vehicle);
+* ``relay_90deg.csv`` / ``relay_90deg_mirrored.csv``: a 4 s take-off from the tutorial's spawn
+  point (2.3, -1.5, 0.07) to 8 m, then the aggressive relay manoeuvre that pitches the Iris to
+  about 87 degrees; and its reflection in the plane y = 0 (for a second vehicle);
 * ``ellipse.csv``: two laps of a 2 m x 1 m ellipse at 1.5 m with a 0.3 m vertical wave;
 * ``back_and_forth_slow.csv`` / ``back_and_forth_fast.csv``: three out-and-back strokes of 2 m
   along x,
@@ -33,8 +34,12 @@ except ImportError:  # running from a source checkout without an install
 def build_all() -> dict[str, dict]:
     """The shipped designs, by file stem."""
     return {
-        "relay_90deg": minsnap.relay_manoeuvre(),
-        "relay_90deg_mirrored": minsnap.relay_manoeuvre(mirror=True),
+        # The tutorial's scenario: take off from the spawn point on the ground (2.3, -1.5, 0.07)
+        # to 8 m in 4 s, then the relay manoeuvre (the mirrored copy starts at y = +1.5).
+        "relay_90deg": minsnap.concatenate(
+            minsnap.takeoff((2.3, -1.5, 0.07), (2.3, -1.5, 8.0), 4.0), minsnap.relay_manoeuvre()),
+        "relay_90deg_mirrored": minsnap.concatenate(
+            minsnap.takeoff((2.3, 1.5, 0.07), (2.3, 1.5, 8.0), 4.0), minsnap.relay_manoeuvre(mirror=True)),
         "ellipse": minsnap.ellipse(center=(0.0, 0.0, 1.5), semi_axes=(2.0, 1.0), laps=2,
                                    lap_time=4.0, ramp_time=2.0, z_amplitude=0.3,
                                    z_cycles_per_lap=2),
