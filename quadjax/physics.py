@@ -5,7 +5,9 @@ An engine is a small, stateless object with four pure methods::
     model  = engine.build(vehicle, dt)             # Python, once (not traced)
     pstate = engine.init(model, state)             # physics state from a quadjax State
     pstate = engine.step(model, pstate, rotor_ref) # one physics step, rotor speeds in rad/s
+                                                   # (optional wind=, world-frame m/s)
     state  = engine.read_state(model, pstate)      # quadjax State (ENU / FLU, xyzw quaternion)
+    model  = engine.with_vehicle(model, vehicle)   # same scene, other vehicle parameters
 
 ``model`` and ``pstate`` are pytrees, so ``step`` and ``read_state`` jit, vmap and (where the
 engine allows) differentiate.
@@ -61,7 +63,9 @@ class Engine(Protocol):
 
     def init(self, model: Any, state: State) -> Any: ...
 
-    def step(self, model: Any, pstate: Any, rotor_ref: Array) -> Any: ...
+    def step(self, model: Any, pstate: Any, rotor_ref: Array, wind: Array | None = None) -> Any: ...
+
+    def with_vehicle(self, model: Any, vehicle: Vehicle) -> Any: ...
 
     def read_state(self, model: Any, pstate: Any) -> State: ...
 
@@ -114,6 +118,30 @@ class MjxEngine:
         body_id = mujoco.mj_name2id(mj_model, mujoco.mjtObj.mjOBJ_BODY, "vehicle")
         return MjxModel(mjx_model=mjx.put_model(mj_model), vehicle=vehicle, body_id=body_id, xml=xml)
 
+    def with_vehicle(self, model: MjxModel, vehicle: Vehicle) -> MjxModel:
+        """The same scene with another vehicle of the same rotor count (traceable: vmap it).
+
+        Mass and inertia are written into the MJX model (``body_mass``, ``body_inertia``,
+        ``body_subtreemass``); the rotor constants, drag and lag are read from ``vehicle`` each
+        step. The contact solver's precomputed inverse weights keep their nominal values, which
+        only affects contact softness, not free flight.
+        """
+        if vehicle.rotor_positions.shape != model.vehicle.rotor_positions.shape:
+            raise ValueError(
+                f"rotor count mismatch: the model was built for {model.vehicle.num_rotors} rotors, "
+                f"the new vehicle has {vehicle.num_rotors}"
+            )
+        m, i = model.mjx_model, model.body_id
+        mass = jnp.asarray(vehicle.mass, m.body_mass.dtype)
+        delta = mass - m.body_mass[i]
+        m = m.replace(
+            body_mass=m.body_mass.at[i].set(mass),
+            body_inertia=m.body_inertia.at[i].set(jnp.asarray(vehicle.inertia, m.body_inertia.dtype)),
+            # the vehicle hangs off the world body: its subtree and the world's change by delta
+            body_subtreemass=m.body_subtreemass.at[i].add(delta).at[0].add(delta),
+        )
+        return model.replace(mjx_model=m, vehicle=vehicle)
+
     # ------------------------------------------------------------------------------- init
     def init(self, model: MjxModel, state: State) -> MjxState:
         data = mjx.make_data(model.mjx_model)
@@ -131,13 +159,15 @@ class MjxEngine:
         )
 
     # ------------------------------------------------------------------------------- step
-    def step(self, model: MjxModel, pstate: MjxState, rotor_ref: Array) -> MjxState:
+    def step(self, model: MjxModel, pstate: MjxState, rotor_ref: Array, wind: Array | None = None) -> MjxState:
+        """One physics step; ``wind`` (world frame, m/s) makes the drag act on air-relative velocity."""
         vehicle, data = model.vehicle, pstate.data
         dt = model.mjx_model.opt.timestep
         omega = rotor_lag(vehicle, pstate.rotor_speed, rotor_ref, dt)
         R = _rotation(data)
         v_world = data.qvel[0:3]
-        force_b, torque_b = body_wrench(vehicle, omega, R.T @ v_world)
+        v_air = v_world if wind is None else v_world - wind
+        force_b, torque_b = body_wrench(vehicle, omega, R.T @ v_air)
         wrench = jnp.concatenate([R @ force_b, R @ torque_b]).astype(data.xfrc_applied.dtype)
         data = data.replace(xfrc_applied=data.xfrc_applied.at[model.body_id].set(wrench))
         data = mjx.step(model.mjx_model, data)
@@ -166,11 +196,17 @@ def _rotation(data: mjx.Data) -> Array:
     return rotations.quat_xyzw_to_matrix(rotations.wxyz_to_xyzw(data.qpos[3:7]))
 
 
-ENGINES = {"mjx": MjxEngine}
+def _rigid_engine(**kwargs: Any) -> Engine:
+    from quadjax.rigid import RigidEngine  # lazy: quadjax.rigid imports this module
+
+    return RigidEngine(**kwargs)
+
+
+ENGINES = {"mjx": MjxEngine, "rigid": _rigid_engine}
 
 
 def get_engine(engine: str | Engine = "mjx", **kwargs: Any) -> Engine:
-    """An engine by name (``"mjx"``), or the engine object itself."""
+    """An engine by name (``"mjx"`` or ``"rigid"``), or the engine object itself."""
     if not isinstance(engine, str):
         return engine
     if engine not in ENGINES:

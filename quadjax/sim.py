@@ -25,12 +25,14 @@ import jax.numpy as jnp
 import numpy as np
 
 from quadjax import rotations
+from quadjax import wind as wind_process
 from quadjax._pytree import pytree_dataclass
 from quadjax.controllers import Backend, StepStatistics
 from quadjax.physics import Engine, get_engine
 from quadjax.scene import Scene
 from quadjax.state import State
 from quadjax.vehicle import IRIS, HEXACOPTER, Vehicle
+from quadjax.wind import Wind
 
 Array = jax.Array
 
@@ -42,11 +44,13 @@ STATISTICS_KEYS = ("time", "p", "desired_p", "ep", "ev", "er", "ew")
 
 @pytree_dataclass
 class SimState:
-    """Everything that changes during a flight: physics state, backend states, step count."""
+    """Everything that changes during a flight: physics state, backend states, step count and
+    (optionally) the wind process with its PRNG key."""
 
     physics: Any
     ctrl: tuple
     step: Array
+    wind: Wind | None = None
 
 
 @pytree_dataclass
@@ -107,17 +111,25 @@ def step(
         rotor_ref, cs = backend.update(state, sensors, cs, dt)
         ctrl.append(cs)
         refs.append(rotor_ref)
-    physics = engine.step(model, sim_state.physics, refs[0])
-    return SimState(physics=physics, ctrl=tuple(ctrl), step=sim_state.step + 1), (state, refs[0])
+    wind = sim_state.wind
+    if wind is None:
+        physics = engine.step(model, sim_state.physics, refs[0])
+    else:
+        physics = engine.step(model, sim_state.physics, refs[0], wind=wind.velocity)
+        wind = wind_process.step(wind, dt)
+    new = SimState(physics=physics, ctrl=tuple(ctrl), step=sim_state.step + 1, wind=wind)
+    return new, (state, refs[0])
 
 
-def init(engine: Engine, model: Any, backends: Sequence[Backend], state: State) -> SimState:
+def init(engine: Engine, model: Any, backends: Sequence[Backend], state: State,
+         wind: Wind | None = None) -> SimState:
     """The initial :class:`SimState` for ``state`` (every backend's ``init`` with the vehicle)."""
     vehicle = model.vehicle
     return SimState(
         physics=engine.init(model, state),
         ctrl=tuple(b.init(vehicle) for b in backends),
         step=jnp.zeros((), jnp.int32),
+        wind=wind,
     )
 
 

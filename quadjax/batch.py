@@ -1,0 +1,198 @@
+"""Batched rollouts: many independent worlds per call, chunked and sharded over devices.
+
+A batch is described by :class:`Worlds`, a pytree whose leaves carry a leading batch axis: the
+initial states, and optionally per-world vehicle parameters, controller gains, trajectories
+(padded to a common row count, see :func:`stack_trajectories`) and wind processes (each with its
+own PRNG key). :func:`rollout` vmaps :func:`quadjax.sim.rollout` over it.
+
+    worlds = Worlds(state=stack([...]), vehicle=stack([...]))
+    final, out = batch.rollout(engine, model, backends, worlds, num_steps=2500,
+                               chunk_size=4096, record_states=False)
+    out.outcome.rms_position_error      # (B,)
+
+* Chunking (``chunk_size``): the batch is flown in chunks of that many worlds (the last one padded),
+  each chunk's results copied to host memory, so batches larger than device memory work and give
+  the same numbers as one big call.
+* Sharding (``shard=True``, default): every chunk is split over all devices in
+  ``jax.devices()`` along the batch axis (a 1-D ``Mesh`` named ``"batch"``); worlds never talk to
+  each other, so XLA partitions the computation without communication. With
+  ``jax.distributed.initialize()`` called first, ``jax.devices()`` spans every host and the same
+  code shards over all of them; results are gathered to every process.
+"""
+
+from __future__ import annotations
+
+import functools
+import math
+from typing import Any, Sequence
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jax.sharding import Mesh, NamedSharding, PartitionSpec
+
+from quadjax import sim
+from quadjax._pytree import pytree_dataclass
+from quadjax.controllers import Backend
+from quadjax.physics import Engine
+from quadjax.state import State
+from quadjax.trajectories import Trajectory, pad
+from quadjax.vehicle import Vehicle
+from quadjax.wind import Wind
+
+Array = jax.Array
+
+
+@pytree_dataclass
+class Worlds:
+    """Per-world inputs, each leaf with a leading batch axis; ``None`` fields use the model's.
+
+    Attributes
+    ----------
+    state: initial vehicle states (required).
+    vehicle: simulated vehicle parameters (the controller's own model is the backend's business:
+        ``NonlinearController(model=IRIS)`` keeps a nominal controller while the vehicle varies).
+    gains: :class:`quadjax.Gains` for the first backend (which must have ``gains`` in its state).
+    trajectory: :class:`quadjax.Trajectory` for the first backend (which must have been built with a
+        tabulated trajectory, any one: it is replaced).
+    wind: :class:`quadjax.wind.Wind` processes (their keys make the gusts differ per world).
+    """
+
+    state: State
+    vehicle: Vehicle | None = None
+    gains: Any | None = None
+    trajectory: Trajectory | None = None
+    wind: Wind | None = None
+
+    @property
+    def size(self) -> int:
+        return int(jnp.shape(self.state.position)[0])
+
+
+def stack(items: Sequence[Any]) -> Any:
+    """Stack a list of identical pytrees (states, vehicles, gains, ...) along a new batch axis."""
+    if not items:
+        raise ValueError("cannot stack an empty list")
+    return jax.tree_util.tree_map(lambda *xs: jnp.stack([jnp.asarray(x) for x in xs]), *items)
+
+
+def stack_trajectories(trajectories: Sequence[Trajectory]) -> Trajectory:
+    """Stack trajectories of different lengths: each is padded to the longest (``length`` kept)."""
+    if not trajectories:
+        raise ValueError("cannot stack an empty list of trajectories")
+    rows = max(t.num_rows for t in trajectories)
+    return stack([pad(t, rows) for t in trajectories])
+
+
+def broadcast(tree: Any, size: int) -> Any:
+    """Repeat one world's pytree ``size`` times along a new leading axis."""
+    return jax.tree_util.tree_map(lambda x: jnp.broadcast_to(jnp.asarray(x), (size,) + jnp.shape(x)), tree)
+
+
+def _customize_controller(cs: Any, world: Worlds) -> Any:
+    if world.gains is not None:
+        if not hasattr(cs, "gains"):
+            raise ValueError("Worlds.gains is set but the first backend's state has no 'gains'")
+        cs = cs.replace(gains=world.gains)
+    if world.trajectory is not None:
+        if getattr(cs, "trajectory", None) is None:
+            raise ValueError(
+                "Worlds.trajectory is set but the first backend has no tabulated trajectory to "
+                "replace: build it with trajectory=<any Trajectory or CSV>"
+            )
+        cs = cs.replace(trajectory=world.trajectory)
+    return cs
+
+
+def init_world(engine: Engine, model: Any, backends: Sequence[Backend], world: Worlds):
+    """Model and initial :class:`quadjax.SimState` of one world (unbatched ``world``)."""
+    if world.vehicle is not None:
+        model = engine.with_vehicle(model, world.vehicle)
+    s0 = sim.init(engine, model, backends, world.state, wind=world.wind)
+    ctrl = (_customize_controller(s0.ctrl[0], world),) + tuple(s0.ctrl[1:])
+    return model, s0.replace(ctrl=ctrl)
+
+
+@functools.lru_cache(maxsize=32)
+def _compiled(engine: Engine, backends: tuple, num_steps: int, options: tuple, sharded: bool):
+    kwargs = dict(options)
+
+    def one(model, world):
+        m, s0 = init_world(engine, model, backends, world)
+        return sim.rollout(engine, m, backends, s0, num_steps, **kwargs)
+
+    return jax.jit(jax.vmap(one, in_axes=(None, 0)))
+
+
+def _mesh() -> Mesh:
+    return Mesh(np.asarray(jax.devices()), ("batch",))
+
+
+def _place(tree: Any, mesh: Mesh) -> Any:
+    sharding = NamedSharding(mesh, PartitionSpec("batch"))
+
+    def put(x):
+        x = np.asarray(x)
+        return jax.make_array_from_callback(x.shape, sharding, lambda idx: x[idx])
+
+    return jax.tree_util.tree_map(put, tree)
+
+
+def _to_host(tree: Any) -> Any:
+    if jax.process_count() > 1:
+        from jax.experimental import multihost_utils
+
+        return multihost_utils.process_allgather(tree, tiled=True)
+    return jax.device_get(tree)
+
+
+def rollout(
+    engine: Engine,
+    model: Any,
+    backends: Sequence[Backend],
+    worlds: Worlds,
+    num_steps: int,
+    *,
+    chunk_size: int | None = None,
+    shard: bool = True,
+    progress: bool = False,
+    **rollout_kwargs: Any,
+) -> tuple[sim.SimState, sim.Rollout]:
+    """Fly every world of ``worlds`` for ``num_steps`` steps; results have a leading batch axis.
+
+    ``rollout_kwargs`` go to :func:`quadjax.sim.rollout` (``record_states``, ``record_statistics``,
+    ``record_every``, ``checkpoint``); for large batches turn recording off and read
+    ``Rollout.outcome``. Returns host (numpy) arrays when ``chunk_size`` is given or the batch is
+    sharded over several processes, device arrays otherwise.
+    """
+    backends = tuple(backends)
+    n = worlds.size
+    if n < 1:
+        raise ValueError("worlds is empty")
+    devices = len(jax.devices()) if shard else 1
+    chunk = n if chunk_size is None else int(chunk_size)
+    if chunk < 1:
+        raise ValueError(f"chunk_size must be positive; got {chunk_size}")
+    chunk = min(chunk, n)
+    chunk = math.ceil(chunk / devices) * devices  # every device gets the same number of worlds
+    fn = _compiled(engine, backends, int(num_steps), tuple(sorted(rollout_kwargs.items())), devices > 1)
+    mesh = _mesh() if devices > 1 else None
+    starts = range(0, n, chunk)
+    if progress:
+        from tqdm.auto import tqdm
+
+        starts = tqdm(starts, desc="worlds", unit="chunk", total=math.ceil(n / chunk))
+    outs = []
+    for start in starts:
+        idx = np.minimum(np.arange(start, start + chunk), n - 1)  # pad with copies of the last world
+        part = jax.tree_util.tree_map(lambda x: jnp.asarray(x)[idx], worlds)
+        if mesh is not None:
+            part = _place(part, mesh)
+        out = fn(model, part)
+        keep = min(chunk, n - start)
+        out = jax.tree_util.tree_map(lambda x: x[:keep], out)
+        outs.append(_to_host(out) if (chunk_size is not None or jax.process_count() > 1) else out)
+    if len(outs) == 1:
+        return outs[0]
+    cat = np.concatenate if chunk_size is not None else jnp.concatenate
+    return jax.tree_util.tree_map(lambda *xs: cat(xs, axis=0), *outs)

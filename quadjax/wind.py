@@ -1,0 +1,60 @@
+"""Wind: a constant mean plus a gust process, as explicit-key pure functions.
+
+The gust is a first-order Gauss–Markov (Ornstein–Uhlenbeck) process per world axis with
+stationary standard deviation ``gust_std`` and correlation time ``gust_time_constant``, stepped
+with its exact discretisation::
+
+    g_{k+1} = a g_k + gust_std * sqrt(1 - a^2) * n_k,    a = exp(-dt / tau),  n_k ~ N(0, I)
+
+The wind acts through the vehicle's linear drag, which uses the air-relative velocity
+``R^T (v - wind)`` (see :func:`quadjax.vehicle.body_wrench`): with the Iris' drag coefficients a
+5 m/s wind pushes with about 2.5 N along body x.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+
+from quadjax._pytree import pytree_dataclass
+
+Array = jax.Array
+
+
+@pytree_dataclass
+class Wind:
+    """Wind parameters (world frame ENU, m/s) and the gust process' state and PRNG key."""
+
+    mean: Array
+    gust_std: Array
+    gust_time_constant: Array
+    gust: Array
+    key: Array
+
+    @classmethod
+    def create(cls, mean=(0.0, 0.0, 0.0), gust_std=(0.0, 0.0, 0.0), gust_time_constant=2.0,
+               key: Array | None = None, dtype=None) -> "Wind":
+        """Wind with the gust drawn from its stationary distribution (needs ``key`` if gusty)."""
+        dtype = dtype or jnp.result_type(float)
+        mean = jnp.broadcast_to(jnp.asarray(mean, dtype), (3,))
+        std = jnp.broadcast_to(jnp.asarray(gust_std, dtype), (3,))
+        tau = jnp.asarray(gust_time_constant, dtype)
+        if key is None:
+            key = jax.random.PRNGKey(0)
+        key, sub = jax.random.split(key)
+        gust = std * jax.random.normal(sub, (3,), dtype)
+        return cls(mean=mean, gust_std=std, gust_time_constant=tau, gust=gust, key=key)
+
+    @property
+    def velocity(self) -> Array:
+        """Current wind velocity (world frame)."""
+        return self.mean + self.gust
+
+
+def step(wind: Wind, dt: Array) -> Wind:
+    """Advance the gust process by ``dt`` (pure; consumes one split of the key)."""
+    key, sub = jax.random.split(wind.key)
+    a = jnp.exp(-dt / jnp.maximum(wind.gust_time_constant, 1e-6))
+    noise = jax.random.normal(sub, (3,), wind.gust.dtype)
+    gust = a * wind.gust + wind.gust_std * jnp.sqrt(jnp.maximum(1.0 - a * a, 0.0)) * noise
+    return wind.replace(gust=gust, key=key)
