@@ -12,7 +12,7 @@ Modules, in pipeline order:
 * :mod:`quadjax.sim`: :func:`step`, :func:`rollout`, :class:`Multirotor`, statistics npz.
 """
 
-from quadjax import controllers, physics, rotations, scene, sim, state, trajectories, vehicle
+from quadjax import batch, controllers, minsnap, montecarlo, wind, physics, rotations, scene, sim, state, trajectories, vehicle
 from quadjax._pytree import astype
 from quadjax.controllers import (
     Backend,
@@ -20,6 +20,7 @@ from quadjax.controllers import (
     ControllerModel,
     Gains,
     NonlinearController,
+    PerVehicle,
     StepStatistics,
     geometric_control,
 )
@@ -32,6 +33,7 @@ from quadjax.sim import (
     Outcome,
     Rollout,
     SimState,
+    World,
     load_statistics,
     rollout,
     save_statistics,
@@ -54,7 +56,7 @@ __version__ = "0.1.0"
 __all__ = [
     "Allocation", "Backend", "ConstantRotorSpeeds", "ControllerModel", "GRAVITY", "Gains", "HEXACOPTER", "IRIS",
     "MjxEngine", "Multirotor", "MultirotorConfig", "NonlinearController", "Outcome", "ROBOTS", "Reference",
-    "Rollout", "Scene", "SimState", "State", "StepStatistics", "Trajectory", "TrajectoryError",
+    "Rollout", "Scene", "SimState", "World", "PerVehicle", "State", "StepStatistics", "Trajectory", "TrajectoryError",
     "Vehicle", "allocate", "astype", "controllers", "force_and_torques_to_velocities",
     "geometric_control", "get_engine", "hover_rotor_speeds", "load_csv", "load_statistics",
     "physics", "rollout", "rotations", "save_csv", "save_statistics", "scene", "sim", "state",

@@ -138,6 +138,12 @@ def _place(tree: Any, mesh: Mesh) -> Any:
     return jax.tree_util.tree_map(put, tree)
 
 
+def _replicate(tree: Any, mesh: Mesh) -> Any:
+    # jax arrays only: MJX keeps some model fields as numpy arrays for trace-time dispatch
+    sharding = NamedSharding(mesh, PartitionSpec())
+    return jax.tree_util.tree_map(lambda x: jax.device_put(x, sharding) if isinstance(x, jax.Array) else x, tree)
+
+
 def _to_host(tree: Any) -> Any:
     if jax.process_count() > 1:
         from jax.experimental import multihost_utils
@@ -177,6 +183,8 @@ def rollout(
     chunk = math.ceil(chunk / devices) * devices  # every device gets the same number of worlds
     fn = _compiled(engine, backends, int(num_steps), tuple(sorted(rollout_kwargs.items())), devices > 1)
     mesh = _mesh() if devices > 1 else None
+    if mesh is not None:
+        model = _replicate(model, mesh)
     starts = range(0, n, chunk)
     if progress:
         from tqdm.auto import tqdm

@@ -296,3 +296,55 @@ def ConstantRotorSpeeds(rotor_speeds: Sequence[float] | Array) -> Backend:
         return speeds, speeds
 
     return Backend(init=init, update=update, name="ConstantRotorSpeeds")
+
+
+@pytree_dataclass
+class PerVehicleState:
+    """Backend states of a multi-vehicle scene: ``states[i][j]`` is vehicle i's backend j."""
+
+    states: tuple
+
+    @property
+    def statistics(self) -> StepStatistics | None:
+        """Each vehicle's first :class:`StepStatistics`, stacked (leading vehicle axis)."""
+        per_vehicle = []
+        for vehicle_states in self.states:
+            found = [cs.statistics for cs in vehicle_states
+                     if isinstance(getattr(cs, "statistics", None), StepStatistics)]
+            if not found:
+                return None
+            per_vehicle.append(found[0])
+        return jax.tree_util.tree_map(lambda *xs: jnp.stack(xs), *per_vehicle)
+
+
+def PerVehicle(backends: Sequence[Sequence[Backend]]) -> Backend:
+    """Combine one backend list per vehicle into the backend of a multi-vehicle scene.
+
+    The combined backend receives the stacked states of all vehicles (leading axis ``N``) and
+    returns stacked rotor references; vehicle ``i``'s first backend drives its rotors and the
+    others observe, as for a single vehicle. Backends may differ between vehicles (another
+    trajectory, gains, or controller).
+    """
+    groups = tuple(tuple(g) for g in backends)
+    if not groups or any(not g for g in groups):
+        raise ValueError("PerVehicle needs at least one backend for every vehicle")
+
+    def take(tree: Any, i: int) -> Any:
+        return jax.tree_util.tree_map(lambda x: x[i], tree)
+
+    def init(vehicles: Vehicle) -> PerVehicleState:
+        n = jnp.shape(vehicles.mass)[0] if jnp.ndim(vehicles.mass) else None
+        if n != len(groups):
+            raise ValueError(f"PerVehicle has backends for {len(groups)} vehicles but the scene has {n}")
+        return PerVehicleState(tuple(tuple(b.init(take(vehicles, i)) for b in g) for i, g in enumerate(groups)))
+
+    def update(state: State, sensors: Any, cs: PerVehicleState, dt: Array):
+        refs, new = [], []
+        for i, g in enumerate(groups):
+            s_i = take(state, i)
+            out = [b.update(s_i, sensors, c, dt) for b, c in zip(g, cs.states[i])]
+            refs.append(out[0][0])
+            new.append(tuple(c for _, c in out))
+        return jnp.stack(refs), PerVehicleState(tuple(new))
+
+    return Backend(init=init, update=update, name="PerVehicle")

@@ -37,11 +37,12 @@ from __future__ import annotations
 import contextlib
 import dataclasses
 import io
-from typing import Any, Protocol
+from typing import Any, Protocol, Sequence
 
 import jax
 import jax.numpy as jnp
 import mujoco
+import numpy as np
 
 # mujoco.mjx prints a notice when its optional Warp backend is not installed; it is not an error.
 with contextlib.redirect_stdout(io.StringIO()):
@@ -49,7 +50,7 @@ with contextlib.redirect_stdout(io.StringIO()):
 
 from quadjax import rotations
 from quadjax._pytree import pytree_dataclass, static_field
-from quadjax.scene import Scene, build_mjcf
+from quadjax.scene import Scene, build_mjcf, vehicle_names
 from quadjax.state import State
 from quadjax.vehicle import Vehicle, body_wrench, clip_rotor_speeds
 
@@ -81,16 +82,31 @@ def rotor_lag(vehicle: Vehicle, omega: Array, omega_ref: Array, dt: Array) -> Ar
 
 @pytree_dataclass
 class MjxModel:
-    """An MJX model together with the vehicle it was built from."""
+    """An MJX model together with the vehicle(s) it was built from.
+
+    For a one-vehicle scene ``vehicle`` is a :class:`Vehicle`; for a scene built from a list of
+    ``N`` vehicles (``multi``) it is their stack, every leaf with a leading axis ``N``, and states,
+    rotor commands and wind carry that axis too.
+    """
 
     mjx_model: mjx.Model
     vehicle: Vehicle
-    body_id: int = static_field()
-    xml: str = static_field(repr=False)
+    body_ids: tuple = static_field()
+    multi: bool = static_field(default=False)
+    xml: str = static_field(default="", repr=False)
 
     @property
     def dt(self) -> Array:
         return self.mjx_model.opt.timestep
+
+    @property
+    def body_id(self) -> int:
+        """Body index of the (first) vehicle."""
+        return self.body_ids[0]
+
+    @property
+    def num_vehicles(self) -> int:
+        return len(self.body_ids)
 
 
 @pytree_dataclass
@@ -102,43 +118,67 @@ class MjxState:
     linear_acceleration: Array
 
 
+def _stack_vehicles(vehicles: Sequence[Vehicle]) -> Vehicle:
+    counts = {v.num_rotors for v in vehicles}
+    if len(counts) != 1:
+        raise ValueError(
+            f"rotor count mismatch: all vehicles of one scene need the same rotor count; got {sorted(counts)}"
+        )
+    return jax.tree_util.tree_map(lambda *xs: np.stack([np.asarray(x) for x in xs]) if all(
+        isinstance(x, np.ndarray) for x in xs) else jnp.stack(xs), *vehicles)
+
+
 @dataclasses.dataclass(frozen=True)
 class MjxEngine:
     """Full MuJoCo physics through MJX (ground and scene contacts included).
 
-    ``scene`` sets the ground, walls, integrator and solver options.
+    ``scene`` sets the ground, walls, integrator, solver options and whether several vehicles
+    collide with each other. ``build`` takes one vehicle or a list of them (one MJX model with a
+    free body each).
     """
 
     scene: Scene = Scene()
 
     # ------------------------------------------------------------------------------ build
-    def build(self, vehicle: Vehicle, dt: float = 1.0 / 250.0) -> MjxModel:
-        xml = build_mjcf(vehicle, self.scene, dt)
+    def build(self, vehicle: Vehicle | Sequence[Vehicle], dt: float = 1.0 / 250.0) -> MjxModel:
+        multi = not isinstance(vehicle, Vehicle)
+        if multi:
+            vehicles = list(vehicle)
+            if not vehicles:
+                raise ValueError("build needs at least one vehicle")
+            stacked = _stack_vehicles(vehicles)
+        else:
+            vehicles, stacked = [vehicle], vehicle
+        xml = build_mjcf(vehicle if not multi else vehicles, self.scene, dt)
         mj_model = mujoco.MjModel.from_xml_string(xml)
-        body_id = mujoco.mj_name2id(mj_model, mujoco.mjtObj.mjOBJ_BODY, "vehicle")
-        return MjxModel(mjx_model=mjx.put_model(mj_model), vehicle=vehicle, body_id=body_id, xml=xml)
+        names = vehicle_names(len(vehicles) if multi else None)
+        ids = tuple(mujoco.mj_name2id(mj_model, mujoco.mjtObj.mjOBJ_BODY, n) for n in names)
+        return MjxModel(mjx_model=mjx.put_model(mj_model), vehicle=stacked, body_ids=ids, multi=multi, xml=xml)
 
     def with_vehicle(self, model: MjxModel, vehicle: Vehicle) -> MjxModel:
-        """The same scene with another vehicle of the same rotor count (traceable: vmap it).
+        """The same scene with other vehicle parameters of the same rotor count (traceable: vmap it).
 
         Mass and inertia are written into the MJX model (``body_mass``, ``body_inertia``,
         ``body_subtreemass``); the rotor constants, drag and lag are read from ``vehicle`` each
         step. The contact solver's precomputed inverse weights keep their nominal values, which
-        only affects contact softness, not free flight.
+        only affects contact softness, not free flight. For a multi-vehicle model, ``vehicle`` is
+        the stack of all of them.
         """
-        if vehicle.rotor_positions.shape != model.vehicle.rotor_positions.shape:
+        if jnp.shape(vehicle.rotor_positions) != jnp.shape(model.vehicle.rotor_positions):
             raise ValueError(
-                f"rotor count mismatch: the model was built for {model.vehicle.num_rotors} rotors, "
-                f"the new vehicle has {vehicle.num_rotors}"
+                "rotor count mismatch: the model's vehicle rotor_positions have shape "
+                f"{jnp.shape(model.vehicle.rotor_positions)}, the new vehicle's {jnp.shape(vehicle.rotor_positions)}"
             )
-        m, i = model.mjx_model, model.body_id
-        mass = jnp.asarray(vehicle.mass, m.body_mass.dtype)
-        delta = mass - m.body_mass[i]
+        m = model.mjx_model
+        ids = np.asarray(model.body_ids)
+        mass = jnp.reshape(jnp.asarray(vehicle.mass, m.body_mass.dtype), (-1,))
+        inertia = jnp.reshape(jnp.asarray(vehicle.inertia, m.body_inertia.dtype), (-1, 3))
+        # each vehicle hangs off the world body: its subtree is itself, the world's holds them all
+        delta = jnp.sum(mass - m.body_mass[ids])
         m = m.replace(
-            body_mass=m.body_mass.at[i].set(mass),
-            body_inertia=m.body_inertia.at[i].set(jnp.asarray(vehicle.inertia, m.body_inertia.dtype)),
-            # the vehicle hangs off the world body: its subtree and the world's change by delta
-            body_subtreemass=m.body_subtreemass.at[i].add(delta).at[0].add(delta),
+            body_mass=m.body_mass.at[ids].set(mass),
+            body_inertia=m.body_inertia.at[ids].set(inertia),
+            body_subtreemass=m.body_subtreemass.at[ids].set(mass).at[0].add(delta),
         )
         return model.replace(mjx_model=m, vehicle=vehicle)
 
@@ -146,54 +186,75 @@ class MjxEngine:
     def init(self, model: MjxModel, state: State) -> MjxState:
         data = mjx.make_data(model.mjx_model)
         dtype = data.qpos.dtype
-        q_wxyz = rotations.xyzw_to_wxyz(jnp.asarray(state.attitude, dtype))
-        qpos = jnp.concatenate([jnp.asarray(state.position, dtype), q_wxyz / jnp.linalg.norm(q_wxyz)])
+        states = state if model.multi else jax.tree_util.tree_map(lambda x: jnp.asarray(x)[None], state)
+        n = model.num_vehicles
+        if jnp.shape(states.position) != (n, 3):
+            raise ValueError(
+                f"the model has {n} vehicle(s) but the state's position has shape {jnp.shape(state.position)}"
+            )
+        q_wxyz = rotations.xyzw_to_wxyz(jnp.asarray(states.attitude, dtype))
+        q_wxyz = q_wxyz / jnp.linalg.norm(q_wxyz, axis=-1, keepdims=True)
+        qpos = jnp.concatenate([jnp.asarray(states.position, dtype), q_wxyz], axis=-1).reshape(-1)
         qvel = jnp.concatenate(
-            [jnp.asarray(state.linear_velocity, dtype), jnp.asarray(state.angular_velocity, dtype)]
-        )
+            [jnp.asarray(states.linear_velocity, dtype), jnp.asarray(states.angular_velocity, dtype)], axis=-1
+        ).reshape(-1)
         data = data.replace(qpos=qpos, qvel=qvel)
+        rotor_shape = jnp.shape(model.vehicle.max_rotor_speed)
         return MjxState(
             data=data,
-            rotor_speed=jnp.zeros(model.vehicle.num_rotors, dtype),
+            rotor_speed=jnp.zeros(rotor_shape, dtype),
             linear_acceleration=jnp.asarray(state.linear_acceleration, dtype),
         )
 
     # ------------------------------------------------------------------------------- step
     def step(self, model: MjxModel, pstate: MjxState, rotor_ref: Array, wind: Array | None = None) -> MjxState:
         """One physics step; ``wind`` (world frame, m/s) makes the drag act on air-relative velocity."""
-        vehicle, data = model.vehicle, pstate.data
+        data = pstate.data
         dt = model.mjx_model.opt.timestep
-        omega = rotor_lag(vehicle, pstate.rotor_speed, rotor_ref, dt)
-        R = _rotation(data)
-        v_world = data.qvel[0:3]
-        v_air = v_world if wind is None else v_world - wind
-        force_b, torque_b = body_wrench(vehicle, omega, R.T @ v_air)
-        wrench = jnp.concatenate([R @ force_b, R @ torque_b]).astype(data.xfrc_applied.dtype)
-        data = data.replace(xfrc_applied=data.xfrc_applied.at[model.body_id].set(wrench))
+        n = model.num_vehicles
+        lead = (lambda x: x) if model.multi else (lambda x: jnp.asarray(x)[None])
+        vehicles = jax.tree_util.tree_map(lead, model.vehicle)
+        omega = jax.vmap(rotor_lag, in_axes=(0, 0, 0, None))(
+            vehicles, lead(pstate.rotor_speed), lead(rotor_ref), dt)
+        qpos, qvel = data.qpos.reshape(n, 7), data.qvel.reshape(n, 6)
+        R = jax.vmap(_rotation_wxyz)(qpos[:, 3:7])
+        v_world = qvel[:, 0:3]
+        v_air = v_world if wind is None else v_world - jnp.reshape(wind, (-1, 3))
+        v_body = jnp.einsum("nji,nj->ni", R, v_air)
+        force_b, torque_b = jax.vmap(body_wrench)(vehicles, omega, v_body)
+        wrench = jnp.concatenate(
+            [jnp.einsum("nij,nj->ni", R, force_b), jnp.einsum("nij,nj->ni", R, torque_b)], axis=-1)
+        ids = np.asarray(model.body_ids)
+        data = data.replace(xfrc_applied=data.xfrc_applied.at[ids].set(wrench.astype(data.xfrc_applied.dtype)))
         data = mjx.step(model.mjx_model, data)
+        acc = (data.qvel.reshape(n, 6)[:, 0:3] - v_world) / dt
+        squeeze = (lambda x: x) if model.multi else (lambda x: x[0])
         return MjxState(
             data=data,
-            rotor_speed=omega.astype(pstate.rotor_speed.dtype),
-            linear_acceleration=(data.qvel[0:3] - v_world) / dt,
+            rotor_speed=squeeze(omega).astype(pstate.rotor_speed.dtype),
+            linear_acceleration=squeeze(acc),
         )
 
     # -------------------------------------------------------------------------- read state
     def read_state(self, model: MjxModel, pstate: MjxState) -> State:
         data = pstate.data
-        R = _rotation(data)
-        v = data.qvel[0:3]
-        return State(
-            position=data.qpos[0:3],
-            attitude=rotations.wxyz_to_xyzw(data.qpos[3:7]),
+        n = model.num_vehicles
+        qpos, qvel = data.qpos.reshape(n, 7), data.qvel.reshape(n, 6)
+        R = jax.vmap(_rotation_wxyz)(qpos[:, 3:7])
+        v = qvel[:, 0:3]
+        states = State(
+            position=qpos[:, 0:3],
+            attitude=rotations.wxyz_to_xyzw(qpos[:, 3:7]),
             linear_velocity=v,
-            linear_body_velocity=R.T @ v,
-            angular_velocity=data.qvel[3:6],
-            linear_acceleration=pstate.linear_acceleration,
+            linear_body_velocity=jnp.einsum("nji,nj->ni", R, v),
+            angular_velocity=qvel[:, 3:6],
+            linear_acceleration=jnp.reshape(pstate.linear_acceleration, (n, 3)),
         )
+        return states if model.multi else jax.tree_util.tree_map(lambda x: x[0], states)
 
 
-def _rotation(data: mjx.Data) -> Array:
-    return rotations.quat_xyzw_to_matrix(rotations.wxyz_to_xyzw(data.qpos[3:7]))
+def _rotation_wxyz(q_wxyz: Array) -> Array:
+    return rotations.quat_xyzw_to_matrix(rotations.wxyz_to_xyzw(q_wxyz))
 
 
 def _rigid_engine(**kwargs: Any) -> Engine:

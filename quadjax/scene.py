@@ -1,6 +1,6 @@
 """MJCF scenes built from :class:`quadjax.Vehicle` parameters.
 
-The vehicle is one free body whose inertial properties are exactly the vehicle's (mass,
+Each vehicle is one free body whose inertial properties are exactly the vehicle's (mass,
 diagonal inertia at the body origin); its geoms are massless: one box for collisions (the
 landing gear, with its bottom ``landing_height`` below the body origin, so the Iris spawned at
 z = 0.07 stands on the ground) and visual-only rotor discs. The world holds an optional ground
@@ -13,6 +13,7 @@ total rotor + drag wrench into ``xfrc_applied`` every step.
 from __future__ import annotations
 
 import dataclasses
+from typing import Sequence
 
 import numpy as np
 
@@ -35,6 +36,9 @@ class Scene:
     solver_iterations, ls_iterations: MuJoCo constraint solver iterations (only matter with
         contacts).
     landing_height: distance from the body origin down to the bottom of the collision box (m).
+    gravity: magnitude of gravity (m/s^2), along world -z.
+    vehicle_contacts: in a scene with several vehicles, whether they collide with each other
+        (they always collide with the ground and walls).
     """
 
     ground: bool = True
@@ -46,6 +50,7 @@ class Scene:
     ls_iterations: int = 4
     landing_height: float = 0.07
     gravity: float = GRAVITY
+    vehicle_contacts: bool = True
 
     def __post_init__(self):
         if self.integrator not in INTEGRATORS:
@@ -61,8 +66,15 @@ def _fmt(values) -> str:
 
 
 def vehicle_body_xml(vehicle: Vehicle, name: str = "vehicle", pos=(0.0, 0.0, 1.0),
-                     landing_height: float = 0.07) -> str:
-    """The ``<body>`` element of one vehicle (free joint, exact inertia, massless geoms)."""
+                     landing_height: float = 0.07, collide_with_vehicles: bool = True) -> str:
+    """The ``<body>`` element of one vehicle (free joint, exact inertia, massless geoms).
+
+    Collision bits: the world's geoms have contype = conaffinity = 1. A vehicle that collides with
+    other vehicles uses 1/1 too; one that does not uses contype 2, conaffinity 1, which still
+    touches the world (2 & 1 fails but world contype 1 & vehicle conaffinity 1 holds) and never
+    another such vehicle.
+    """
+    contype = 1 if collide_with_vehicles else 2
     r = np.asarray(vehicle.rotor_positions, dtype=float)
     span = max(float(np.max(np.abs(r[:, :2]))), 0.05)
     half = 0.5 * landing_height
@@ -75,13 +87,18 @@ def vehicle_body_xml(vehicle: Vehicle, name: str = "vehicle", pos=(0.0, 0.0, 1.0
       <freejoint name="{name}_root"/>
       <inertial pos="0 0 0" mass="{float(vehicle.mass):.10g}" diaginertia="{_fmt(vehicle.inertia)}"/>
       <geom name="{name}_frame" type="box" size="{0.6 * span:.6g} {0.6 * span:.6g} {half:.6g}"
-            pos="0 0 {-half:.6g}" mass="0" rgba="0.1 0.3 0.8 1"/>
+            pos="0 0 {-half:.6g}" mass="0" contype="{contype}" conaffinity="1" rgba="0.1 0.3 0.8 1"/>
 {rotors}
     </body>"""
 
 
-def build_mjcf(vehicle: Vehicle, scene: Scene = Scene(), dt: float = 1.0 / 250.0) -> str:
-    """The MJCF text of a one-vehicle scene."""
+def vehicle_names(count: int | None) -> list[str]:
+    """Body names: ``"vehicle"`` for a one-vehicle scene, ``"vehicle0"``... for several."""
+    return ["vehicle"] if count is None else [f"vehicle{i}" for i in range(count)]
+
+
+def build_mjcf(vehicle: Vehicle | Sequence[Vehicle], scene: Scene = Scene(), dt: float = 1.0 / 250.0) -> str:
+    """The MJCF text of a scene with one vehicle, or with each vehicle of a list."""
     if not dt > 0:
         raise ValueError(f"dt must be positive; got {dt}")
     world = []
@@ -98,7 +115,11 @@ def build_mjcf(vehicle: Vehicle, scene: Scene = Scene(), dt: float = 1.0 / 250.0
                 f'    <geom name="wall{i}" type="box" pos="{px:.6g} {py:.6g} {H / 2:.6g}" '
                 f'size="{sx:.6g} {sy:.6g} {H / 2:.6g}" rgba="0.8 0.8 0.8 0.3"/>'
             )
-    world.append(vehicle_body_xml(vehicle, landing_height=scene.landing_height))
+    vehicles = [vehicle] if isinstance(vehicle, Vehicle) else list(vehicle)
+    names = vehicle_names(None if isinstance(vehicle, Vehicle) else len(vehicles))
+    for k, (v, name) in enumerate(zip(vehicles, names)):
+        world.append(vehicle_body_xml(v, name, pos=(0.0, 2.0 * k, 1.0), landing_height=scene.landing_height,
+                                      collide_with_vehicles=scene.vehicle_contacts))
     body = "\n".join(world)
     return f"""<mujoco model="quadjax">
   <compiler angle="radian" inertiafromgeom="false" autolimits="true"/>

@@ -180,12 +180,13 @@ def rollout(
         sim_state, acc = carry
         new_state, (state, rotor_ref) = step(engine, model, backends, sim_state)
         stats = _first_statistics(new_state.ctrl)
-        err = jnp.linalg.norm(stats.ep) if stats is not None else jnp.nan
+        # worst vehicle when several share the scene (statistics then carry a vehicle axis)
+        err = jnp.max(jnp.linalg.norm(stats.ep, axis=-1)) if stats is not None else jnp.nan
         acc = dict(
             sq=acc["sq"] + err**2,
             max=jnp.maximum(acc["max"], err),
             last=jnp.asarray(err, acc["last"].dtype),
-            zmin=jnp.minimum(acc["zmin"], state.position[2]),
+            zmin=jnp.minimum(acc["zmin"], jnp.min(state.position[..., 2])),
             sat=acc["sat"] + jnp.any(rotor_ref >= limit).astype(acc["sat"].dtype),
             bad=acc["bad"] | ~_finite(state) | ~_finite(rotor_ref),
         )
@@ -340,4 +341,68 @@ class Multirotor:
         for backend, stats in zip(self.backends, result.statistics):
             if backend.results_file is not None and stats is not None:
                 written.append(save_statistics(backend.results_file, stats))
+        return written
+
+
+class World:
+    """Several vehicles in one MJX world (Pegasus: several ``Multirotor`` in one stage).
+
+    ``World([drone1, drone2])`` takes the vehicles, spawn poses and backends of the given
+    :class:`Multirotor` objects and builds one MJX model with a free body each (colliding with
+    each other unless ``scene.vehicle_contacts`` is False). The engine, scene and ``dt`` come from
+    the first vehicle's config unless given. ``run`` and ``stop`` work as for one vehicle; the
+    statistics carry a vehicle axis (``(T, N, 3)``) and ``stop`` writes each vehicle's
+    ``results_file`` with its own slice.
+    """
+
+    def __init__(self, multirotors: Sequence["Multirotor"], *, engine: str | Engine | None = None,
+                 scene: Scene | None = None, dt: float | None = None):
+        from quadjax.controllers import PerVehicle
+
+        drones = list(multirotors)
+        if not drones:
+            raise ValueError("World needs at least one Multirotor")
+        cfg = drones[0].config
+        self.dt = cfg.dt if dt is None else dt
+        scene = cfg.scene if scene is None else scene
+        engine = cfg.engine if engine is None else engine
+        self.engine = get_engine(engine, scene=scene) if isinstance(engine, str) else engine
+        self.multirotors = drones
+        self.backend = PerVehicle([d.backends for d in drones])
+        self.model = self.engine.build([d.vehicle for d in drones], self.dt)
+        self.initial_state = jax.tree_util.tree_map(lambda *xs: jnp.stack(xs), *[d.initial_state for d in drones])
+        self._rollout = jax.jit(
+            lambda model, s, n: rollout(self.engine, model, (self.backend,), s, n), static_argnums=2)
+
+    def start(self, state: State | None = None) -> SimState:
+        """Initial simulation state of all vehicles (``state`` stacked over vehicles)."""
+        return init(self.engine, self.model, (self.backend,), self.initial_state if state is None else state)
+
+    def run(self, sim_state: SimState | None = None, duration: float = 10.0) -> tuple[SimState, Rollout]:
+        """Fly every vehicle for ``duration`` seconds; warns if the simulation diverged."""
+        if sim_state is None:
+            sim_state = self.start()
+        num_steps = int(round(duration / self.dt))
+        if num_steps < 1:
+            raise ValueError(f"duration {duration} s is shorter than one physics step ({self.dt} s)")
+        final, result = self._rollout(self.model, sim_state, num_steps)
+        if bool(result.diverged):
+            warnings.warn("the simulation diverged (non-finite state); statistics contain NaN",
+                          RuntimeWarning, stacklevel=2)
+        return final, result
+
+    def statistics(self, result: Rollout, vehicle: int) -> StepStatistics:
+        """Vehicle ``vehicle``'s statistics history (from its first recording backend)."""
+        stats = result.statistics[0]
+        if stats is None:
+            raise ValueError("no statistics were recorded")
+        return jax.tree_util.tree_map(lambda x: x[:, vehicle], stats)
+
+    def stop(self, result: Rollout) -> list[str]:
+        """Write each vehicle's statistics to its first backend's ``results_file``."""
+        written = []
+        for i, drone in enumerate(self.multirotors):
+            files = [b.results_file for b in drone.backends if b.results_file is not None]
+            if files:
+                written.append(save_statistics(files[0], self.statistics(result, i)))
         return written

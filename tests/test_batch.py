@@ -1,0 +1,150 @@
+"""Batched rollouts: per-world parameters, padding, chunking, sharding; Monte Carlo sweeps."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+import textwrap
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import quadjax as qj
+from quadjax import batch, montecarlo as mc, sim
+
+from conftest import PROJECT_DIR
+
+ENGINE = qj.MjxEngine(qj.Scene(ground=False))
+STEPS = 150
+
+
+@pytest.fixture(scope="module")
+def setup():
+    model = ENGINE.build(qj.IRIS)
+    traj = qj.load_csv(PROJECT_DIR / "trajectories" / "ellipse.csv")
+    backends = (qj.NonlinearController(trajectory=traj, model=qj.IRIS),)
+    return model, traj, backends
+
+
+def _single(model, backends, state, vehicle=None, gains=None, trajectory=None, wind=None):
+    world = batch.Worlds(state=state, vehicle=vehicle, gains=gains, trajectory=trajectory, wind=wind)
+    m, s0 = batch.init_world(ENGINE, model, backends, world)
+    return jax.jit(lambda s: sim.rollout(ENGINE, m, backends, s, STEPS))(s0)
+
+
+def test_batch_equals_single_runs_with_per_world_everything(setup):
+    model, traj, backends = setup
+    rng = np.random.default_rng(0)
+    n = 3
+    p0 = np.asarray(traj.p[0])
+    states = [qj.State.create(p0 + rng.normal(size=3) * 0.2) for _ in range(n)]
+    vehicles = [qj.IRIS.replace(mass=np.float64(m), drag=np.asarray(qj.IRIS.drag) * d)
+                for m, d in zip([1.3, 1.5, 1.8], [0.5, 1.0, 2.0])]
+    gains = [qj.Gains.create(Kp=k) for k in (6.0, 10.0, 14.0)]
+    short = qj.trajectories.from_array(traj.to_numpy()[:120])
+    trajs = [traj, short, traj]
+    winds = [qj.wind.Wind.create((1.0, 0.0, 0.0), 0.3, key=jax.random.PRNGKey(i)) for i in range(n)]
+    worlds = batch.Worlds(state=batch.stack(states), vehicle=batch.stack(vehicles), gains=batch.stack(gains),
+                          trajectory=batch.stack_trajectories(trajs), wind=batch.stack(winds))
+    final, out = batch.rollout(ENGINE, model, backends, worlds, STEPS)
+    assert out.statistics[0].ep.shape == (n, STEPS, 3)
+    for i in range(n):
+        f_i, o_i = _single(model, backends, states[i], vehicles[i], gains[i], trajs[i], winds[i])
+        np.testing.assert_allclose(out.states.position[i], o_i.states.position, atol=2e-5, rtol=0)
+        np.testing.assert_allclose(out.outcome.rms_position_error[i], o_i.outcome.rms_position_error, rtol=1e-4)
+    # the parameters really differ between worlds
+    assert len({round(float(x), 6) for x in out.outcome.rms_position_error}) == n
+
+
+def test_chunking_matches_one_big_batch(setup):
+    model, traj, backends = setup
+    worlds = mc.sample(jax.random.PRNGKey(1), 10, qj.IRIS, qj.State.create(np.asarray(traj.p[0])),
+                       mc.Sweep(mass=mc.Uniform(0.8, 1.2), position=mc.Normal(0.0, 0.2)))
+    _, whole = batch.rollout(ENGINE, model, backends, worlds, STEPS, record_states=False, record_statistics=False)
+    _, parts = batch.rollout(ENGINE, model, backends, worlds, STEPS, chunk_size=4, record_states=False,
+                             record_statistics=False)
+    assert isinstance(parts.outcome.rms_position_error, np.ndarray) and parts.outcome.rms_position_error.shape == (10,)
+    np.testing.assert_allclose(parts.outcome.rms_position_error, whole.outcome.rms_position_error, rtol=1e-5)
+    np.testing.assert_allclose(parts.outcome.min_altitude, whole.outcome.min_altitude, rtol=1e-6)
+
+
+def test_diverged_world_is_flagged_and_excluded(setup):
+    model, traj, backends = setup
+    p0 = np.asarray(traj.p[0])
+    states = batch.stack([qj.State.create(p0), qj.State.create(p0 + np.array([np.nan, 0.0, 0.0]))])
+    _, out = batch.rollout(ENGINE, model, backends, batch.Worlds(state=states), STEPS, record_states=False)
+    assert list(np.asarray(out.outcome.diverged)) == [False, True]
+    outcome = {k: np.asarray(getattr(out.outcome, k)) for k in
+               ("rms_position_error", "max_position_error", "final_position_error", "saturation_fraction", "diverged")}
+    outcome["hit_ground"] = np.zeros(2, bool)
+    s = mc.summarize(outcome)
+    assert s["diverged"] == 1 and np.isfinite(s["rms_position_error"]["mean"])
+    assert s["rms_position_error"]["mean"] == pytest.approx(float(outcome["rms_position_error"][0]))
+    assert s["success_rate"] <= 0.5
+
+
+def test_monte_carlo_run_summary_and_files(setup, tmp_path):
+    model, traj, backends = setup
+    sweep = mc.Sweep(mass=mc.Uniform(0.8, 1.2), thrust_coefficient=mc.Uniform(0.95, 1.05), drag=mc.Uniform(0.5, 1.5),
+                     rotor_time_constant=mc.Uniform(0.0, 0.03), position=mc.Normal(0.0, 0.1), tilt=mc.Normal(0.0, 0.05),
+                     wind_speed=mc.Uniform(0.0, 2.0), gust_std=0.3)
+    worlds = mc.sample(jax.random.PRNGKey(2), 12, qj.IRIS, qj.State.create(np.asarray(traj.p[0])), sweep)
+    masses = np.asarray(worlds.vehicle.mass)
+    assert masses.min() >= 1.2 - 1e-6 and masses.max() <= 1.8 + 1e-6 and masses.std() > 0
+    res = mc.run(ENGINE, model, backends, worlds, STEPS, chunk_size=8, record_every=10, progress=False)
+    assert res.summary["worlds"] == 12 and res.positions.shape == (12, STEPS // 10, 3)
+    assert 0.0 <= res.summary["success_rate"] <= 1.0
+    path = res.save(tmp_path / "mc.npz")
+    with np.load(path) as data:
+        assert data["outcome_rms_position_error"].shape == (12,)
+        assert float(data["summary_worlds"]) == 12
+    png = mc.plot(res, tmp_path / "mc.png", reference=traj.to_numpy())
+    assert os.path.getsize(png) > 10_000
+
+
+def test_sample_is_reproducible_and_validated():
+    s = mc.Sweep(mass=mc.Uniform(0.9, 1.1), wind_speed=1.0)
+    a = mc.sample(jax.random.PRNGKey(3), 5, qj.IRIS, qj.State.create((0, 0, 1.0)), s)
+    b = mc.sample(jax.random.PRNGKey(3), 5, qj.IRIS, qj.State.create((0, 0, 1.0)), s)
+    np.testing.assert_array_equal(a.vehicle.mass, b.vehicle.mass)
+    np.testing.assert_allclose(np.linalg.norm(np.asarray(a.wind.mean), axis=1), 1.0, rtol=1e-6)
+    with pytest.raises(ValueError, match="low <= high"):
+        mc.Uniform(1.0, 0.0)
+    with pytest.raises(TypeError, match="distribution"):
+        mc.Sweep(mass="heavy")
+
+
+SHARD_SCRIPT = textwrap.dedent("""
+    import json, sys
+    import jax, numpy as np
+    import quadjax as qj
+    from quadjax import batch, montecarlo as mc
+    assert len(jax.devices()) == 4, jax.devices()
+    engine = qj.MjxEngine(qj.Scene(ground=False))
+    model = engine.build(qj.IRIS)
+    traj = qj.load_csv(sys.argv[1])
+    backends = (qj.NonlinearController(trajectory=traj, model=qj.IRIS),)
+    worlds = mc.sample(jax.random.PRNGKey(0), 10, qj.IRIS, qj.State.create(np.asarray(traj.p[0])),
+                       mc.Sweep(mass=mc.Uniform(0.8, 1.2), position=mc.Normal(0.0, 0.2)))
+    _, sharded = batch.rollout(engine, model, backends, worlds, 100, record_states=False, record_statistics=False)
+    assert len(sharded.outcome.rms_position_error.sharding.device_set) == 4
+    _, single = batch.rollout(engine, model, backends, worlds, 100, shard=False, record_states=False,
+                              record_statistics=False)
+    print(json.dumps({"sharded": np.asarray(sharded.outcome.rms_position_error).tolist(),
+                      "single": np.asarray(single.outcome.rms_position_error).tolist()}))
+""")
+
+
+def test_sharded_over_4_cpu_devices_equals_unsharded(tmp_path):
+    script = tmp_path / "shard.py"
+    script.write_text(SHARD_SCRIPT)
+    env = {**os.environ, "XLA_FLAGS": "--xla_force_host_platform_device_count=4", "JAX_PLATFORMS": "cpu"}
+    proc = subprocess.run([sys.executable, str(script), str(PROJECT_DIR / "trajectories" / "ellipse.csv")],
+                          capture_output=True, text=True, env=env, timeout=600)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    result = json.loads(proc.stdout.strip().splitlines()[-1])
+    np.testing.assert_allclose(result["sharded"], result["single"], rtol=1e-5)
