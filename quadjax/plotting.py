@@ -65,3 +65,45 @@ def plot_statistics(stats: StepStatistics | Mapping[str, np.ndarray], path: str 
     fig.savefig(path, dpi=110)
     plt.close(fig)
     return os.fspath(path)
+
+
+def plot_vehicles(stats: list, path: str | os.PathLike, labels: list[str] | None = None,
+                  title: str = "quadjax: several vehicles") -> str:
+    """Top view and altitude of several vehicles with their references, and their distance."""
+    import matplotlib
+
+    matplotlib.use("Agg", force=False)
+    import matplotlib.pyplot as plt
+
+    ss = [_as_dict(s) for s in stats]
+    labels = labels or [f"vehicle {i}" for i in range(len(ss))]
+    fig, axes = plt.subplots(1, 3, figsize=(16, 4.8))
+    for s, label in zip(ss, labels):
+        line, = axes[0].plot(s["p"][:, 0], s["p"][:, 1], lw=1.5, label=label)
+        axes[0].plot(s["desired_p"][:, 0], s["desired_p"][:, 1], "--", lw=1.0, color=line.get_color())
+        axes[1].plot(s["time"], s["p"][:, 2], lw=1.5, color=line.get_color(), label=label)
+        axes[1].plot(s["time"], s["desired_p"][:, 2], "--", lw=1.0, color=line.get_color())
+    axes[0].set_xlabel("x [m]")
+    axes[0].set_ylabel("y [m]")
+    axes[0].set_title("top view (dashed: reference)")
+    axes[0].axis("equal")
+    axes[0].legend()
+    axes[1].set_xlabel("time [s]")
+    axes[1].set_ylabel("z [m]")
+    axes[1].set_title("altitude")
+    if len(ss) >= 2:
+        d = np.linalg.norm(ss[0]["p"] - ss[1]["p"], axis=1)
+        axes[2].plot(ss[0]["time"], d, color="k")
+        axes[2].set_title(f"distance {labels[0]} - {labels[1]} (min {d.min():.2f} m)")
+        axes[2].set_xlabel("time [s]")
+        axes[2].set_ylabel("distance [m]")
+    for ax in axes:
+        ax.grid(alpha=0.3)
+    fig.suptitle(title)
+    fig.tight_layout()
+    directory = os.path.dirname(os.fspath(path))
+    if directory:
+        os.makedirs(directory, exist_ok=True)
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return os.fspath(path)

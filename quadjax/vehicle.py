@@ -314,7 +314,9 @@ class Allocation:
         leaves = (vehicle.thrust_coefficient, vehicle.rotor_positions, vehicle.moment_coefficient,
                   vehicle.rotor_directions)
         if all(_is_concrete(x) for x in leaves):
-            A = np.asarray(allocation_matrix(jax.tree_util.tree_map(_as_float64, vehicle)))
+            rotors = vehicle.replace(**{f: _as_float64(getattr(vehicle, f)) for f in (
+                "thrust_coefficient", "rotor_positions", "moment_coefficient", "rotor_directions")})
+            A = np.asarray(allocation_matrix(rotors))
             pinv = np.linalg.pinv(A)
             if not isinstance(vehicle.thrust_coefficient, np.ndarray):
                 pinv = jnp.asarray(pinv, jnp.asarray(vehicle.thrust_coefficient).dtype)
