@@ -1,35 +1,77 @@
-"""Monte Carlo sweeps: sample worlds, fly them in batches, summarise per-world outcomes.
+"""Monte Carlo sweeps: sample worlds, fly them in chunks, flag and summarise every world.
 
-    sweep = Sweep(mass=Uniform(0.8, 1.2), drag=Uniform(0.5, 1.5),
-                  position=Normal(0.0, 0.3), wind_speed=Uniform(0.0, 3.0), gust_std=0.5)
+    sweep = Sweep(mass=Uniform(0.8, 1.2), inertia=Uniform(0.9, 1.1), drag=Uniform(0.5, 1.5),
+                  thrust_coefficient=Normal(1.0, 0.03), rotor_time_constant=Uniform(0.0, 0.03),
+                  position=Normal(0.0, 0.2), tilt=Normal(0.0, 0.1),
+                  wind_speed=Uniform(0.0, 3.0), gust_std=0.5)
     worlds = sample(jax.random.PRNGKey(0), 10_000, IRIS, start_state, sweep)
-    result = run(engine, model, backends, worlds, num_steps=2500, chunk_size=2048)
+    result = run(engine, model, backends, worlds, num_steps=2500, chunk_size=2048,
+                 record_every=25, record_paths=200)
     result.summary["success_rate"], result.summary["rms_position_error"]["p95"]
+    result.save("results/monte_carlo.npz"); plot(result, "results/monte_carlo.png")
 
-Vehicle parameters are sampled as *scale factors* of the nominal vehicle (mass 0.8..1.2 means
-+-20 %), except ``rotor_time_constant``, which is in seconds. Initial position, velocity and the
-attitude tilt are offsets from the start state. Wind is a mean of random horizontal direction
-and speed ``wind_speed`` plus a gust process (:mod:`quadjax.wind`) with its own key per world.
+What is sampled (:class:`Sweep`)
+--------------------------------
+Vehicle parameters are *scale factors* of the nominal vehicle (``mass=Uniform(0.8, 1.2)`` is
++-20 %), except ``rotor_time_constant``, in seconds. The initial position, velocity and angular
+velocity are offsets from the start state, the attitude is the start attitude turned by a sampled
+roll, pitch (``tilt``, each drawn independently) and ``yaw``. The wind is a constant mean
+(``wind_speed`` in a horizontal direction ``wind_direction``, plus ``wind_vertical``) and a
+Gauss-Markov gust process (:mod:`quadjax.wind`: ``gust_std`` and ``gust_time_constant``) with its
+own PRNG key per world. Every field takes a number (fixed), a :class:`Fixed`, :class:`Uniform`
+or :class:`Normal` (optionally truncated); the three-axis fields (``inertia``, ``drag``,
+``position``, ``velocity``, ``angular_velocity``, ``gust_std``) also take a sequence of three.
 
-Per-world outcome: RMS, max and final position error, minimum altitude, the fraction of steps with
-a saturated rotor, ``diverged`` (a non-finite value) and ``hit_ground`` (altitude below
-``ground_margin`` above the landing height, for worlds that start in the air). Diverged worlds are
-counted and excluded from the error statistics, never averaged in.
+Every field has its own columns of one uniform block drawn from ``key`` (mapped through the
+distribution's inverse CDF), so changing one field's distribution does not change the samples of
+the others, and sampling compiles in well under a second. The controller's own model is the backend's business:
+``NonlinearController(model=IRIS)`` keeps a nominal controller while the vehicle varies (without
+it the controller would know every sampled vehicle exactly).
+
+Per-world outcome (:func:`run`)
+-------------------------------
+Accumulated at every physics step inside the compiled ``lax.scan`` (no per-step storage):
+
+* ``rms_position_error``, ``max_position_error``, ``final_position_error`` (m, of the first backend
+  that records statistics), ``min_altitude`` (m), ``saturation_fraction`` (fraction of steps with
+  a rotor commanded at its maximum speed);
+* ``diverged``: a non-finite state or rotor command appeared. Its error metrics are set to NaN and
+  it is left out of every error statistic: counted, never averaged in;
+* ``hit_ground``: after having been airborne (``airborne_clearance`` above the standing height
+  ``Scene.landing_height``), the body came down to within ``ground_margin`` of the standing height
+  while the reference was still in the air (so a planned landing is not a crash, and neither is a
+  take-off that has not left yet);
+* ``saturated``: ``saturation_fraction > saturation_threshold``;
+* ``invalid``: the sampled world is not physical (mass, inertia, thrust coefficient or gust time
+  constant not positive, inertia violating the triangle inequality, negative drag, rotor lag or
+  gust std, a non-finite value) or it starts underground (below the standing height by more than
+  1 mm, scenes with ground). Such worlds are flown anyway, flagged, and left out of the error
+  statistics and of the success rate's denominator;
+* ``success``: valid, not diverged, did not hit the ground, RMS error below ``success_threshold``
+  (and max error below ``max_error_threshold`` if given).
+
+Positions for spaghetti plots are recorded every ``record_every`` steps for the first
+``record_paths`` worlds only (a (record_paths, num_steps // record_every, 3) array); the rest of each
+chunk's recording is dropped on the host. Recording costs ``chunk_size * T / record_every * 3``
+floats of device memory per chunk.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import functools
+import json
+import math
 import os
-from typing import Any, Sequence
+from typing import Any, Mapping, Sequence
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
-from quadjax import batch, rotations
+from quadjax import batch, rotations, sim
 from quadjax.batch import Worlds
-from quadjax.controllers import Backend
+from quadjax.controllers import Backend, StepStatistics
 from quadjax.physics import Engine
 from quadjax.state import State
 from quadjax.vehicle import Vehicle
@@ -37,17 +79,46 @@ from quadjax.wind import Wind
 
 Array = jax.Array
 
+#: Percentiles reported by :func:`summarize` for every metric.
+PERCENTILES = (1, 5, 25, 50, 75, 95, 99)
+
+#: Per-world metrics summarised with percentiles (over evaluated worlds).
+METRICS = ("rms_position_error", "max_position_error", "final_position_error", "min_altitude",
+           "saturation_fraction")
+
+#: Per-world boolean flags.
+FLAGS = ("diverged", "hit_ground", "saturated", "invalid", "success")
+
 
 # ---------------------------------------------------------------------------- distributions
+def _finite_number(name: str, x: Any) -> float:
+    try:
+        v = float(x)
+    except (TypeError, ValueError):
+        raise TypeError(f"{name} must be a number; got {x!r}") from None
+    if not math.isfinite(v):
+        raise ValueError(f"{name} must be finite; got {v}")
+    return v
+
+
 @dataclasses.dataclass(frozen=True)
 class Fixed:
     """Always ``value``."""
 
     value: float = 0.0
 
-    def sample(self, key: Array, shape: tuple) -> Array:
-        del key
-        return jnp.full(shape, self.value)
+    def __post_init__(self):
+        object.__setattr__(self, "value", _finite_number("Fixed.value", self.value))
+
+    @property
+    def support(self) -> tuple[float, float]:
+        return (self.value, self.value)
+
+    def transform(self, u: Array) -> Array:
+        return jnp.full_like(u, self.value)
+
+    def sample(self, key: Array, shape: tuple, dtype=None) -> Array:
+        return self.transform(_uniform01(key, shape, dtype))
 
 
 @dataclasses.dataclass(frozen=True)
@@ -58,49 +129,148 @@ class Uniform:
     high: float
 
     def __post_init__(self):
+        object.__setattr__(self, "low", _finite_number("Uniform.low", self.low))
+        object.__setattr__(self, "high", _finite_number("Uniform.high", self.high))
         if not self.high >= self.low:
             raise ValueError(f"Uniform needs low <= high; got [{self.low}, {self.high}]")
 
-    def sample(self, key: Array, shape: tuple) -> Array:
-        return jax.random.uniform(key, shape, minval=self.low, maxval=self.high)
+    @property
+    def support(self) -> tuple[float, float]:
+        return (self.low, self.high)
+
+    def transform(self, u: Array) -> Array:
+        return jnp.clip(self.low + (self.high - self.low) * u, self.low, self.high)
+
+    def sample(self, key: Array, shape: tuple, dtype=None) -> Array:
+        return self.transform(_uniform01(key, shape, dtype))
 
 
 @dataclasses.dataclass(frozen=True)
 class Normal:
-    """Normal with ``mean`` and standard deviation ``std``."""
+    """Normal with ``mean`` and standard deviation ``std``, truncated to ``[low, high]`` if given.
+
+    Truncation resamples (``jax.random.truncated_normal``), it does not clip: no probability mass
+    piles up at the bounds. Use it for quantities that must stay positive, e.g.
+    ``Normal(1.0, 0.2, low=0.5)`` for a mass scale.
+    """
 
     mean: float = 0.0
     std: float = 1.0
+    low: float | None = None
+    high: float | None = None
 
     def __post_init__(self):
+        object.__setattr__(self, "mean", _finite_number("Normal.mean", self.mean))
+        object.__setattr__(self, "std", _finite_number("Normal.std", self.std))
         if self.std < 0:
             raise ValueError(f"Normal needs std >= 0; got {self.std}")
+        for name in ("low", "high"):
+            v = getattr(self, name)
+            if v is not None:
+                object.__setattr__(self, name, float(v))
+                if math.isnan(float(v)):
+                    raise ValueError(f"Normal.{name} is NaN")
+        lo = -math.inf if self.low is None else self.low
+        hi = math.inf if self.high is None else self.high
+        if not lo < hi:
+            raise ValueError(f"Normal needs low < high; got [{self.low}, {self.high}]")
+        if self.std == 0 and not lo <= self.mean <= hi:
+            raise ValueError(f"Normal with std 0 has its mean {self.mean} outside [{self.low}, {self.high}]")
 
-    def sample(self, key: Array, shape: tuple) -> Array:
-        return self.mean + self.std * jax.random.normal(key, shape)
+    @property
+    def truncated(self) -> bool:
+        return self.low is not None or self.high is not None
+
+    @property
+    def support(self) -> tuple[float, float]:
+        if self.std == 0:
+            return (self.mean, self.mean)
+        return (-math.inf if self.low is None else self.low, math.inf if self.high is None else self.high)
+
+    def transform(self, u: Array) -> Array:
+        if self.std == 0:
+            return jnp.full_like(u, self.mean)
+        if not self.truncated:
+            return self.mean + self.std * jax.scipy.special.ndtri(u)
+        def cdf(x: float) -> float:  # standard normal CDF of a Python float (not traced)
+            return 0.5 * math.erfc(-x / math.sqrt(2.0))
+
+        a = 0.0 if self.low is None else cdf((self.low - self.mean) / self.std)
+        b = 1.0 if self.high is None else cdf((self.high - self.mean) / self.std)
+        if not b > a:
+            raise ValueError(f"{self}: the truncation interval has no probability mass in float precision")
+        x = self.mean + self.std * jax.scipy.special.ndtri(a + (b - a) * u)
+        # float rounding must not step outside the bounds
+        return jnp.clip(x, -jnp.inf if self.low is None else self.low, jnp.inf if self.high is None else self.high)
+
+    def sample(self, key: Array, shape: tuple, dtype=None) -> Array:
+        return self.transform(_uniform01(key, shape, dtype))
 
 
-def _dist(x: Any) -> Any:
-    if isinstance(x, (Fixed, Uniform, Normal)):
+def _uniform01(key: Array, shape: tuple, dtype=None) -> Array:
+    """Uniform on the open interval (0, 1) (finite inverse-CDF transforms)."""
+    dtype = dtype or jnp.result_type(float)
+    tiny = jnp.finfo(dtype).eps
+    return jax.random.uniform(key, shape, dtype, minval=tiny, maxval=1.0 - tiny)
+
+
+DISTRIBUTIONS = (Fixed, Uniform, Normal)
+
+
+def _dist(name: str, x: Any) -> Any:
+    if isinstance(x, DISTRIBUTIONS):
         return x
-    if isinstance(x, (int, float)):
+    if isinstance(x, (bool, np.bool_)):
+        raise TypeError(f"sweep field {name!r}: expected a number or a Fixed/Uniform/Normal distribution; got {x!r}")
+    if isinstance(x, (int, float, np.integer, np.floating)):
         return Fixed(float(x))
-    raise TypeError(f"expected a number or a Fixed/Uniform/Normal distribution; got {x!r}")
+    raise TypeError(f"sweep field {name!r}: expected a number or a Fixed/Uniform/Normal distribution; got {x!r}")
+
+
+# Sweep fields: (unit, axes, lower bound of the physical values, strict bound). Axes: 1 = a scalar
+# per world; "shared" = 3 axes, one draw shared by all three unless a sequence of 3 is given;
+# "iid" = 3 axes drawn independently from the one distribution (or one distribution per axis).
+_FIELDS: dict[str, tuple[str, Any, float | None, bool]] = {
+    "mass": ("scale", 1, 0.0, True),
+    "inertia": ("scale", "shared", 0.0, True),
+    "thrust_coefficient": ("scale", 1, 0.0, True),
+    "drag": ("scale", "shared", 0.0, False),
+    "rotor_time_constant": ("s", 1, 0.0, False),
+    "position": ("m", "iid", None, False),
+    "velocity": ("m/s", "iid", None, False),
+    "angular_velocity": ("rad/s", "iid", None, False),
+    "tilt": ("rad", 1, None, False),
+    "yaw": ("rad", 1, None, False),
+    "wind_speed": ("m/s", 1, None, False),
+    "wind_direction": ("rad", 1, None, False),
+    "wind_vertical": ("m/s", 1, None, False),
+    "gust_std": ("m/s", "shared", 0.0, False),
+    "gust_time_constant": ("s", 1, 0.0, True),
+}
 
 
 @dataclasses.dataclass(frozen=True)
 class Sweep:
-    """What varies between worlds. Numbers mean fixed values; vehicle entries are scale factors.
+    """What varies between worlds. Numbers are fixed values; vehicle entries are scale factors.
 
     Attributes
     ----------
-    mass, inertia, thrust_coefficient, drag: scale factors of the nominal vehicle's values.
-    rotor_time_constant: seconds (absolute).
-    position: offset per axis added to the start position, m.
-    velocity: initial velocity per axis, m/s.
-    tilt: initial roll and pitch, rad (each drawn independently); yaw: initial yaw, rad.
-    wind_speed: mean wind speed, m/s, in a random horizontal direction.
-    gust_std: stationary std of the gust per axis, m/s; gust_time_constant in s.
+    mass, thrust_coefficient: scale factors of the nominal mass / every rotor's ``k_T``.
+    inertia, drag: scale factors of the nominal diagonal inertia / drag coefficients; one
+        distribution scales all three axes together (the inertia stays physical), a sequence of
+        three scales each axis independently.
+    rotor_time_constant: first-order rotor lag, s (absolute; the nominal Iris has none).
+    position: offset added to the start position, m, per axis.
+    velocity, angular_velocity: added to the start's world velocity (m/s) and body rates (rad/s).
+    tilt: initial roll and pitch, rad, each drawn independently; yaw: initial yaw, rad.
+    wind_speed: mean horizontal wind speed, m/s, blowing towards ``wind_direction`` (rad from ENU
+        x, default uniform over the circle); wind_vertical: mean vertical wind, m/s.
+    gust_std: stationary standard deviation of the gust per axis, m/s;
+    gust_time_constant: its correlation time, s.
+
+    Distributions whose support is certainly unphysical (a Fixed or Uniform mass scale <= 0, a
+    negative drag scale, rotor lag or gust std, a gust time constant <= 0) are rejected here;
+    unbounded ones (a Normal) may still produce such samples: those worlds are flagged ``invalid``.
     """
 
     mass: Any = 1.0
@@ -110,85 +280,341 @@ class Sweep:
     rotor_time_constant: Any = 0.0
     position: Any = 0.0
     velocity: Any = 0.0
+    angular_velocity: Any = 0.0
     tilt: Any = 0.0
     yaw: Any = 0.0
     wind_speed: Any = 0.0
+    wind_direction: Any = Uniform(0.0, 2.0 * math.pi)
+    wind_vertical: Any = 0.0
     gust_std: Any = 0.0
-    gust_time_constant: float = 2.0
+    gust_time_constant: Any = 2.0
 
     def __post_init__(self):
-        for f in dataclasses.fields(self):
-            if f.name != "gust_time_constant":
-                object.__setattr__(self, f.name, _dist(getattr(self, f.name)))
+        for name, (_, axes, bound, strict) in _FIELDS.items():
+            value = getattr(self, name)
+            if isinstance(value, (list, tuple)):
+                if axes == 1 or len(value) != 3:
+                    raise ValueError(
+                        f"sweep field {name!r} takes one distribution" + (" or a sequence of 3" if axes != 1 else "")
+                        + f"; got a sequence of {len(value)}")
+                value = tuple(_dist(f"{name}[{i}]", v) for i, v in enumerate(value))
+                dists = value
+            else:
+                value = _dist(name, value)
+                dists = (value,)
+            object.__setattr__(self, name, value)
+            if bound is None:
+                continue
+            for d in dists:
+                lo, hi = d.support
+                bad = (lo <= bound) if strict else (lo < bound)
+                # only refuse what is certain: a bounded support that reaches the unphysical side
+                if bad and (not isinstance(d, Normal) or d.low is not None or d.std == 0):
+                    rel = ">" if strict else ">="
+                    raise ValueError(
+                        f"sweep field {name!r} must stay {rel} {bound}; {d} reaches {lo}"
+                        + (" (use Normal(..., low=...) to truncate)" if isinstance(d, Normal) else ""))
+
+    @classmethod
+    def from_dict(cls, fields: Mapping[str, Any]) -> "Sweep":
+        """A sweep from a mapping, with a clear error for an unknown field name."""
+        unknown = sorted(set(fields) - set(_FIELDS))
+        if unknown:
+            raise ValueError(f"unknown sweep field(s) {unknown}; known fields: {sorted(_FIELDS)}")
+        return cls(**dict(fields))
+
+    def replace(self, **changes: Any) -> "Sweep":
+        unknown = sorted(set(changes) - set(_FIELDS))
+        if unknown:
+            raise ValueError(f"unknown sweep field(s) {unknown}; known fields: {sorted(_FIELDS)}")
+        return dataclasses.replace(self, **changes)
 
     @property
     def has_wind(self) -> bool:
-        return not (isinstance(self.wind_speed, Fixed) and self.wind_speed.value == 0.0
-                    and isinstance(self.gust_std, Fixed) and self.gust_std.value == 0.0)
+        """False when the mean wind and the gust are both fixed at zero (no wind process at all)."""
+        def zero(d):
+            ds = d if isinstance(d, tuple) else (d,)
+            return all(isinstance(x, Fixed) and x.value == 0.0 for x in ds)
+
+        return not (zero(self.wind_speed) and zero(self.wind_vertical) and zero(self.gust_std))
+
+    def describe(self) -> dict[str, str]:
+        """Field -> readable distribution (for tables and saved files)."""
+        return {name: repr(getattr(self, name)) for name in _FIELDS}
 
 
 def sample(key: Array, n: int, vehicle: Vehicle, start: State, sweep: Sweep) -> Worlds:
-    """``n`` worlds drawn from ``sweep`` around ``vehicle`` and the ``start`` state."""
-    if n < 1:
-        raise ValueError(f"n must be positive; got {n}")
-    keys = iter(jax.random.split(key, 16))
+    """``n`` worlds drawn from ``sweep`` around ``vehicle`` and the ``start`` state.
+
+    Pure; compiled once per (``n``, ``sweep``) (one compiled call instead of dozens of eager ops,
+    which would cost seconds of per-op compilation).
+    """
+    if not isinstance(n, (int, np.integer)) or isinstance(n, bool) or n < 1:
+        raise ValueError(f"n must be a positive integer; got {n!r}")
+    if not isinstance(sweep, Sweep):
+        raise TypeError(f"sweep must be a quadjax.montecarlo.Sweep; got {type(sweep).__name__}")
+    vehicle = jax.tree_util.tree_map(jnp.asarray, vehicle)
+    start = jax.tree_util.tree_map(jnp.asarray, start)
+    return _sample_jit(key, int(n), vehicle, start, sweep)
+
+
+@functools.partial(jax.jit, static_argnums=(1, 4))
+def _sample_jit(key: Array, n: int, vehicle: Vehicle, start: State, sweep: Sweep) -> Worlds:
     nominal = jax.tree_util.tree_map(jnp.asarray, vehicle)
     dtype = jnp.asarray(nominal.mass).dtype
+    names = list(_FIELDS)
 
-    def draw(dist, shape=()):
-        return dist.sample(next(keys), (n,) + shape).astype(dtype)
+    # One uniform block for every field (3 columns each, in _FIELDS order, plus 4 for the second
+    # tilt angle and the initial gust), each column mapped through its distribution's inverse
+    # CDF: one PRNG kernel instead of one per field keeps the compile well under a second.
+    cols = 3 * len(names)
+    u = _uniform01(key, (n, cols + 4), dtype)
 
-    inertia_scale = draw(sweep.inertia)
-    vehicles = jax.vmap(
-        lambda m, i, k, d, tau: nominal.replace(
-            mass=nominal.mass * m, inertia=nominal.inertia * i,
-            thrust_coefficient=nominal.thrust_coefficient * k, drag=nominal.drag * d,
-            rotor_time_constant=jnp.maximum(tau, 0.0) + 0.0 * nominal.rotor_time_constant,
-        )
-    )(draw(sweep.mass), inertia_scale, draw(sweep.thrust_coefficient), draw(sweep.drag),
-      draw(sweep.rotor_time_constant))
-    roll, pitch, yaw = draw(sweep.tilt), draw(sweep.tilt), draw(sweep.yaw)
+    def draw(name: str) -> Array:
+        """(n,) for scalar fields, (n, 3) for three-axis fields."""
+        axes = _FIELDS[name][1]
+        d = getattr(sweep, name)
+        c = 3 * names.index(name)
+        if isinstance(d, tuple):
+            return jnp.stack([di.transform(u[:, c + i]) for i, di in enumerate(d)], axis=-1)
+        if axes == "iid":
+            return d.transform(u[:, c:c + 3])
+        x = d.transform(u[:, c])
+        return jnp.broadcast_to(x[:, None], (n, 3)) if axes == "shared" else x
+
+    mass = nominal.mass * draw("mass")
+    inertia = nominal.inertia * draw("inertia")
+    k_t = nominal.thrust_coefficient * draw("thrust_coefficient")[:, None]
+    drag = nominal.drag * draw("drag")
+    tau = draw("rotor_time_constant")
+    vehicles = jax.vmap(lambda m, i, k, d, t: nominal.replace(
+        mass=m, inertia=i, thrust_coefficient=k, drag=d,
+        rotor_time_constant=t.astype(jnp.asarray(nominal.rotor_time_constant).dtype)))(mass, inertia, k_t, drag, tau)
+
+    # the same distribution for roll and pitch, independent columns
+    roll, pitch = draw("tilt"), sweep.tilt.transform(u[:, cols])
+    yaw = draw("yaw")
     q = jax.vmap(rotations.from_rpy)(roll, pitch, yaw)
     q0 = jnp.asarray(start.attitude, dtype)
     q = jax.vmap(lambda a: rotations.quat_multiply_xyzw(a, q0))(q)
-    pos = jnp.asarray(start.position, dtype) + draw(sweep.position, (3,))
-    vel = jnp.asarray(start.linear_velocity, dtype) + draw(sweep.velocity, (3,))
-    w0 = jnp.broadcast_to(jnp.asarray(start.angular_velocity, dtype), (n, 3))
+    pos = jnp.asarray(start.position, dtype) + draw("position")
+    vel = jnp.asarray(start.linear_velocity, dtype) + draw("velocity")
+    w0 = jnp.asarray(start.angular_velocity, dtype) + draw("angular_velocity")
     states = jax.vmap(lambda p, qq, v, w: State.create(p, qq, v, w, dtype=dtype))(pos, q, vel, w0)
+
     wind = None
     if sweep.has_wind:
-        speed, heading = draw(sweep.wind_speed), jax.random.uniform(next(keys), (n,), dtype, 0.0, 2 * jnp.pi)
-        mean = jnp.stack([speed * jnp.cos(heading), speed * jnp.sin(heading), jnp.zeros_like(speed)], -1)
-        std = draw(sweep.gust_std)
-        wind_keys = jax.random.split(next(keys), n)
-        wind = jax.vmap(lambda m, s, k: Wind.create(m, s, sweep.gust_time_constant, key=k, dtype=dtype))(
-            mean, std, wind_keys)
+        speed, heading, vertical = draw("wind_speed"), draw("wind_direction"), draw("wind_vertical")
+        mean = jnp.stack([speed * jnp.cos(heading), speed * jnp.sin(heading), vertical], -1)
+        std = draw("gust_std")
+        tc = draw("gust_time_constant")
+        gust0 = std * jax.scipy.special.ndtri(u[:, cols + 1:cols + 4])  # stationary start
+        wind_keys = jax.random.split(jax.random.fold_in(key, 1), n)
+        wind = Wind(mean=mean, gust_std=std, gust_time_constant=tc, gust=gust0, key=wind_keys)
     return Worlds(state=states, vehicle=vehicles, wind=wind)
+
+
+def world_parameters(worlds: Worlds) -> dict[str, np.ndarray]:
+    """The sampled quantities of each world as numpy arrays (for saving and for analysis)."""
+    out = {
+        "position": np.asarray(worlds.state.position),
+        "attitude": np.asarray(worlds.state.attitude),
+        "velocity": np.asarray(worlds.state.linear_velocity),
+        "angular_velocity": np.asarray(worlds.state.angular_velocity),
+    }
+    if worlds.vehicle is not None:
+        v = worlds.vehicle
+        out.update(mass=np.asarray(v.mass), inertia=np.asarray(v.inertia),
+                   thrust_coefficient=np.asarray(v.thrust_coefficient), drag=np.asarray(v.drag),
+                   rotor_time_constant=np.asarray(v.rotor_time_constant))
+    if worlds.wind is not None:
+        out.update(wind_mean=np.asarray(worlds.wind.mean), gust_std=np.asarray(worlds.wind.gust_std),
+                   gust_time_constant=np.asarray(worlds.wind.gust_time_constant))
+    return out
+
+
+def invalid_worlds(worlds: Worlds, landing_height: float | None = None) -> dict[str, np.ndarray]:
+    """Per-world reasons why a sampled world is not physical (numpy booleans, one per reason).
+
+    ``landing_height`` (the standing height of a scene with a ground) adds ``underground``: the
+    world starts more than 1 mm below it.
+    """
+    n = worlds.size
+    p = world_parameters(worlds)
+    reasons: dict[str, np.ndarray] = {}
+    finite = np.ones(n, bool)
+    for k, x in p.items():
+        finite &= np.all(np.isfinite(x.reshape(n, -1)), axis=1)
+    reasons["non_finite"] = ~finite
+    if worlds.vehicle is not None:
+        with np.errstate(invalid="ignore"):
+            i = p["inertia"]
+            reasons["mass"] = ~(p["mass"] > 0)
+            reasons["inertia"] = ~(np.all(i > 0, axis=1) & (i[:, 0] + i[:, 1] >= i[:, 2] * (1 - 1e-6))
+                                   & (i[:, 1] + i[:, 2] >= i[:, 0] * (1 - 1e-6))
+                                   & (i[:, 0] + i[:, 2] >= i[:, 1] * (1 - 1e-6)))
+            reasons["thrust_coefficient"] = ~np.all(p["thrust_coefficient"] > 0, axis=1)
+            reasons["drag"] = ~np.all(p["drag"] >= 0, axis=1)
+            reasons["rotor_time_constant"] = ~(p["rotor_time_constant"] >= 0)
+    if worlds.wind is not None:
+        with np.errstate(invalid="ignore"):
+            reasons["gust_std"] = ~np.all(p["gust_std"] >= 0, axis=1)
+            reasons["gust_time_constant"] = ~(p["gust_time_constant"] > 0)
+    if landing_height is not None:
+        reasons["underground"] = ~(p["position"][:, 2] >= landing_height - 1e-3)
+    return reasons
+
+
+# ---------------------------------------------------------------------------------- flying
+def _statistics(ctrl: tuple) -> StepStatistics | None:
+    for cs in ctrl:
+        stats = getattr(cs, "statistics", None)
+        if isinstance(stats, StepStatistics):
+            return stats
+    return None
+
+
+def _finite(tree: Any) -> Array:
+    leaves = [jnp.all(jnp.isfinite(x)) for x in jax.tree_util.tree_leaves(tree)
+              if jnp.issubdtype(jnp.asarray(x).dtype, jnp.floating)]
+    return jnp.all(jnp.stack(leaves)) if leaves else jnp.asarray(True)
+
+
+def fly(engine: Engine, model: Any, backends: Sequence[Backend], world: Worlds, num_steps: int, *,
+        record_every: int = 0, ground_height: float = 0.0, ground_margin: float = 0.02,
+        airborne_clearance: float = 0.1, unroll: int = 1) -> tuple[dict, Array | None]:
+    """Fly one (unbatched) world; returns its outcome dict and the recorded positions (or None).
+
+    Pure and jittable (``num_steps``, ``record_every`` static); :func:`run` vmaps it over chunks.
+    ``ground_height`` is the body height when standing (the scene's ``landing_height``).
+    """
+    m, s0 = batch.init_world(engine, model, backends, world)
+    limit = m.vehicle.max_rotor_speed * (1.0 - 1e-6)
+    state0 = engine.read_state(m, s0.physics)
+    dtype = state0.position.dtype
+    z_ground = jnp.asarray(ground_height, dtype)
+    z_air = z_ground + airborne_clearance
+    z_hit = z_ground + ground_margin
+
+    def one_step(carry, _):
+        s, acc = carry
+        new, (state, rotor_ref) = sim.step(engine, m, backends, s)
+        stats = _statistics(new.ctrl)
+        if stats is not None:
+            err = jnp.linalg.norm(stats.ep)
+            ref_z = stats.desired_p[2]
+        else:
+            err, ref_z = jnp.asarray(jnp.nan, dtype), jnp.asarray(jnp.inf, dtype)
+        z = state.position[2]
+        hit = acc["airborne"] & (z <= z_hit) & (ref_z > z_air)
+        acc = dict(
+            sq=acc["sq"] + err**2,
+            max=jnp.maximum(acc["max"], err),
+            last=err.astype(dtype),
+            zmin=jnp.minimum(acc["zmin"], z),
+            airborne=acc["airborne"] | (z > z_air),
+            hit=acc["hit"] | hit,
+            sat=acc["sat"] + jnp.any(rotor_ref >= limit).astype(dtype),
+            bad=acc["bad"] | ~_finite(state) | ~_finite(rotor_ref),
+        )
+        return (new, acc), None
+
+    acc0 = dict(sq=jnp.zeros((), dtype), max=jnp.zeros((), dtype), last=jnp.zeros((), dtype),
+                zmin=jnp.asarray(state0.position[2], dtype), airborne=state0.position[2] > z_air,
+                hit=jnp.asarray(False), sat=jnp.zeros((), dtype), bad=~_finite(state0))
+    carry = (s0, acc0)
+    positions = None
+    if record_every:
+        def block(carry, _):
+            carry, _ = jax.lax.scan(one_step, carry, None, length=record_every, unroll=unroll)
+            return carry, engine.read_state(m, carry[0].physics).position
+
+        carry, positions = jax.lax.scan(block, carry, None, length=num_steps // record_every)
+        tail = num_steps % record_every
+    else:
+        tail = num_steps
+    if tail:
+        carry, _ = jax.lax.scan(one_step, carry, None, length=tail, unroll=unroll)
+    final, acc = carry
+    bad = acc["bad"] | ~_finite(engine.read_state(m, final.physics))
+    outcome = dict(
+        rms_position_error=jnp.sqrt(acc["sq"] / num_steps),
+        max_position_error=acc["max"],
+        final_position_error=acc["last"],
+        min_altitude=acc["zmin"],
+        saturation_fraction=acc["sat"] / num_steps,
+        diverged=bad,
+        hit_ground=acc["hit"],
+    )
+    return outcome, positions
+
+
+@functools.lru_cache(maxsize=16)
+def _compiled(engine: Engine, backends: tuple, num_steps: int, options: tuple):
+    kwargs = dict(options)
+    return jax.jit(jax.vmap(lambda model, world: fly(engine, model, backends, world, num_steps, **kwargs),
+                            in_axes=(None, 0)))
 
 
 # ---------------------------------------------------------------------------------- results
 @dataclasses.dataclass(frozen=True)
 class MonteCarloResult:
-    """Per-world outcomes (numpy, leading batch axis), the summary, and optional paths."""
+    """Per-world outcomes and sampled parameters (numpy, leading world axis), the summary, and
+    the recorded paths of the first worlds.
+
+    Attributes
+    ----------
+    outcome: metric / flag name -> (B,) array (see the module docstring).
+    summary: :func:`summarize`'s dictionary.
+    parameters: sampled quantities per world (:func:`world_parameters`).
+    positions: (P, T, 3) recorded positions of worlds ``path_index`` (None if not recorded), one
+        row every ``record_every`` steps, after the step (row ``k`` at ``(k + 1) record_every dt``).
+    time: (T,) time of each recorded row, s.
+    path_index: (P,) world index of each recorded path.
+    info: free-form metadata (engine, steps, dt, wall time, sweep), saved as JSON.
+    """
 
     outcome: dict
     summary: dict
-    positions: np.ndarray | None = None  # (B, T, 3) recorded positions, decimated
+    parameters: dict = dataclasses.field(default_factory=dict)
+    positions: np.ndarray | None = None
     time: np.ndarray | None = None
+    path_index: np.ndarray | None = None
+    info: dict = dataclasses.field(default_factory=dict)
 
     def save(self, path: str | os.PathLike) -> str:
-        """Write outcomes (and positions, if recorded) to an ``.npz``; the summary is its ``summary_*`` keys."""
+        """Write everything to one ``.npz`` (``outcome_*``, ``param_*``, ``positions``, ``time``,
+        ``path_index``, ``summary_json``, ``info_json``, plus flat ``summary_*`` scalars).
+        Returns the path written; :func:`load` reads it back."""
         path = os.fspath(path)
+        if not path.endswith(".npz"):
+            path = path + ".npz"
         if os.path.dirname(path):
             os.makedirs(os.path.dirname(path), exist_ok=True)
-        arrays = {f"outcome_{k}": v for k, v in self.outcome.items()}
+        arrays = {f"outcome_{k}": np.asarray(v) for k, v in self.outcome.items()}
+        arrays.update({f"param_{k}": np.asarray(v) for k, v in self.parameters.items()})
         if self.positions is not None:
-            arrays["positions"] = self.positions
-            arrays["time"] = self.time
-        flat = _flatten(self.summary)
-        arrays.update({f"summary_{k}": np.asarray(v) for k, v in flat.items()})
+            arrays.update(positions=self.positions, time=self.time, path_index=self.path_index)
+        arrays.update({f"summary_{k}": np.asarray(v) for k, v in _flatten(self.summary).items()})
+        arrays["summary_json"] = np.asarray(json.dumps(self.summary))
+        arrays["info_json"] = np.asarray(json.dumps(self.info, default=str))
         np.savez(path, **arrays)
-        return path if path.endswith(".npz") else path + ".npz"
+        return path
+
+
+def load(path: str | os.PathLike) -> MonteCarloResult:
+    """Read a file written by :meth:`MonteCarloResult.save`."""
+    with np.load(path, allow_pickle=False) as data:
+        if "summary_json" not in data:
+            raise ValueError(f"{path} is not a Monte Carlo result file (no summary_json)")
+        outcome = {k[len("outcome_"):]: data[k] for k in data.files if k.startswith("outcome_")}
+        params = {k[len("param_"):]: data[k] for k in data.files if k.startswith("param_")}
+        has_paths = "positions" in data.files
+        return MonteCarloResult(
+            outcome=outcome, summary=json.loads(str(data["summary_json"])), parameters=params,
+            positions=data["positions"] if has_paths else None, time=data["time"] if has_paths else None,
+            path_index=data["path_index"] if has_paths else None,
+            info=json.loads(str(data["info_json"])) if "info_json" in data.files else {})
 
 
 def _flatten(d: dict, prefix: str = "") -> dict:
@@ -201,30 +627,67 @@ def _flatten(d: dict, prefix: str = "") -> dict:
     return out
 
 
-def summarize(outcome: dict, success_threshold: float = 0.25) -> dict:
-    """Percentiles of the error metrics over non-diverged worlds, and the rates.
+def _stats(x: np.ndarray) -> dict:
+    x = np.asarray(x, float)
+    if x.size == 0:
+        return {"count": 0, "mean": float("nan"), "std": float("nan"), "min": float("nan"),
+                **{f"p{p}": float("nan") for p in PERCENTILES}, "max": float("nan")}
+    q = np.percentile(x, PERCENTILES)
+    return {"count": int(x.size), "mean": float(x.mean()), "std": float(x.std()), "min": float(x.min()),
+            **{f"p{p}": float(v) for p, v in zip(PERCENTILES, q)}, "max": float(x.max())}
 
-    A world succeeds when it did not diverge, did not hit the ground and its RMS position error
-    is below ``success_threshold`` metres.
+
+def flags(outcome: Mapping[str, Any], success_threshold: float = 0.25, max_error_threshold: float | None = None,
+          saturation_threshold: float = 0.05) -> dict[str, np.ndarray]:
+    """The boolean per-world flags derived from the raw metrics (see the module docstring).
+
+    ``outcome`` needs the metrics and ``diverged``; ``hit_ground`` and ``invalid`` default to
+    False. A world with a non-finite error metric counts as diverged.
     """
-    diverged = np.asarray(outcome["diverged"], bool)
-    ok = ~diverged
-    n = diverged.size
-    summary: dict = {"worlds": int(n), "diverged": int(diverged.sum()),
-                     "hit_ground": int(np.asarray(outcome["hit_ground"], bool)[ok].sum())}
-    for key in ("rms_position_error", "max_position_error", "final_position_error", "saturation_fraction"):
-        x = np.asarray(outcome[key], float)[ok]
-        x = x[np.isfinite(x)]
-        if x.size == 0:
-            summary[key] = {p: float("nan") for p in ("mean", "p5", "p50", "p95", "max")}
-            continue
-        summary[key] = {"mean": float(x.mean()), "p5": float(np.percentile(x, 5)),
-                        "p50": float(np.percentile(x, 50)), "p95": float(np.percentile(x, 95)),
-                        "max": float(x.max())}
-    success = ok & ~np.asarray(outcome["hit_ground"], bool) & (
-        np.nan_to_num(np.asarray(outcome["rms_position_error"], float), nan=np.inf) < success_threshold)
-    summary["success_rate"] = float(success.mean())
-    summary["success_threshold_m"] = success_threshold
+    n = np.asarray(outcome["diverged"]).shape[0]
+    rms = np.asarray(outcome["rms_position_error"], float)
+    mx = np.asarray(outcome["max_position_error"], float)
+    diverged = np.asarray(outcome["diverged"], bool) | ~np.isfinite(rms) | ~np.isfinite(mx)
+    hit = np.asarray(outcome.get("hit_ground", np.zeros(n, bool)), bool) & ~diverged
+    invalid = np.asarray(outcome.get("invalid", np.zeros(n, bool)), bool)
+    sat_frac = np.asarray(outcome["saturation_fraction"], float)
+    saturated = ~diverged & (np.nan_to_num(sat_frac, nan=0.0) > saturation_threshold)
+    with np.errstate(invalid="ignore"):
+        good = np.where(diverged, False, rms < success_threshold)
+        if max_error_threshold is not None:
+            good &= np.where(diverged, False, mx < max_error_threshold)
+    success = ~invalid & ~diverged & ~hit & good
+    return {"diverged": diverged, "hit_ground": hit, "saturated": saturated, "invalid": invalid, "success": success}
+
+
+def summarize(outcome: Mapping[str, Any], success_threshold: float = 0.25, max_error_threshold: float | None = None,
+              saturation_threshold: float = 0.05) -> dict:
+    """Counts, rates and percentile tables of the metrics over the *evaluated* worlds.
+
+    Evaluated worlds are those that are valid and did not diverge: diverged worlds are counted
+    (``diverged``) and excluded from every statistic, never averaged in; so are invalid worlds.
+    Rates (``success_rate``, ``diverged_rate``, ...) are fractions of the valid worlds. Percentiles
+    are numpy's (linear interpolation), keys ``p1 p5 p25 p50 p75 p95 p99`` plus ``mean``, ``std``,
+    ``min``, ``max`` and ``count``.
+    """
+    f = flags(outcome, success_threshold, max_error_threshold, saturation_threshold)
+    n = f["diverged"].size
+    valid = ~f["invalid"]
+    nv = int(valid.sum())
+    evaluated = valid & ~f["diverged"]
+    summary: dict = {"worlds": int(n), "valid": nv, "evaluated": int(evaluated.sum())}
+    for k in ("invalid",):
+        summary[k] = int(f[k].sum())
+    for k in ("diverged", "hit_ground", "saturated", "success"):
+        c = int((f[k] & valid).sum())
+        summary[k] = c
+        summary[f"{k}_rate"] = (c / nv) if nv else float("nan")
+    for key in METRICS:
+        if key in outcome:
+            summary[key] = _stats(np.asarray(outcome[key], float)[evaluated])
+    summary["success_threshold_m"] = float(success_threshold)
+    summary["max_error_threshold_m"] = None if max_error_threshold is None else float(max_error_threshold)
+    summary["saturation_threshold"] = float(saturation_threshold)
     return summary
 
 
@@ -237,74 +700,133 @@ def run(
     *,
     chunk_size: int | None = 4096,
     record_every: int | None = None,
+    record_paths: int = 200,
     success_threshold: float = 0.25,
+    max_error_threshold: float | None = None,
+    saturation_threshold: float = 0.05,
     ground_margin: float = 0.02,
+    airborne_clearance: float = 0.1,
     progress: bool = True,
     shard: bool = True,
+    unroll: int = 1,
 ) -> MonteCarloResult:
-    """Fly all worlds and summarise. ``record_every`` keeps positions for spaghetti plots."""
-    record = record_every is not None
-    _, out = batch.rollout(
-        engine, model, backends, worlds, num_steps, chunk_size=chunk_size, shard=shard,
-        progress=progress, record_states=record, record_statistics=False,
-        record_every=record_every or 1,
-    )
-    o = jax.device_get(out.outcome)
-    landing = float(getattr(getattr(engine, "scene", None), "landing_height", 0.0))
-    start_z = np.asarray(worlds.state.position)[:, 2]
-    airborne = start_z > landing + ground_margin
-    outcome = {k: np.asarray(getattr(o, k)) for k in
-               ("rms_position_error", "max_position_error", "final_position_error", "min_altitude",
-                "saturation_fraction", "diverged")}
-    outcome["hit_ground"] = airborne & (outcome["min_altitude"] <= landing + ground_margin) & ~outcome["diverged"]
-    positions = time = None
+    """Fly every world, flag each one and summarise.
+
+    Parameters
+    ----------
+    chunk_size: worlds per compiled call (the last chunk is padded); None flies all at once.
+    record_every, record_paths: keep the position every ``record_every`` steps for the first
+        ``record_paths`` worlds (for :func:`plot`'s spaghetti plot); None records nothing.
+    success_threshold, max_error_threshold, saturation_threshold: see :func:`summarize`.
+    ground_margin, airborne_clearance: the ``hit_ground`` rule (module docstring).
+    progress: a tqdm progress bar over the worlds (one update per chunk; the first includes the
+        compile).
+    shard: split each chunk over all of ``jax.devices()`` (no effect with one device).
+    unroll: ``lax.scan`` unroll of the time loop.
+    """
+    backends = tuple(backends)
+    n = worlds.size
+    if n < 1:
+        raise ValueError("worlds is empty")
+    if int(num_steps) < 1:
+        raise ValueError(f"num_steps must be at least 1; got {num_steps}")
+    num_steps = int(num_steps)
+    if record_every is not None and not (1 <= int(record_every) <= num_steps):
+        raise ValueError(f"record_every must be between 1 and num_steps ({num_steps}); got {record_every}")
+    if record_paths < 0:
+        raise ValueError(f"record_paths must be >= 0; got {record_paths}")
+    if not success_threshold > 0:
+        raise ValueError(f"success_threshold must be positive; got {success_threshold}")
+    scene = getattr(engine, "scene", None)
+    landing = float(getattr(scene, "landing_height", 0.0))
+    has_ground = bool(getattr(scene, "ground", False))
+    record = record_every is not None and record_paths > 0
+    options = (("airborne_clearance", float(airborne_clearance)), ("ground_height", landing),
+               ("ground_margin", float(ground_margin)), ("record_every", int(record_every) if record else 0),
+               ("unroll", int(unroll)))
+    fn = _compiled(engine, backends, num_steps, options)
+
+    devices = len(jax.devices()) if shard else 1
+    chunk = n if chunk_size is None else int(chunk_size)
+    if chunk < 1:
+        raise ValueError(f"chunk_size must be positive; got {chunk_size}")
+    chunk = math.ceil(min(chunk, n) / devices) * devices
+    mesh = batch._mesh() if devices > 1 else None
+    if mesh is not None:
+        model = batch._replicate(model, mesh)
+
+    bar = None
+    if progress:
+        from tqdm.auto import tqdm
+
+        bar = tqdm(total=n, desc="worlds", unit="world", unit_scale=True)
+    outs, paths = [], []
+    try:
+        for start in range(0, n, chunk):
+            idx = np.minimum(np.arange(start, start + chunk), n - 1)  # pad with copies of the last world
+            part = jax.tree_util.tree_map(lambda x: jnp.asarray(x)[idx], worlds)
+            if mesh is not None:
+                part = batch._place(part, mesh)
+            o, pos = fn(model, part)
+            keep = min(chunk, n - start)
+            outs.append({k: np.asarray(jax.device_get(v))[:keep] for k, v in o.items()})
+            if record and start < record_paths:
+                paths.append(np.asarray(jax.device_get(pos))[:min(keep, record_paths - start)])
+            if bar is not None:
+                bar.update(keep)
+    finally:
+        if bar is not None:
+            bar.close()
+    outcome = {k: np.concatenate([o[k] for o in outs]) for k in outs[0]}
+    reasons = invalid_worlds(worlds, landing if has_ground else None)
+    outcome["invalid"] = np.any(np.stack(list(reasons.values())), axis=0)
+    for k in ("diverged", "hit_ground"):
+        outcome[k] = outcome[k].astype(bool)
+    f = flags(outcome, success_threshold, max_error_threshold, saturation_threshold)
+    outcome.update(f)
+    # a diverged world's metrics mean nothing: NaN, so that no average can take them in silently
+    for k in METRICS:
+        outcome[k] = np.where(f["diverged"], np.nan, outcome[k].astype(float))
+    summary = summarize(outcome, success_threshold, max_error_threshold, saturation_threshold)
+    summary["invalid_reasons"] = {k: int(v.sum()) for k, v in reasons.items() if v.any()}
+    positions = time = path_index = None
     if record:
-        positions = np.asarray(out.states.position)
-        time = (np.arange(positions.shape[1]) + 1) * record_every * float(np.asarray(model.dt))
-    return MonteCarloResult(outcome=outcome, summary=summarize(outcome, success_threshold),
-                            positions=positions, time=time)
+        positions = np.concatenate(paths, axis=0)
+        dt = float(np.asarray(model.dt))
+        time = (np.arange(positions.shape[1]) + 1) * int(record_every) * dt
+        path_index = np.arange(positions.shape[0])
+    info = {"num_steps": num_steps, "dt": float(np.asarray(model.dt)), "engine": type(engine).__name__,
+            "scene": repr(scene), "chunk_size": chunk}
+    return MonteCarloResult(outcome=outcome, summary=summary, parameters=world_parameters(worlds),
+                            positions=positions, time=time, path_index=path_index, info=info)
+
+
+def format_summary(summary: Mapping[str, Any]) -> str:
+    """A plain-text table of a summary (counts, rates and the error percentiles)."""
+    s = summary
+    lines = [
+        f"worlds {s['worlds']}  valid {s['valid']}  invalid {s['invalid']}  evaluated {s['evaluated']}",
+        f"success     {s['success']:>7d}  ({100 * s['success_rate']:.2f} % of valid; RMS error < "
+        f"{s['success_threshold_m']:g} m" + (f", max < {s['max_error_threshold_m']:g} m" if s.get("max_error_threshold_m") else "") + ")",
+        f"diverged    {s['diverged']:>7d}  ({100 * s['diverged_rate']:.2f} %)",
+        f"hit ground  {s['hit_ground']:>7d}  ({100 * s['hit_ground_rate']:.2f} %)",
+        f"saturated   {s['saturated']:>7d}  ({100 * s['saturated_rate']:.2f} %; > {100 * s['saturation_threshold']:g} % of steps)",
+    ]
+    if s.get("invalid_reasons"):
+        lines.append("invalid: " + ", ".join(f"{k} {v}" for k, v in s["invalid_reasons"].items()))
+    cols = ("mean", "p5", "p25", "p50", "p75", "p95", "p99", "max")
+    lines.append("")
+    lines.append(f"{'metric':<24}" + "".join(f"{c:>9}" for c in cols))
+    for key in METRICS:
+        if key in s:
+            lines.append(f"{key:<24}" + "".join(f"{s[key][c]:>9.4f}" for c in cols))
+    return "\n".join(lines)
 
 
 def plot(result: MonteCarloResult, path: str | os.PathLike, reference: np.ndarray | None = None,
          max_paths: int = 200) -> str:
-    """Histogram of RMS errors and a spaghetti plot of the recorded paths (top view and altitude)."""
-    import matplotlib
+    """Error histograms and a spaghetti plot of the recorded paths; see
+    :func:`quadjax.plotting.plot_monte_carlo`."""
+    from quadjax.plotting import plot_monte_carlo
 
-    matplotlib.use("Agg", force=False)
-    import matplotlib.pyplot as plt
-
-    o, s = result.outcome, result.summary
-    ok = ~np.asarray(o["diverged"], bool)
-    fig, axes = plt.subplots(1, 3 if result.positions is not None else 1, figsize=(15, 4.5), squeeze=False)
-    ax = axes[0, 0]
-    rms = np.asarray(o["rms_position_error"])[ok]
-    ax.hist(rms, bins=50, color="tab:blue", alpha=0.8)
-    for p, style in (("p50", "-"), ("p95", "--")):
-        ax.axvline(s["rms_position_error"][p], color="k", ls=style, label=f"{p} {s['rms_position_error'][p]:.3f} m")
-    ax.set_xlabel("RMS position error [m]")
-    ax.set_ylabel("worlds")
-    ax.set_title(f"{s['worlds']} worlds, success {100 * s['success_rate']:.1f} %, diverged {s['diverged']}")
-    ax.legend()
-    if result.positions is not None:
-        idx = np.flatnonzero(ok)[:max_paths]
-        P = result.positions[idx]
-        for k in range(P.shape[0]):
-            axes[0, 1].plot(P[k, :, 0], P[k, :, 1], lw=0.5, alpha=0.3, color="tab:blue")
-            axes[0, 2].plot(result.time, P[k, :, 2], lw=0.5, alpha=0.3, color="tab:blue")
-        if reference is not None:
-            axes[0, 1].plot(reference[:, 1], reference[:, 2], "k--", lw=1.5, label="reference")
-            axes[0, 2].plot(reference[:, 0], reference[:, 3], "k--", lw=1.5, label="reference")
-            axes[0, 1].legend()
-        axes[0, 1].set_xlabel("x [m]")
-        axes[0, 1].set_ylabel("y [m]")
-        axes[0, 1].set_title(f"paths (first {len(idx)} worlds)")
-        axes[0, 1].axis("equal")
-        axes[0, 2].set_xlabel("time [s]")
-        axes[0, 2].set_ylabel("z [m]")
-    fig.tight_layout()
-    path = os.fspath(path)
-    if os.path.dirname(path):
-        os.makedirs(os.path.dirname(path), exist_ok=True)
-    fig.savefig(path, dpi=100)
-    plt.close(fig)
-    return path
+    return plot_monte_carlo(result, path, reference=reference, max_paths=max_paths)

@@ -107,3 +107,75 @@ def plot_vehicles(stats: list, path: str | os.PathLike, labels: list[str] | None
     fig.savefig(path, dpi=110)
     plt.close(fig)
     return os.fspath(path)
+
+
+def plot_monte_carlo(result, path: str | os.PathLike, reference: np.ndarray | None = None,
+                     max_paths: int = 200, title: str | None = None) -> str:
+    """A Monte Carlo sweep: histograms of the RMS and max position errors, and a spaghetti plot.
+
+    ``result`` is a :class:`quadjax.montecarlo.MonteCarloResult`. Histograms cover the evaluated
+    worlds (valid, not diverged); the spaghetti plot (top view and altitude against time) draws
+    up to ``max_paths`` recorded paths, successful ones in blue and failed ones in red.
+    ``reference`` is a trajectory table with columns ``t, x, y, z, ...``
+    (:meth:`quadjax.Trajectory.to_numpy`), drawn dashed.
+    """
+    import matplotlib
+
+    matplotlib.use("Agg", force=False)
+    import matplotlib.pyplot as plt
+
+    o, s = result.outcome, result.summary
+    evaluated = ~np.asarray(o["diverged"], bool) & ~np.asarray(o.get("invalid", np.zeros_like(o["diverged"])), bool)
+    has_paths = result.positions is not None and len(result.positions) > 0
+    fig, axes = plt.subplots(2, 2, figsize=(13, 9)) if has_paths else plt.subplots(1, 2, figsize=(13, 4.5))
+    axes = np.atleast_2d(axes)
+    for ax, key, label in ((axes[0, 0], "rms_position_error", "RMS position error [m]"),
+                           (axes[0, 1], "max_position_error", "max position error [m]")):
+        x = np.asarray(o[key], float)[evaluated]
+        x = x[np.isfinite(x)]
+        if x.size:
+            ax.hist(x, bins=60, color="tab:blue", alpha=0.85)
+            for p, style in (("p50", "-"), ("p95", "--"), ("p99", ":")):
+                ax.axvline(s[key][p], color="k", ls=style, lw=1.2, label=f"{p} {s[key][p]:.3f} m")
+            ax.legend(loc="best")
+        ax.set_xlabel(label)
+        ax.set_ylabel("worlds")
+        ax.grid(alpha=0.3)
+    if "success_threshold_m" in s:
+        axes[0, 0].axvline(s["success_threshold_m"], color="tab:red", lw=1.2)
+    axes[0, 0].set_title(
+        f"{s['worlds']} worlds: success {100 * s['success_rate']:.1f} %, diverged {s['diverged']}, "
+        f"hit ground {s['hit_ground']}, saturated {s['saturated']}, invalid {s['invalid']}", fontsize=9)
+    if has_paths:
+        idx = np.asarray(result.path_index)[:max_paths]
+        P = np.asarray(result.positions)[:max_paths]
+        ok = np.asarray(o["success"], bool)[idx] if "success" in o else np.ones(len(idx), bool)
+        for k in np.argsort(~ok)[::-1]:  # failures drawn last, on top
+            color, alpha = ("tab:blue", 0.25) if ok[k] else ("tab:red", 0.7)
+            if not np.all(np.isfinite(P[k])):
+                continue
+            axes[1, 0].plot(P[k, :, 0], P[k, :, 1], lw=0.6, alpha=alpha, color=color)
+            axes[1, 1].plot(result.time, P[k, :, 2], lw=0.6, alpha=alpha, color=color)
+        if reference is not None:
+            ref = np.asarray(reference)
+            axes[1, 0].plot(ref[:, 1], ref[:, 2], "k--", lw=1.5, label="reference")
+            axes[1, 1].plot(ref[:, 0], ref[:, 3], "k--", lw=1.5, label="reference")
+            axes[1, 0].legend(loc="best")
+        axes[1, 0].set_xlabel("x [m]")
+        axes[1, 0].set_ylabel("y [m]")
+        axes[1, 0].set_title(f"paths of {len(idx)} worlds (red: failed, {int((~ok).sum())})")
+        axes[1, 0].axis("equal")
+        axes[1, 1].set_xlabel("time [s]")
+        axes[1, 1].set_ylabel("z [m]")
+        axes[1, 1].set_title("altitude")
+        for ax in axes[1]:
+            ax.grid(alpha=0.3)
+    if title:
+        fig.suptitle(title)
+    fig.tight_layout()
+    directory = os.path.dirname(os.fspath(path))
+    if directory:
+        os.makedirs(directory, exist_ok=True)
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+    return os.fspath(path)

@@ -20,6 +20,10 @@ import numpy as np
 from quadjax.vehicle import GRAVITY, Vehicle
 
 INTEGRATORS = ("Euler", "implicitfast", "RK4")
+SOLVERS = ("Newton", "CG")
+CONTACTS = ("auto", "pairs")
+JACOBIANS = ("auto", "dense", "sparse")
+CONES = ("pyramidal", "elliptic")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -33,8 +37,17 @@ class Scene:
     room_height: wall height (m).
     integrator: MuJoCo integrator, one of ``"Euler"`` (default, semi-implicit), ``"implicitfast"``,
         ``"RK4"``.
-    solver_iterations, ls_iterations: MuJoCo constraint solver iterations (only matter with
-        contacts).
+    solver_iterations, ls_iterations: MuJoCo constraint solver iterations and line-search
+        iterations (only matter with contacts).
+    solver: constraint solver, ``"Newton"`` or ``"CG"``.
+    eulerdamp: MuJoCo's implicit joint damping in the Euler integrator (the vehicle has no joint
+        damping, so it only costs time; off by default).
+    contact: ``"auto"``: contacts from contype/conaffinity bits (world geoms 1/1, see
+        :func:`vehicle_body_xml`); ``"pairs"``: every geom has contype = conaffinity = 0 and the
+        scene lists explicit ``<pair>`` elements (ground and walls with each vehicle, vehicles with
+        each other if ``vehicle_contacts``).
+    jacobian: constraint Jacobian layout, ``"auto"``, ``"dense"`` or ``"sparse"``.
+    cone: friction cone, ``"pyramidal"`` or ``"elliptic"``.
     landing_height: distance from the body origin down to the bottom of the collision box (m).
     gravity: magnitude of gravity (m/s^2), along world -z.
     vehicle_contacts: in a scene with several vehicles, whether they collide with each other
@@ -51,10 +64,23 @@ class Scene:
     landing_height: float = 0.07
     gravity: float = GRAVITY
     vehicle_contacts: bool = True
+    solver: str = "Newton"
+    eulerdamp: bool = False
+    contact: str = "auto"
+    jacobian: str = "auto"
+    cone: str = "pyramidal"
 
     def __post_init__(self):
         if self.integrator not in INTEGRATORS:
             raise ValueError(f"unknown integrator {self.integrator!r}; choose one of {INTEGRATORS}")
+        for name, allowed in (("solver", SOLVERS), ("contact", CONTACTS), ("jacobian", JACOBIANS),
+                              ("cone", CONES)):
+            if getattr(self, name) not in allowed:
+                raise ValueError(f"unknown {name} {getattr(self, name)!r}; choose one of {allowed}")
+        for name in ("solver_iterations", "ls_iterations"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < 1:
+                raise ValueError(f"{name} must be a positive integer; got {v!r}")
         if self.room is not None and self.room <= 0:
             raise ValueError(f"room half-extent must be positive; got {self.room}")
         if self.landing_height <= 0:
@@ -66,15 +92,20 @@ def _fmt(values) -> str:
 
 
 def vehicle_body_xml(vehicle: Vehicle, name: str = "vehicle", pos=(0.0, 0.0, 1.0),
-                     landing_height: float = 0.07, collide_with_vehicles: bool = True) -> str:
+                     landing_height: float = 0.07, collide_with_vehicles: bool = True,
+                     explicit_pairs: bool = False) -> str:
     """The ``<body>`` element of one vehicle (free joint, exact inertia, massless geoms).
 
     Collision bits: the world's geoms have contype = conaffinity = 1. A vehicle that collides with
     other vehicles uses 1/1 too; one that does not uses contype 2, conaffinity 1, which still
     touches the world (2 & 1 fails but world contype 1 & vehicle conaffinity 1 holds) and never
-    another such vehicle.
+    another such vehicle. With ``explicit_pairs`` the box has contype = conaffinity = 0: it only
+    collides through the scene's ``<pair>`` elements.
     """
     contype = 1 if collide_with_vehicles else 2
+    conaffinity = 1
+    if explicit_pairs:
+        contype = conaffinity = 0
     r = np.asarray(vehicle.rotor_positions, dtype=float)
     span = max(float(np.max(np.abs(r[:, :2]))), 0.05)
     half = 0.5 * landing_height
@@ -87,7 +118,7 @@ def vehicle_body_xml(vehicle: Vehicle, name: str = "vehicle", pos=(0.0, 0.0, 1.0
       <freejoint name="{name}_root"/>
       <inertial pos="0 0 0" mass="{float(vehicle.mass):.10g}" diaginertia="{_fmt(vehicle.inertia)}"/>
       <geom name="{name}_frame" type="box" size="{0.6 * span:.6g} {0.6 * span:.6g} {half:.6g}"
-            pos="0 0 {-half:.6g}" mass="0" contype="{contype}" conaffinity="1" rgba="0.1 0.3 0.8 1"/>
+            pos="0 0 {-half:.6g}" mass="0" contype="{contype}" conaffinity="{conaffinity}" rgba="0.1 0.3 0.8 1"/>
 {rotors}
     </body>"""
 
@@ -102,8 +133,12 @@ def build_mjcf(vehicle: Vehicle | Sequence[Vehicle], scene: Scene = Scene(), dt:
     if not dt > 0:
         raise ValueError(f"dt must be positive; got {dt}")
     world = []
+    pairs = scene.contact == "pairs"
+    bits = ' contype="0" conaffinity="0"' if pairs else ""
+    static_geoms = []
     if scene.ground:
-        world.append('    <geom name="ground" type="plane" size="0 0 0.05" rgba="0.3 0.5 0.8 1"/>')
+        world.append(f'    <geom name="ground" type="plane" size="0 0 0.05"{bits} rgba="0.3 0.5 0.8 1"/>')
+        static_geoms.append("ground")
     if scene.room is not None:
         L, H, (cx, cy) = scene.room, scene.room_height, scene.room_center
         t = 0.05
@@ -113,22 +148,33 @@ def build_mjcf(vehicle: Vehicle | Sequence[Vehicle], scene: Scene = Scene(), dt:
         ):
             world.append(
                 f'    <geom name="wall{i}" type="box" pos="{px:.6g} {py:.6g} {H / 2:.6g}" '
-                f'size="{sx:.6g} {sy:.6g} {H / 2:.6g}" rgba="0.8 0.8 0.8 0.3"/>'
+                f'size="{sx:.6g} {sy:.6g} {H / 2:.6g}"{bits} rgba="0.8 0.8 0.8 0.3"/>'
             )
+            static_geoms.append(f"wall{i}")
     vehicles = [vehicle] if isinstance(vehicle, Vehicle) else list(vehicle)
     names = vehicle_names(None if isinstance(vehicle, Vehicle) else len(vehicles))
     for k, (v, name) in enumerate(zip(vehicles, names)):
         world.append(vehicle_body_xml(v, name, pos=(0.0, 2.0 * k, 1.0), landing_height=scene.landing_height,
-                                      collide_with_vehicles=scene.vehicle_contacts))
+                                      collide_with_vehicles=scene.vehicle_contacts, explicit_pairs=pairs))
     body = "\n".join(world)
+    contact = ""
+    if pairs:
+        frames = [f"{name}_frame" for name in names]
+        pair_list = [(g, f) for f in frames for g in static_geoms]
+        if scene.vehicle_contacts:
+            pair_list += [(a, b) for i, a in enumerate(frames) for b in frames[i + 1:]]
+        if pair_list:
+            contact = "  <contact>\n" + "\n".join(
+                f'    <pair geom1="{a}" geom2="{b}"/>' for a, b in pair_list) + "\n  </contact>\n"
+    flags = "" if scene.eulerdamp else '\n    <flag eulerdamp="disable"/>\n  '
+    option_close = f">{flags}</option>" if flags else "/>"
     return f"""<mujoco model="quadjax">
   <compiler angle="radian" inertiafromgeom="false" autolimits="true"/>
   <option timestep="{dt:.10g}" gravity="0 0 {-scene.gravity:.10g}" integrator="{scene.integrator}"
-          iterations="{scene.solver_iterations}" ls_iterations="{scene.ls_iterations}">
-    <flag eulerdamp="disable"/>
-  </option>
+          solver="{scene.solver}" iterations="{scene.solver_iterations}" ls_iterations="{scene.ls_iterations}"
+          jacobian="{scene.jacobian}" cone="{scene.cone}"{option_close}
   <worldbody>
 {body}
   </worldbody>
-</mujoco>
+{contact}</mujoco>
 """
