@@ -30,6 +30,19 @@ angular velocity ``qvel[3:6]`` is in the body frame (FLU), its linear velocity i
 
 Rotor lag: with time constant ``tau > 0`` the rotor speed follows the command through the exact
 discretisation of ``d omega / dt = (omega_ref - omega) / tau``; ``tau = 0`` is instantaneous.
+
+Gradients through contacts (``MjxEngine(solver_loop=...)``)
+--------------------------------------------------------------
+MJX's constraint solver iterates in a ``lax.while_loop``, which reverse-mode ``jax.grad`` cannot
+differentiate, so with a ground plane (or walls) ``grad`` through ``mjx.step`` fails. Setting
+``opt.iterations = 1`` makes MJX skip the loop, but one Newton step from the warm start is not
+converged: in float32 a vehicle resting on the ground gets a spurious kick and NaN gradients.
+``solver_loop="scan"`` (the default) runs the *same* solver iteration under the *same* stopping
+test in a ``lax.scan`` of ``opt.iterations`` steps whose body is a ``lax.cond`` (MJX's own
+``_while_loop_scan``, already used for its line search): the forward values are those of MJX's
+while loop, and reverse mode works. ``solver_loop="while"`` calls ``mjx.step`` unchanged
+(forward mode only through contacts). Without constraint rows (no ground, no walls) both are
+``mjx.step``. See ``docs/gradients.md``.
 """
 
 from __future__ import annotations
@@ -69,6 +82,173 @@ class Engine(Protocol):
     def with_vehicle(self, model: Any, vehicle: Vehicle) -> Any: ...
 
     def read_state(self, model: Any, pstate: Any) -> State: ...
+
+
+# ------------------------------------------------------------------ differentiable MJX step
+#: How :class:`MjxEngine` runs MJX's constraint solver loop (see the module docstring).
+SOLVER_LOOPS = ("auto", "scan", "while")
+
+
+def _mjx_internals():
+    # MJX's building blocks of mjx.step (mujoco-mjx 3.17; the package pins that release line).
+    from mujoco.mjx._src import forward as mjx_forward
+    from mujoco.mjx._src import scan as mjx_scan
+    from mujoco.mjx._src import sensor as mjx_sensor
+    from mujoco.mjx._src import solver as mjx_solver
+    from mujoco.mjx._src.types import DisableBit, IntegratorType, SolverType
+
+    return mjx_forward, mjx_scan, mjx_sensor, mjx_solver, DisableBit, IntegratorType, SolverType
+
+
+def _solve_scan(m: mjx.Model, d: mjx.Data) -> mjx.Data:
+    """MJX's constraint solve with the outer ``while_loop`` replaced by a fixed-length scan.
+
+    Same warm start, iteration (line search, constraint and gradient update, Newton or
+    Polak-Ribiere CG direction) and stopping test (``iterations``, ``tolerance`` on the rescaled
+    improvement and gradient) as ``mujoco.mjx._src.solver.solve``; iterations after the test
+    passes are no-ops of a ``lax.cond``, so the result equals MJX's, and reverse mode works.
+    """
+    _, _, _, S, DisableBit, _, SolverType = _mjx_internals()
+
+    def cond(ctx):
+        improvement = S._rescale(m, d, ctx.prev_cost - ctx.cost)
+        gradient = S._rescale(m, d, S.math.norm(ctx.grad))
+        done = ctx.solver_niter >= m.opt.iterations
+        done |= improvement < m.opt.tolerance
+        done |= gradient < m.opt.tolerance
+        return ~done
+
+    def body(ctx):
+        ctx = S._linesearch(m, d, ctx)
+        prev_grad, prev_mgrad = ctx.grad, ctx.Mgrad
+        ctx = S._update_constraint(m, d, ctx)
+        ctx = S._update_gradient(m, d, ctx)
+        if m.opt.solver == SolverType.NEWTON:
+            search = -ctx.Mgrad
+        else:  # Polak-Ribiere conjugate gradient
+            beta = jnp.dot(ctx.grad, ctx.Mgrad - prev_mgrad)
+            beta = beta / jnp.maximum(mujoco.mjMINVAL, jnp.dot(prev_grad, prev_mgrad))
+            search = -ctx.Mgrad + jnp.maximum(0, beta) * ctx.search
+        return ctx.replace(search=search, solver_niter=ctx.solver_niter + 1)
+
+    qacc = d.qacc_smooth
+    if not m.opt.disableflags & DisableBit.WARMSTART:
+        warm = S.Context.create(m, d.replace(qacc=d.qacc_warmstart), grad=False)
+        smooth = S.Context.create(m, d.replace(qacc=d.qacc_smooth), grad=False)
+        qacc = jnp.where(warm.cost < smooth.cost, d.qacc_warmstart, d.qacc_smooth)
+    d = d.replace(qacc=qacc)
+    ctx = S.Context.create(m, d)
+    ctx = S._while_loop_scan(cond, body, ctx, m.opt.iterations)
+    return d.tree_replace({
+        "qfrc_constraint": ctx.qfrc_constraint,
+        "qacc": ctx.qacc,
+        "_impl.efc_force": ctx.efc_force,
+    })
+
+
+def _forward_scan(m: mjx.Model, d: mjx.Data) -> mjx.Data:
+    """``mjx.forward`` with :func:`_solve_scan` as the constraint solver."""
+    F, _, sensor, _, _, _, _ = _mjx_internals()
+    d = F.fwd_position(m, d)
+    d = sensor.sensor_pos(m, d)
+    d = F.fwd_velocity(m, d)
+    d = sensor.sensor_vel(m, d)
+    d = F.fwd_actuation(m, d)
+    d = F.fwd_acceleration(m, d)
+    if d._impl.efc_J.size == 0:
+        return d.replace(qacc=d.qacc_smooth)
+    d = _solve_scan(m, d)
+    return sensor.sensor_acc(m, d)
+
+
+def _rk4_scan(m: mjx.Model, d: mjx.Data) -> mjx.Data:
+    """``mjx.rungekutta4`` with :func:`_forward_scan` for the intermediate stages."""
+    F, scan, _, _, _, _, _ = _mjx_internals()
+    a_mat, b_vec = F._RK4_A, F._RK4_B
+    c_vec = np.tril(a_mat).sum(axis=0)
+    d0 = d
+    times = d.time + c_vec * m.opt.timestep
+    qvel, qacc, act_dot = (b_vec[0] * d.qvel, b_vec[0] * d.qacc, b_vec[0] * d.act_dot)
+
+    def integrate(*args):
+        return F._integrate_pos(*args, dt=m.opt.timestep)
+
+    def stage(carry, x):
+        qvel, qacc, act_dot, kqvel, d = carry
+        a, b, t = x
+        kqpos = scan.flat(m, integrate, "jqv", "q", m.jnt_type, d0.qpos, a * kqvel)
+        kact = d0.act + a * d.act_dot * m.opt.timestep
+        kqvel = d0.qvel + a * d.qacc * m.opt.timestep
+        d = _forward_scan(m, d.replace(qpos=kqpos, qvel=kqvel, act=kact, time=t))
+        return (qvel + b * kqvel, qacc + b * d.qacc, act_dot + b * d.act_dot, kqvel, d), None
+
+    table = jnp.asarray(np.vstack([np.diag(a_mat), b_vec[1:4], np.zeros(3)]).T)
+    table = table.at[:, 2].set(times)
+    (qvel, qacc, act_dot, _, d1), _ = jax.lax.scan(stage, (qvel, qacc, act_dot, d.qvel, d), table)
+    d = d1.replace(qpos=d0.qpos, qvel=d0.qvel, act=d0.act, time=d0.time)
+    return F._advance(m, d, act_dot, qacc, qvel)
+
+
+def _step_scan(m: mjx.Model, d: mjx.Data) -> mjx.Data:
+    F, _, _, _, _, Integrator, _ = _mjx_internals()
+    if m.opt.integrator == Integrator.RK4:
+        return _rk4_scan(m, _forward_scan(m, d))
+    d = _forward_scan(m, d)
+    if m.opt.integrator == Integrator.EULER:
+        return F.euler(m, d)
+    if m.opt.integrator == Integrator.IMPLICITFAST:
+        return F.implicit(m, d)
+    raise NotImplementedError(f"integrator {m.opt.integrator} is not supported")
+
+
+def _step_auto(m: mjx.Model, d: mjx.Data) -> mjx.Data:
+    """``mjx.step`` (while loop) for values, :func:`_step_scan` for derivatives.
+
+    A ``jax.custom_jvp`` whose primal is MJX's own step and whose JVP is that of the scan
+    version: plain forward runs keep MJX's speed (the while loop stops as soon as every world of
+    a batch has converged), and ``jvp`` / ``grad`` (JAX transposes the scan's JVP) both work. The
+    two give the same values, so the derivative is the derivative of the primal. Leaves that are
+    not JAX arrays (MJX keeps some model fields as numpy arrays for trace-time decisions) stay
+    Python constants of the closure.
+    """
+    leaves, treedef = jax.tree_util.tree_flatten((m, d))
+    dynamic = [isinstance(x, jax.Array) for x in leaves]
+    args = [x for x, dyn in zip(leaves, dynamic) if dyn]
+
+    def rebuild(values):
+        it = iter(values)
+        full = [next(it) if dyn else x for x, dyn in zip(leaves, dynamic)]
+        return jax.tree_util.tree_unflatten(treedef, full)
+
+    out_tree = jax.tree_util.tree_structure(d)  # a step returns data of the same structure
+
+    @jax.custom_jvp
+    def step(*values):
+        return jax.tree_util.tree_leaves(mjx.step(*rebuild(values)))
+
+    @step.defjvp
+    def step_jvp(primals, tangents):
+        return jax.jvp(lambda *v: jax.tree_util.tree_leaves(_step_scan(*rebuild(v))), primals, tangents)
+
+    return jax.tree_util.tree_unflatten(out_tree, step(*args))
+
+
+def mjx_step(m: mjx.Model, d: mjx.Data, solver_loop: str = "auto") -> mjx.Data:
+    """``mjx.step``, with the constraint solver loop chosen by ``solver_loop``.
+
+    ``"while"`` is ``mjx.step`` itself (values and forward-mode derivatives only through
+    contacts). ``"scan"`` (:func:`_solve_scan`) gives the same values and supports reverse mode;
+    it composes MJX's own stage functions (Euler, implicitfast and RK4 integrators) around that
+    solver. ``"auto"`` computes values with ``"while"`` and derivatives with ``"scan"``
+    (:func:`_step_auto`). Without constraint rows all three are ``mjx.step``.
+    """
+    if solver_loop not in SOLVER_LOOPS:
+        raise ValueError(f"unknown solver_loop {solver_loop!r}; choose one of {SOLVER_LOOPS}")
+    if solver_loop == "while" or d._impl.efc_J.size == 0:  # no constraint rows: no solver loop
+        return mjx.step(m, d)
+    if solver_loop == "scan":
+        return _step_scan(m, d)
+    return _step_auto(m, d)
 
 
 def rotor_lag(vehicle: Vehicle, omega: Array, omega_ref: Array, dt: Array) -> Array:
@@ -138,6 +318,14 @@ class MjxEngine:
     """
 
     scene: Scene = Scene()
+    solver_loop: str = "auto"
+
+    def __post_init__(self):
+        if self.solver_loop not in SOLVER_LOOPS:
+            raise ValueError(
+                f"unknown solver_loop {self.solver_loop!r}; choose one of {SOLVER_LOOPS} "
+                "(\"scan\" supports reverse-mode gradients through contacts)"
+            )
 
     # ------------------------------------------------------------------------------ build
     def build(self, vehicle: Vehicle | Sequence[Vehicle], dt: float = 1.0 / 250.0) -> MjxModel:
@@ -226,7 +414,7 @@ class MjxEngine:
             [jnp.einsum("nij,nj->ni", R, force_b), jnp.einsum("nij,nj->ni", R, torque_b)], axis=-1)
         ids = np.asarray(model.body_ids)
         data = data.replace(xfrc_applied=data.xfrc_applied.at[ids].set(wrench.astype(data.xfrc_applied.dtype)))
-        data = mjx.step(model.mjx_model, data)
+        data = mjx_step(model.mjx_model, data, self.solver_loop)
         acc = (data.qvel.reshape(n, 6)[:, 0:3] - v_world) / dt
         squeeze = (lambda x: x) if model.multi else (lambda x: x[0])
         return MjxState(
