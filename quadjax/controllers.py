@@ -89,11 +89,14 @@ class ControllerModel:
     allocation: Allocation
 
     @classmethod
-    def from_vehicle(cls, vehicle: Vehicle, gravity: float = GRAVITY, mass: float | None = None):
+    def from_vehicle(cls, vehicle: Vehicle, gravity: float = GRAVITY, mass: float | None = None,
+                     saturation: str = "exact", sharpness: float = 100.0):
+        """The controller's model of ``vehicle``; ``saturation`` / ``sharpness`` choose the
+        allocation's saturation rule (:class:`quadjax.Allocation`: ``"exact"`` or ``"smooth"``)."""
         m = vehicle.mass if mass is None else jnp.asarray(mass, jnp.asarray(vehicle.mass).dtype)
         return cls(
             mass=m, gravity=jnp.asarray(gravity, jnp.asarray(m).dtype),
-            allocation=Allocation.from_vehicle(vehicle),
+            allocation=Allocation.from_vehicle(vehicle, saturation, sharpness),
         )
 
 
@@ -134,7 +137,10 @@ class ControlOutput(NamedTuple):
 
 # ------------------------------------------------------------------------------ the law
 def _normalize(v: Array, eps: float = 1e-12) -> Array:
-    # v / |v|, finite (and with a finite gradient) at v = 0
+    """``v / max(|v|, eps)``: exactly ``v / |v|`` for ``|v| >= eps``, finite value and gradient at
+    ``v = 0`` (the ``maximum`` picks the constant there, so ``sqrt`` never sees 0 and the result
+    and its gradient are 0 at ``v = 0``). In float32 ``eps**2 = 1e-24`` is still a normal number.
+    """
     return v / jnp.sqrt(jnp.maximum(jnp.sum(v * v), eps * eps))
 
 
@@ -148,8 +154,10 @@ def geometric_control(
     ``e_R = 1/2 vee(R_d^T R - R^T R_d)``; ``w_des`` from the jerk reference (Mellinger eq. 7) and
     ``yaw_rate_ref``; ``tau = -Kr e_R - Kw (w - w_des)``.
 
-    Degenerate points are handled without NaN: zero-length vectors normalise to zero, and the
-    ``m / u1`` factor of ``w_des`` is taken as 0 when ``|u1| < 1e-6`` N.
+    Degenerate points are handled without NaN, in value and gradient: zero-length vectors
+    normalise to zero (:func:`_normalize`), the ``m / u1`` factor of ``w_des`` is taken as 0 when
+    ``|u1| < 1e-6`` N (both branches of the ``where`` stay finite), and the attitude quaternion is
+    normalised by ``quadjax.rotations`` (a unit quaternion is never near zero).
     """
     R = rotations.quat_xyzw_to_matrix(state.attitude)
     p, v, w = state.position, state.linear_velocity, state.angular_velocity
@@ -199,6 +207,8 @@ def NonlinearController(
     mass: float | None = None,
     gravity: float = GRAVITY,
     trajectory_file: str | os.PathLike | None = None,
+    saturation: str = "exact",
+    saturation_sharpness: float = 100.0,
 ) -> Backend:
     """Pegasus' tutorial controller as a pure backend.
 
@@ -231,11 +241,14 @@ def NonlinearController(
     elif trajectory is not None and not isinstance(trajectory, Trajectory):
         raise TypeError(f"trajectory must be a CSV path, a Trajectory or None; got {type(trajectory)}")
     gains0 = Gains.create(Kp=Kp, Kd=Kd, Ki=Ki, Kr=Kr, Kw=Kw)
+    Allocation(pinv=None, max_rotor_speed=None, saturation=saturation,
+               sharpness=saturation_sharpness)  # validates both (clear error now, not at init)
     builtin = trajectory is None
 
     def init(vehicle: Vehicle) -> NonlinearControllerState:
         dtype = jnp.asarray(vehicle.mass).dtype
-        ctrl_model = ControllerModel.from_vehicle(model if model is not None else vehicle, gravity, mass)
+        ctrl_model = ControllerModel.from_vehicle(model if model is not None else vehicle, gravity, mass,
+                                                  saturation, saturation_sharpness)
         z3 = jnp.zeros(3, dtype)
         traj = None if builtin else jax.tree_util.tree_map(
             lambda x: x.astype(dtype) if jnp.issubdtype(x.dtype, jnp.floating) else x, trajectory

@@ -13,6 +13,17 @@ clipped to ``[min_rotor_speed_i, max_rotor_speed_i]``::
 
 :func:`body_wrench` turns rotor speeds into the body-frame force and torque, and
 :func:`force_and_torques_to_velocities` inverts it (Pegasus' allocation).
+
+Non-smooth points and their gradients (chosen on purpose; see ``docs/gradients.md``):
+
+* speed clipping (:func:`clip_rotor_speeds`): gradient 1 inside the closed range
+  ``[min, max]`` (a speed exactly at a limit passes its gradient), 0 outside;
+* the allocation's ``max(omega**2, 0)``: gradient 0 for negative entries, and the square root of a
+  zero rotor speed (:func:`safe_sqrt`) has gradient 0 instead of ``inf``/NaN;
+* the ratio-preserving saturation: exact by default (the gradient of the active branch; the
+  largest-ratio rotor gets the gradient at ties, as ``jnp.max`` gives it), or an optional smooth
+  variant (``Allocation.from_vehicle(vehicle, saturation="smooth")``, :func:`allocate`) with
+  softplus / log-sum-exp corners of width ``1 / sharpness`` in units of ``omega_max**2``.
 """
 
 from __future__ import annotations
@@ -23,7 +34,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from quadjax._pytree import pytree_dataclass
+from quadjax._pytree import pytree_dataclass, static_field
 
 Array = jax.Array
 
@@ -247,9 +258,20 @@ HEXACOPTER = _hexacopter()
 
 
 # --------------------------------------------------------------------------- thrust curve
+def clip(x: Array, lo: Array, hi: Array) -> Array:
+    """``clip(x, lo, hi)`` whose gradient w.r.t. ``x`` is 1 on the closed range ``[lo, hi]``.
+
+    ``jnp.clip`` gives ``1/2`` at a value exactly on a limit (the two-sided ``max``/``min``
+    convention); here a value on the limit is "inside", so a rotor commanded exactly at its
+    maximum speed (which the saturating allocation produces) passes its gradient, and the
+    gradients w.r.t. ``lo`` / ``hi`` are 1 only strictly outside. Values equal ``jnp.clip``'s.
+    """
+    return jnp.where(x > hi, hi, jnp.where(x < lo, lo, x))
+
+
 def clip_rotor_speeds(vehicle: Vehicle, omega: Array) -> Array:
-    """Clip rotor speeds to each rotor's ``[min_rotor_speed, max_rotor_speed]``."""
-    return jnp.clip(omega, vehicle.min_rotor_speed, vehicle.max_rotor_speed)
+    """Clip rotor speeds to each rotor's ``[min_rotor_speed, max_rotor_speed]`` (see :func:`clip`)."""
+    return clip(omega, vehicle.min_rotor_speed, vehicle.max_rotor_speed)
 
 
 def rotor_thrusts(vehicle: Vehicle, omega: Array) -> Array:
@@ -295,16 +317,37 @@ def allocation_matrix(vehicle: Vehicle) -> Array:
     )
 
 
+#: Saturation modes of :func:`allocate`.
+SATURATION_MODES = ("exact", "smooth")
+
+
 @pytree_dataclass
 class Allocation:
-    """Precomputed allocation: ``pinv(A)`` (n x 4) and the per-rotor speed limits."""
+    """Precomputed allocation: ``pinv(A)`` (n x 4) and the per-rotor speed limits.
+
+    ``saturation`` (static) is ``"exact"`` (Pegasus' rule, the default) or ``"smooth"`` (a
+    differentiable everywhere approximation, see :func:`allocate`); ``sharpness`` (static) sets
+    the smooth variant's corner width, ``1 / sharpness`` in units of ``max_rotor_speed**2``.
+    """
 
     pinv: Array
     max_rotor_speed: Array
+    saturation: str = static_field(default="exact")
+    sharpness: float = static_field(default=100.0)
+
+    def __post_init__(self):
+        if self.saturation not in SATURATION_MODES:
+            raise ValueError(
+                f"unknown saturation {self.saturation!r}; choose one of {SATURATION_MODES}"
+            )
+        if not (isinstance(self.sharpness, (int, float)) and np.isfinite(self.sharpness)
+                and self.sharpness > 0):
+            raise ValueError(f"sharpness must be a positive number; got {self.sharpness!r}")
 
     @classmethod
-    def from_vehicle(cls, vehicle: Vehicle) -> "Allocation":
-        """The allocation of ``vehicle``.
+    def from_vehicle(cls, vehicle: Vehicle, saturation: str = "exact",
+                     sharpness: float = 100.0) -> "Allocation":
+        """The allocation of ``vehicle`` (``saturation``, ``sharpness``: see the class).
 
         For concrete (untraced) parameters the pseudo-inverse is computed in float64 numpy and
         kept exact: a float32 ``pinv`` leaves a torque imbalance of ~1e-6 N m that tips an
@@ -322,7 +365,8 @@ class Allocation:
                 pinv = jnp.asarray(pinv, jnp.asarray(vehicle.thrust_coefficient).dtype)
         else:
             pinv = jnp.linalg.pinv(allocation_matrix(vehicle))
-        return cls(pinv=pinv, max_rotor_speed=vehicle.max_rotor_speed)
+        return cls(pinv=pinv, max_rotor_speed=vehicle.max_rotor_speed, saturation=saturation,
+                   sharpness=float(sharpness))
 
 
 def _as_float64(x: Any) -> np.ndarray:
@@ -330,9 +374,23 @@ def _as_float64(x: Any) -> np.ndarray:
 
 
 def safe_sqrt(x: Array) -> Array:
-    """``sqrt(max(x, 0))`` whose gradient is 0 (not inf or NaN) at and below zero."""
+    """``sqrt(max(x, 0))`` whose gradient is 0 (not inf or NaN) at and below zero.
+
+    The inner ``where`` keeps ``sqrt`` away from 0 so that its derivative, which reverse mode
+    evaluates on both branches, is never ``inf * 0 = NaN``.
+    """
     positive = x > 0
     return jnp.where(positive, jnp.sqrt(jnp.where(positive, x, 1.0)), 0.0)
+
+
+def safe_norm(v: Array, axis: int = -1) -> Array:
+    """Euclidean norm along ``axis`` with gradient 0 (not NaN) at ``v = 0``."""
+    return safe_sqrt(jnp.sum(v * v, axis=axis))
+
+
+def softplus(x: Array, sharpness: float) -> Array:
+    """``log(1 + exp(sharpness x)) / sharpness``: a smooth ``max(x, 0)``, within ``log 2 / sharpness``."""
+    return jnp.logaddexp(sharpness * x, 0.0) / sharpness
 
 
 def allocate(allocation: Allocation, force: Array, torque: Array) -> Array:
@@ -341,9 +399,27 @@ def allocate(allocation: Allocation, force: Array, torque: Array) -> Array:
     Pegasus' rule: ``omega**2 = pinv(A) @ [F, tau]``; negative entries become 0; if any rotor
     would exceed its maximum speed, all ``omega**2`` are divided by the largest ratio
     ``omega_i**2 / max_i**2`` (this keeps the ratios between rotors); ``omega = sqrt(omega**2)``.
+
+    With ``allocation.saturation == "smooth"`` every corner is rounded, in the normalised
+    ``u_i = omega_i**2 / max_i**2``: ``max(u, 0)`` becomes ``softplus(u)``, the largest ratio a
+    log-sum-exp over rotors, and the division by ``max(ratio, 1)`` a division by
+    ``1 + softplus(ratio - 1)`` (all with ``allocation.sharpness``). The result is smooth
+    everywhere, stays ratio-preserving and below the limits, and differs from the exact rule by at
+    most about ``log(n_rotors) / sharpness`` near the corners (about 1e-6 relative at hover).
+
+    Gradients of the exact rule: see the module docstring; the ``where`` guards keep both
+    branches finite so that reverse mode never multiplies ``0 * inf``.
     """
     wrench = jnp.concatenate([jnp.reshape(force, (1,)), jnp.reshape(torque, (3,))])
-    omega_sq = jnp.maximum(allocation.pinv @ wrench, 0.0)
+    raw = allocation.pinv @ wrench
+    if allocation.saturation == "smooth":
+        k = allocation.sharpness
+        limit_sq = allocation.max_rotor_speed**2
+        u = softplus(raw / limit_sq, k)
+        ratio = jax.nn.logsumexp(k * u) / k
+        u = u / (1.0 + softplus(ratio - 1.0, k))
+        return safe_sqrt(u * limit_sq)
+    omega_sq = jnp.maximum(raw, 0.0)
     ratio = jnp.max(omega_sq / allocation.max_rotor_speed**2)
     omega_sq = jnp.where(ratio >= 1.0, omega_sq / jnp.where(ratio >= 1.0, ratio, 1.0), omega_sq)
     return safe_sqrt(omega_sq)
