@@ -24,14 +24,14 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from quadjax import rotations
+from quadjax import linalg, rotations
 from quadjax import wind as wind_process
 from quadjax._pytree import pytree_dataclass
 from quadjax.controllers import Backend, StepStatistics
 from quadjax.physics import Engine, get_engine
 from quadjax.scene import Scene
 from quadjax.state import State
-from quadjax.vehicle import IRIS, HEXACOPTER, Vehicle
+from quadjax.vehicle import IRIS, HEXACOPTER, Vehicle, safe_sqrt
 from quadjax.wind import Wind
 
 Array = jax.Array
@@ -91,9 +91,7 @@ class Rollout:
 
 
 def _finite(tree: Any) -> Array:
-    leaves = [jnp.all(jnp.isfinite(x)) for x in jax.tree_util.tree_leaves(tree)
-              if jnp.issubdtype(jnp.asarray(x).dtype, jnp.floating)]
-    return jnp.all(jnp.stack(leaves)) if leaves else jnp.asarray(True)
+    return linalg.all_finite(tree)
 
 
 def step(
@@ -180,14 +178,20 @@ def rollout(
         sim_state, acc = carry
         new_state, (state, rotor_ref) = step(engine, model, backends, sim_state)
         stats = _first_statistics(new_state.ctrl)
-        # worst vehicle when several share the scene (statistics then carry a vehicle axis)
-        err = jnp.max(jnp.linalg.norm(stats.ep, axis=-1)) if stats is not None else jnp.nan
+        # worst vehicle when several share the scene (statistics then carry a vehicle axis);
+        # written per component so the bookkeeping fuses with the step (quadjax.linalg)
+        if stats is None:
+            err = jnp.asarray(jnp.nan, dtype)
+        else:
+            ep = jnp.reshape(stats.ep, (-1, 3))
+            err2 = linalg.amax(jnp.stack([linalg.dot(ep[i], ep[i]) for i in range(ep.shape[0])]))
+            err = safe_sqrt(err2)  # |e_p|, with a finite gradient at e_p = 0
         acc = dict(
-            sq=acc["sq"] + err**2,
+            sq=acc["sq"] + (err**2 if stats is None else err2),
             max=jnp.maximum(acc["max"], err),
             last=jnp.asarray(err, acc["last"].dtype),
-            zmin=jnp.minimum(acc["zmin"], jnp.min(state.position[..., 2])),
-            sat=acc["sat"] + jnp.any(rotor_ref >= limit).astype(acc["sat"].dtype),
+            zmin=jnp.minimum(acc["zmin"], linalg.amin(state.position[..., 2])),
+            sat=acc["sat"] + linalg.any_true(rotor_ref >= limit).astype(acc["sat"].dtype),
             bad=acc["bad"] | ~_finite(state) | ~_finite(rotor_ref),
         )
         out = (
