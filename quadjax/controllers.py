@@ -24,7 +24,7 @@ from typing import Any, Callable, NamedTuple, Sequence
 import jax
 import jax.numpy as jnp
 
-from quadjax import rotations, trajectories
+from quadjax import linalg, rotations, trajectories
 from quadjax._pytree import pytree_dataclass
 from quadjax.state import State
 from quadjax.trajectories import Reference, Trajectory
@@ -141,7 +141,7 @@ def _normalize(v: Array, eps: float = 1e-12) -> Array:
     ``v = 0`` (the ``maximum`` picks the constant there, so ``sqrt`` never sees 0 and the result
     and its gradient are 0 at ``v = 0``). In float32 ``eps**2 = 1e-24`` is still a normal number.
     """
-    return v / jnp.sqrt(jnp.maximum(jnp.sum(v * v), eps * eps))
+    return linalg.normalize(v, eps)
 
 
 def geometric_control(
@@ -170,7 +170,7 @@ def geometric_control(
     F_des = -gains.Kp * ep - gains.Kd * ev - gains.Ki * integral + m * g * e3 + m * ref.a
 
     Z_B = R[:, 2]
-    u1 = jnp.dot(F_des, Z_B)
+    u1 = linalg.dot(F_des, Z_B)
 
     Z_b_des = _normalize(F_des)
     X_c_des = jnp.stack([jnp.cos(ref.yaw), jnp.sin(ref.yaw), jnp.zeros_like(ref.yaw)])
@@ -178,12 +178,14 @@ def geometric_control(
     X_b_des = jnp.cross(Y_b_des, Z_b_des)
     R_des = jnp.stack([X_b_des, Y_b_des, Z_b_des], axis=1)
 
-    e_R = 0.5 * rotations.vee(R_des.T @ R - R.T @ R_des)
+    # e_R = 1/2 vee(M - M^T) with M = R_des^T R, M[i, j] = R_des[:, i] . R[:, j]
+    M = [[linalg.dot(R_des[:, i], R[:, j]) for j in range(3)] for i in range(3)]
+    e_R = 0.5 * jnp.stack([M[2][1] - M[1][2], M[0][2] - M[2][0], M[1][0] - M[0][1]])
 
     thrust_ok = jnp.abs(u1) > 1e-6
     m_over_u1 = jnp.where(thrust_ok, m / jnp.where(thrust_ok, u1, 1.0), 0.0)
-    hw = m_over_u1 * (ref.j - jnp.dot(Z_b_des, ref.j) * Z_b_des)
-    w_des = jnp.stack([-jnp.dot(hw, Y_b_des), jnp.dot(hw, X_b_des), ref.yaw_rate * Z_b_des[2]])
+    hw = m_over_u1 * (ref.j - linalg.dot(Z_b_des, ref.j) * Z_b_des)
+    w_des = jnp.stack([-linalg.dot(hw, Y_b_des), linalg.dot(hw, X_b_des), ref.yaw_rate * Z_b_des[2]])
     e_w = w - w_des
 
     tau = -gains.Kr * e_R - gains.Kw * e_w

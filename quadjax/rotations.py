@@ -38,7 +38,7 @@ def identity_xyzw(dtype=None) -> Array:
 def quat_xyzw_to_matrix(q_xyzw: Array) -> Array:
     """Rotation matrix of a scalar-last quaternion (normalised first)."""
     q = jnp.asarray(q_xyzw)
-    q = q / jnp.linalg.norm(q)
+    q = q / jnp.sqrt(q[0] * q[0] + q[1] * q[1] + q[2] * q[2] + q[3] * q[3])  # fuses under vmap
     x, y, z, w = q[0], q[1], q[2], q[3]
     return jnp.array(
         [

@@ -34,6 +34,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from quadjax import linalg
 from quadjax._pytree import pytree_dataclass, static_field
 
 Array = jax.Array
@@ -289,13 +290,14 @@ def body_wrench(vehicle: Vehicle, omega: Array, linear_body_velocity: Array) -> 
     omega = clip_rotor_speeds(vehicle, omega)
     thrust = vehicle.thrust_coefficient * omega**2
     r = vehicle.rotor_positions
-    total = jnp.sum(thrust)
+    # sums over the rotors written per component (quadjax.linalg): they fuse under vmap
+    total = linalg.total(thrust)
     # r x (0, 0, F) = (y F, -x F, 0)
     torque = jnp.stack(
         [
-            jnp.sum(r[:, 1] * thrust),
-            -jnp.sum(r[:, 0] * thrust),
-            jnp.sum(vehicle.moment_coefficient * omega**2 * vehicle.rotor_directions),
+            linalg.total(r[:, 1] * thrust),
+            -linalg.total(r[:, 0] * thrust),
+            linalg.total(vehicle.moment_coefficient * omega**2 * vehicle.rotor_directions),
         ]
     )
     drag = -vehicle.drag * linear_body_velocity
@@ -411,7 +413,7 @@ def allocate(allocation: Allocation, force: Array, torque: Array) -> Array:
     branches finite so that reverse mode never multiplies ``0 * inf``.
     """
     wrench = jnp.concatenate([jnp.reshape(force, (1,)), jnp.reshape(torque, (3,))])
-    raw = allocation.pinv @ wrench
+    raw = linalg.matvec(allocation.pinv, wrench)  # pinv(A) @ wrench, fused under vmap
     if allocation.saturation == "smooth":
         k = allocation.sharpness
         limit_sq = allocation.max_rotor_speed**2
@@ -420,7 +422,7 @@ def allocate(allocation: Allocation, force: Array, torque: Array) -> Array:
         u = u / (1.0 + softplus(ratio - 1.0, k))
         return safe_sqrt(u * limit_sq)
     omega_sq = jnp.maximum(raw, 0.0)
-    ratio = jnp.max(omega_sq / allocation.max_rotor_speed**2)
+    ratio = linalg.amax(omega_sq / allocation.max_rotor_speed**2)
     omega_sq = jnp.where(ratio >= 1.0, omega_sq / jnp.where(ratio >= 1.0, ratio, 1.0), omega_sq)
     return safe_sqrt(omega_sq)
 
