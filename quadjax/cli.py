@@ -1,7 +1,10 @@
-"""Command line: ``quadjax fly``.
+"""Command line: ``quadjax fly`` and ``quadjax tune``.
 
     quadjax fly --trajectory trajectories/relay_90deg.csv --gains Ki=0.5,Kr=2 \\
                 --results results/run.npz --plot results/run.png
+    quadjax tune --trajectory trajectories/relay_90deg.csv --trajectory trajectories/ellipse.csv \\
+                 --samples 16 --iterations 50 --out results/gains.json
+    quadjax fly --trajectory trajectories/ellipse.csv --gains-file results/gains.json
 
 A scalar gain sets all three axes; ``Kp=10/10/12`` sets them one by one.
 """
@@ -50,6 +53,10 @@ def _fly(args: argparse.Namespace) -> int:
     import quadjax as qj
 
     gains = parse_gains(args.gains)
+    if args.gains_file:
+        from quadjax.tune import gains_dict, load_gains
+
+        gains = {**gains_dict(load_gains(args.gains_file)), **gains}  # --gains overrides the file
     vehicle = qj.ROBOTS[args.vehicle]
     trajectory = qj.load_csv(args.trajectory) if args.trajectory else None
     if args.start is not None:
@@ -100,6 +107,73 @@ def _fly(args: argparse.Namespace) -> int:
     return 1 if summary["diverged"] else 0
 
 
+def _tune(args: argparse.Namespace) -> int:
+    import jax
+
+    if args.float64:
+        jax.config.update("jax_enable_x64", True)
+    import quadjax as qj
+    from quadjax import montecarlo as mc
+    from quadjax import tune as qt
+
+    for name, value in (("--samples", args.samples), ("--patience", args.patience)):
+        if value < 1:
+            raise ValueError(f"{name} must be at least 1; got {value}")
+    if args.iterations < 0:
+        raise ValueError(f"--iterations must be >= 0; got {args.iterations}")
+    for name, value in (("--mass-range", args.mass_range), ("--drag-range", args.drag_range),
+                        ("--start-offset", args.start_offset)):
+        if not value >= 0:
+            raise ValueError(f"{name} must be >= 0; got {value}")
+    if args.mass_range >= 1:
+        raise ValueError(f"--mass-range must be below 1 (a fraction of the mass); got {args.mass_range}")
+    gains = qt.as_gains(parse_gains(args.gains) or None)
+    sweep = mc.Sweep(mass=mc.Uniform(1 - args.mass_range, 1 + args.mass_range),
+                     drag=mc.Uniform(max(0.0, 1 - args.drag_range), 1 + args.drag_range),
+                     position=mc.Normal(0.0, args.start_offset))
+    weights = qt.LossWeights(attitude=args.attitude_weight, effort=args.effort_weight)
+    result = qt.tune(
+        args.trajectory, gains=gains, key=jax.random.PRNGKey(args.seed), samples=args.samples, sweep=sweep,
+        engine=args.engine, scene=qj.Scene(ground=not args.no_ground), vehicle=qj.ROBOTS[args.vehicle],
+        dt=args.dt, settle=args.settle, weights=weights, optimizer=args.optimizer,
+        learning_rate=args.learning_rate, iterations=args.iterations, patience=args.patience,
+        min_delta=args.min_delta, progress=not args.no_progress,
+    )
+    last = result.info[result.best_iteration]
+    summary = {
+        "out": args.out,
+        "initial_loss": result.initial_loss,
+        "tuned_loss": result.best_loss,
+        "initial_rms_position_error_m": result.info[0]["position"],
+        "tuned_rms_position_error_m": last["position"],
+        "iterations": len(result.loss_history) - 1,
+        "best_iteration": result.best_iteration,
+        "stopped_early": result.stopped_early,
+        "diverged_worlds": last["diverged"],
+        "wall_time_s": result.wall_time_s,
+        "gains": qt.gains_string(result.gains, digits=4),
+    }
+    result.save(
+        args.out, trajectories=[str(t) for t in args.trajectory], samples=args.samples, seed=args.seed,
+        engine=args.engine, vehicle=args.vehicle, dt=args.dt, settle_s=args.settle,
+        optimizer=args.optimizer, learning_rate=args.learning_rate,
+        sweep={"mass_scale": [1 - args.mass_range, 1 + args.mass_range],
+               "drag_scale": [max(0.0, 1 - args.drag_range), 1 + args.drag_range],
+               "start_offset_std_m": args.start_offset},
+        weights={"position": weights.position, "attitude": weights.attitude, "effort": weights.effort,
+                 "diverged": weights.diverged},
+        info=[{k: v for k, v in e.items() if k != "gains"} for e in result.info],
+        wall_time_s=result.wall_time_s,
+    )
+    if args.json:
+        print(json.dumps(summary, indent=2))
+    else:
+        width = max(len(k) for k in summary)
+        for k, v in summary.items():
+            print(f"{k:<{width}}  {v:.4f}" if isinstance(v, float) else f"{k:<{width}}  {v}")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="quadjax", description="Batched, differentiable multirotor simulation.")
     sub = parser.add_subparsers(dest="command", required=True)
@@ -109,6 +183,7 @@ def build_parser() -> argparse.ArgumentParser:
                      help="spawn position, ENU metres (default: the trajectory's first point)")
     fly.add_argument("--duration", type=float, help="seconds to fly (default: trajectory length + 1 s)")
     fly.add_argument("--gains", help="e.g. Kp=10,Ki=0.5,Kr=2 (scalar: all axes; x/y/z: per axis)")
+    fly.add_argument("--gains-file", help="gains JSON written by 'quadjax tune' (--gains overrides entries)")
     fly.add_argument("--results", help="write the statistics npz here")
     fly.add_argument("--plot", help="write a PNG plot here")
     fly.add_argument("--vehicle", default="Iris", choices=["Iris", "Hexacopter"])
@@ -119,6 +194,35 @@ def build_parser() -> argparse.ArgumentParser:
     fly.add_argument("--float64", action="store_true", help="run in double precision")
     fly.add_argument("--json", action="store_true", help="print the summary as JSON")
     fly.set_defaults(func=_fly)
+
+    tune = sub.add_parser("tune", help="tune the controller's gains by gradient descent (optax) and write them as JSON",
+                          description="Tune the geometric controller's gains over trajectories and Monte Carlo "
+                                      "samples (mass, drag, start offset); writes the gains and loss history as JSON.")
+    tune.add_argument("--trajectory", action="append", required=True,
+                      help="Pegasus-format CSV to tune on; repeat for several")
+    tune.add_argument("--out", required=True, help="write the tuned gains (JSON) here")
+    tune.add_argument("--gains", help="start from these gains (default: the tutorial's Kp=10,Kd=8.5,Ki=0.5,Kr=2,Kw=0.5)")
+    tune.add_argument("--samples", type=int, default=16, help="Monte Carlo samples per trajectory (default 16)")
+    tune.add_argument("--iterations", type=int, default=50, help="maximum optimiser iterations (default 50)")
+    tune.add_argument("--engine", default="rigid", choices=["rigid", "mjx"], help="physics engine (default rigid)")
+    tune.add_argument("--optimizer", default="adam", help="optax optimiser name (default adam)")
+    tune.add_argument("--learning-rate", type=float, default=0.05, help="in log-gain units (default 0.05)")
+    tune.add_argument("--patience", type=int, default=10, help="early stopping patience, iterations (default 10)")
+    tune.add_argument("--min-delta", type=float, default=1e-4, help="smallest loss improvement that counts (default 1e-4)")
+    tune.add_argument("--seed", type=int, default=0, help="PRNG seed of the Monte Carlo samples")
+    tune.add_argument("--mass-range", type=float, default=0.2, help="mass scale uniform in 1 +- this (default 0.2)")
+    tune.add_argument("--drag-range", type=float, default=0.5, help="drag scale uniform in 1 +- this (default 0.5)")
+    tune.add_argument("--start-offset", type=float, default=0.1, help="std of the start position offset, m (default 0.1)")
+    tune.add_argument("--settle", type=float, default=1.0, help="seconds after each trajectory's end that count (default 1)")
+    tune.add_argument("--attitude-weight", type=float, default=0.1, help="loss weight of the RMS attitude error")
+    tune.add_argument("--effort-weight", type=float, default=0.1, help="loss weight of the RMS control effort")
+    tune.add_argument("--vehicle", default="Iris", choices=["Iris", "Hexacopter"])
+    tune.add_argument("--dt", type=float, default=1.0 / 250.0, help="physics step, s (default 1/250)")
+    tune.add_argument("--no-ground", action="store_true", help="no ground plane (free flight only)")
+    tune.add_argument("--float64", action="store_true", help="run in double precision")
+    tune.add_argument("--no-progress", action="store_true", help="no progress bar")
+    tune.add_argument("--json", action="store_true", help="print the summary as JSON")
+    tune.set_defaults(func=_tune)
     return parser
 
 

@@ -1,0 +1,686 @@
+"""Gradient-based tuning of the geometric controller's gains with optax.
+
+The pipeline, one stage per function::
+
+    problem = make_problem(files, key, samples=16)        # the (trajectory, sample) worlds
+    loss = make_loss(engine, model, backends, weights)    # pure: (log_gains, problem) -> (loss, metrics)
+    vg = make_value_and_grad(engine, model, backends)     # jitted, per-world gradients, NaN-safe
+    result = tune(files, iterations=100)                  # all of it, with optax and early stopping
+    result.gains, result.loss_history
+    evaluate(result.gains, ["trajectories/ellipse.csv"], key=jax.random.PRNGKey(1))   # held out
+
+* **Worlds.** Every (trajectory, Monte Carlo sample) pair is one world: the vehicle's mass and
+  linear drag are drawn as scale factors of the nominal Iris (default mass 0.8..1.2, drag
+  0.5..1.5), and the start position is offset from the trajectory's first point (default
+  N(0, 0.1 m) per axis, never below the landing height), so the loss sees take-off transients and
+  model mismatch. The controller keeps the *nominal* mass and allocation
+  (``NonlinearController(model=vehicle)``); it does not know the sampled vehicle.
+* **Parametrisation.** The optimiser works on ``log(gains)`` (a :class:`quadjax.Gains` pytree of
+  logarithms, 15 numbers: five diagonal 3-vectors); ``exp`` maps back, so every gain stays
+  positive whatever step the optimiser takes, and steps are relative (0.05 in log space is 5 %).
+* **Loss.** Per world, over its own horizon (trajectory duration + ``settle`` seconds)::
+
+      loss_w = RMS_t |e_p|  +  w_att * RMS_t |e_R|  +  w_eff * RMS_{t,i} (omega_i - omega_hover) / omega_max
+
+  ``e_p`` the position error (m), ``e_R`` the controller's attitude error vector
+  (``1/2 vee(R_d^T R - R^T R_d)``, dimensionless, ~ sin of the tilt error), ``omega_i`` the
+  commanded rotor speeds and ``omega_hover`` those that hover the world's vehicle, normalised by
+  the rotor speed limit (dimensionless effort). Weights in :class:`LossWeights` (default
+  ``position=1, attitude=0.1, effort=0.1``: metres, metres per unit of ``|e_R|``, metres per unit
+  of normalised rotor speed). The tuning loss is the mean of ``loss_w`` over all worlds.
+* **Diverged worlds.** A world whose state or commands became non-finite, or whose loss or
+  gradient is non-finite, is *flagged*, contributes the constant ``LossWeights.diverged``
+  (default 10) to the mean and nothing to the gradient. The count is in every iteration's info;
+  NaNs are never averaged.
+* **Gradient.** ``jax.vmap(jax.value_and_grad(world_loss))`` over the worlds gives per-world
+  gradients in one batched reverse pass (that is what allows masking diverged worlds); it is
+  ``jax.jit``-compiled once. The optimiser loop (``iterations``, not a time loop) runs in Python
+  with a tqdm progress bar, early stopping (stop when the loss has not improved by ``min_delta``
+  for ``patience`` iterations) and keeps the gains of the lowest loss seen.
+
+``jax.checkpoint`` (``checkpoint=True``) is *off* by default on purpose: ``quadjax.sim.rollout``
+checkpoints the scanned step, whose carry holds the whole controller state including the
+tabulated trajectory, so each step's saved residual is the trajectory itself. Measured on 2 CPU
+cores, 20 worlds x 4000 steps: 83 MiB of temporaries and 1.0 s per gradient without it,
+6.9 GiB and 18 s with it. Without checkpointing JAX hoists the loop-invariant trajectory out of
+the scan and only the per-step arrays are stored.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import json
+import math
+import os
+import time
+from typing import Any, Callable, Mapping, Sequence
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+
+from quadjax import batch, sim, trajectories as traj_mod
+from quadjax._pytree import pytree_dataclass, static_field
+from quadjax.batch import Worlds
+from quadjax.controllers import DEFAULT_GAINS, Gains, NonlinearController
+from quadjax.montecarlo import Normal, Sweep, Uniform, sample as mc_sample
+from quadjax.physics import get_engine
+from quadjax.scene import Scene
+from quadjax.trajectories import Trajectory
+from quadjax.vehicle import GRAVITY, IRIS, Vehicle, safe_sqrt
+
+Array = jax.Array
+
+GAIN_NAMES = tuple(DEFAULT_GAINS)
+
+#: The gains the Pegasus tutorial flies with (the seed's defaults with Ki 0.5, Kr 2.0).
+TUTORIAL_GAINS = dict(Kp=10.0, Kd=8.5, Ki=0.5, Kr=2.0, Kw=0.5)
+
+#: What varies between Monte Carlo samples by default: mass +-20 %, drag 0.5..1.5 x nominal, and
+#: a start offset of 0.1 m (std, per axis) from the trajectory's first point.
+DEFAULT_SWEEP = Sweep(mass=Uniform(0.8, 1.2), drag=Uniform(0.5, 1.5), position=Normal(0.0, 0.1))
+
+FORMAT = "quadjax.gains/1"
+
+
+# ------------------------------------------------------------------------------- weights
+@dataclasses.dataclass(frozen=True)
+class LossWeights:
+    """Weights of the per-world loss (see the module docstring).
+
+    Attributes
+    ----------
+    position: weight of the RMS position error (m); 1 makes the loss read in metres.
+    attitude: weight of the RMS attitude error ``|e_R|`` (dimensionless).
+    effort: weight of the RMS normalised rotor command deviation from hover (dimensionless).
+    diverged: loss charged for a diverged world instead of its (non-finite) loss.
+    """
+
+    position: float = 1.0
+    attitude: float = 0.1
+    effort: float = 0.1
+    diverged: float = 10.0
+
+    def __post_init__(self):
+        for f in dataclasses.fields(self):
+            v = getattr(self, f.name)
+            if not (isinstance(v, (int, float)) and math.isfinite(v) and v >= 0):
+                raise ValueError(f"loss weight {f.name} must be a finite number >= 0; got {v!r}")
+
+
+# --------------------------------------------------------------------------------- gains
+def as_gains(gains: Gains | Mapping[str, Any] | None = None, dtype=None) -> Gains:
+    """:class:`Gains` from a Gains, a dict (``{"Kp": 10, "Kr": [2, 2, 3]}``) or None (the
+    tutorial's gains); every gain must be finite and positive (they are tuned in log space)."""
+    if gains is None:
+        gains = Gains.create(dtype=dtype, **TUTORIAL_GAINS)
+    elif isinstance(gains, Mapping):
+        unknown = sorted(set(gains) - set(GAIN_NAMES))
+        if unknown:
+            raise ValueError(f"unknown gain(s) {unknown}; the gains are {list(GAIN_NAMES)}")
+        gains = Gains.create(dtype=dtype, **{**TUTORIAL_GAINS, **dict(gains)})
+    elif not isinstance(gains, Gains):
+        raise TypeError(f"gains must be a quadjax.Gains, a dict or None; got {type(gains).__name__}")
+    for name in GAIN_NAMES:
+        value = np.asarray(getattr(gains, name), float)
+        if value.shape != (3,):
+            raise ValueError(f"gain {name} must have 3 values (x, y, z); got shape {value.shape}")
+        if not np.all(np.isfinite(value)) or np.any(value <= 0):
+            raise ValueError(
+                f"gain {name} = {value.tolist()} is not positive: tuning works on log(gains), so "
+                "every gain must be a finite number > 0"
+            )
+    return gains
+
+
+def to_log(gains: Gains) -> Gains:
+    """The optimiser's parameters: ``log`` of every gain."""
+    return jax.tree_util.tree_map(jnp.log, gains)
+
+
+def from_log(log_gains: Gains) -> Gains:
+    """Gains from their logarithms (always positive)."""
+    return jax.tree_util.tree_map(jnp.exp, log_gains)
+
+
+def gains_dict(gains: Gains) -> dict[str, list[float]]:
+    """``{"Kp": [x, y, z], ...}``, plain floats: what :meth:`Gains.create` and JSON accept."""
+    return {name: [float(v) for v in np.asarray(getattr(gains, name))] for name in GAIN_NAMES}
+
+
+def gains_string(gains: Gains, digits: int = 6) -> str:
+    """The gains as ``quadjax fly --gains`` text: ``Kp=x/y/z,Kd=...``."""
+    return ",".join(
+        f"{name}=" + "/".join(f"{v:.{digits}g}" for v in values) for name, values in gains_dict(gains).items()
+    )
+
+
+def save_gains(path: str | os.PathLike, gains: Gains, **metadata: Any) -> str:
+    """Write gains as JSON: ``{"format", "gains": {"Kp": [x, y, z], ...}, "fly_gains", ...metadata}``.
+
+    ``fly_gains`` is the same gains as ``quadjax fly --gains`` text. Returns the path.
+    """
+    path = os.fspath(path)
+    if os.path.dirname(path):
+        os.makedirs(os.path.dirname(path), exist_ok=True)
+    doc = {"format": FORMAT, "gains": gains_dict(gains), "fly_gains": gains_string(gains)}
+    doc.update(metadata)
+    with open(path, "w") as f:
+        json.dump(doc, f, indent=2, default=_json_default)
+        f.write("\n")
+    return path
+
+
+def load_gains(path: str | os.PathLike, dtype=None) -> Gains:
+    """Read gains written by :func:`save_gains` (or a plain ``{"Kp": ..., ...}`` JSON object)."""
+    with open(path) as f:
+        try:
+            doc = json.load(f)
+        except json.JSONDecodeError as e:
+            raise ValueError(f"{path}: not a JSON file ({e})") from None
+    if not isinstance(doc, dict):
+        raise ValueError(f"{path}: expected a JSON object with the gains")
+    gains = doc.get("gains", doc)
+    if not isinstance(gains, dict):
+        raise ValueError(f"{path}: 'gains' must be an object like {{\"Kp\": [10, 10, 10], ...}}")
+    gains = {k: v for k, v in gains.items() if k in GAIN_NAMES or "gains" not in doc}
+    if not gains:
+        raise ValueError(f"{path}: no gains found (expected keys {list(GAIN_NAMES)})")
+    return Gains.create(dtype=dtype, **gains)
+
+
+def _json_default(x: Any) -> Any:
+    if isinstance(x, (np.ndarray, jax.Array)):
+        return np.asarray(x).tolist()
+    if isinstance(x, (np.floating, np.integer, np.bool_)):
+        return x.item()
+    if isinstance(x, Gains):
+        return gains_dict(x)
+    raise TypeError(f"cannot write {type(x).__name__} as JSON")
+
+
+# ------------------------------------------------------------------------------- problem
+@pytree_dataclass
+class Problem:
+    """The worlds a loss is averaged over: one per (trajectory, sample), flattened.
+
+    Attributes
+    ----------
+    worlds: :class:`quadjax.batch.Worlds` with ``state``, ``vehicle`` and ``trajectory`` set
+        (leading axis ``num_trajectories * samples``, trajectory-major).
+    steps: (B,) int, how many physics steps of each world's flight count (its horizon).
+    trajectory_index: (B,) int, which trajectory each world flies.
+    num_trajectories, samples: static sizes.
+    num_steps: static, steps every world is flown (the longest horizon; shorter ones are masked).
+    """
+
+    worlds: Worlds
+    steps: Array
+    trajectory_index: Array
+    num_trajectories: int = static_field(default=1)
+    samples: int = static_field(default=1)
+    num_steps: int = static_field(default=1)
+
+    @property
+    def size(self) -> int:
+        return self.num_trajectories * self.samples
+
+
+def _load(trajectories: Sequence[str | os.PathLike | Trajectory]) -> list[Trajectory]:
+    if isinstance(trajectories, (str, os.PathLike, Trajectory)):
+        trajectories = [trajectories]
+    trajectories = list(trajectories)
+    if not trajectories:
+        raise ValueError("no trajectories given: tuning needs at least one trajectory")
+    out = []
+    for t in trajectories:
+        if isinstance(t, (str, os.PathLike)):
+            out.append(traj_mod.load_csv(t))
+        elif isinstance(t, Trajectory):
+            out.append(t)
+        else:
+            raise TypeError(f"a trajectory must be a CSV path or a quadjax.Trajectory; got {type(t).__name__}")
+    return out
+
+
+def make_problem(
+    trajectories: Sequence[str | os.PathLike | Trajectory],
+    key: Array,
+    samples: int = 16,
+    *,
+    sweep: Sweep = DEFAULT_SWEEP,
+    vehicle: Vehicle = IRIS,
+    dt: float = 1.0 / 250.0,
+    settle: float = 1.0,
+    landing_height: float = Scene().landing_height,
+) -> Problem:
+    """Sample ``samples`` worlds per trajectory from ``sweep`` (explicit PRNG ``key``).
+
+    Each world starts at rest at its trajectory's first point plus the sweep's offsets (the height
+    is kept at or above ``landing_height``, so nobody starts inside the ground) and counts
+    ``duration + settle`` seconds of flight. Trajectory ``i`` uses ``fold_in(key, i)``.
+    """
+    trajs = _load(trajectories)
+    if int(samples) < 1:
+        raise ValueError(f"samples must be a positive number of Monte Carlo samples; got {samples}")
+    if not (math.isfinite(settle) and settle >= 0):
+        raise ValueError(f"settle must be a non-negative number of seconds; got {settle}")
+    samples = int(samples)
+    from quadjax.state import State
+
+    dtype = jnp.asarray(vehicle.mass).dtype
+    parts, steps = [], []
+    for i, t in enumerate(trajs):
+        start = State.create(np.asarray(t.p[0]), dtype=dtype)
+        w = mc_sample(jax.random.fold_in(key, i), samples, vehicle, start, sweep)
+        pos = w.state.position
+        pos = pos.at[:, 2].set(jnp.maximum(pos[:, 2], landing_height))
+        parts.append(w.replace(state=w.state.replace(position=pos)))
+        steps.append(int(round((float(t.duration) + settle) / dt)))
+    worlds = batch.stack(parts)  # (T, S, ...)
+    worlds = jax.tree_util.tree_map(lambda x: x.reshape((-1,) + x.shape[2:]), worlds)
+    stacked = batch.stack_trajectories(trajs)
+    stacked = jax.tree_util.tree_map(
+        lambda x: x.astype(dtype) if jnp.issubdtype(x.dtype, jnp.floating) else x, stacked)
+    idx = np.repeat(np.arange(len(trajs)), samples)
+    worlds = worlds.replace(trajectory=jax.tree_util.tree_map(lambda x: x[idx], stacked))
+    return Problem(worlds=worlds, steps=jnp.asarray(np.repeat(steps, samples), jnp.int32),
+                   trajectory_index=jnp.asarray(idx, jnp.int32), num_trajectories=len(trajs), samples=samples,
+                   num_steps=max(steps))
+
+
+# ---------------------------------------------------------------------------------- loss
+def world_metrics(engine: Any, model: Any, backends: tuple, gains: Gains, world: Worlds, steps: Array,
+                  num_steps: int, checkpoint: bool = False) -> dict[str, Array]:
+    """Fly one world for ``num_steps`` steps and measure its first ``steps`` steps.
+
+    Returns scalars: ``position`` (RMS position error, m), ``attitude`` (RMS ``|e_R|``),
+    ``effort`` (RMS of ``(omega_cmd - omega_hover) / omega_max`` over steps and rotors),
+    ``max_position`` (m) and ``diverged`` (bool: a non-finite state, command or metric).
+    """
+    m, s0 = batch.init_world(engine, model, backends, world.replace(gains=gains))
+    _, out = sim.rollout(engine, m, backends, s0, num_steps, record_states=True, record_statistics=True,
+                         checkpoint=checkpoint)
+    stats = out.statistics[0]
+    dtype = stats.ep.dtype
+    mask = (jnp.arange(num_steps) < steps).astype(dtype)
+    n = jnp.maximum(steps, 1).astype(dtype)
+    ep2 = jnp.sum(stats.ep**2, axis=-1)
+    er2 = jnp.sum(stats.er**2, axis=-1)
+    vehicle = m.vehicle
+    # equal-share hover speed of this world's vehicle: sum_i k_T,i omega^2 = m g
+    hover = jnp.sqrt(vehicle.mass * GRAVITY / jnp.sum(vehicle.thrust_coefficient))
+    u = (out.rotor_ref - hover) / vehicle.max_rotor_speed
+    u2 = jnp.mean(u**2, axis=-1)
+    metrics = dict(
+        position=safe_sqrt(jnp.sum(mask * ep2) / n),
+        attitude=safe_sqrt(jnp.sum(mask * er2) / n),
+        effort=safe_sqrt(jnp.sum(mask * u2) / n),
+        max_position=safe_sqrt(jnp.max(jnp.where(mask > 0, ep2, 0.0))),
+    )
+    finite = jnp.all(jnp.stack([jnp.isfinite(v) for v in metrics.values()]))
+    metrics["diverged"] = out.diverged | ~finite
+    return metrics
+
+
+def _combine(metrics: dict[str, Array], weights: LossWeights) -> Array:
+    return (weights.position * metrics["position"] + weights.attitude * metrics["attitude"]
+            + weights.effort * metrics["effort"])
+
+
+def make_loss(
+    engine: Any, model: Any, backends: Sequence, weights: LossWeights = LossWeights(),
+    *, checkpoint: bool = False,
+) -> Callable[[Gains, Problem], tuple[Array, dict]]:
+    """The tuning loss as a pure function ``loss(log_gains, problem) -> (loss, metrics)``.
+
+    ``loss`` is the mean over the problem's worlds of each world's weighted loss (diverged worlds
+    count ``weights.diverged``); ``metrics`` holds the per-world arrays (``position``,
+    ``attitude``, ``effort``, ``max_position``, ``loss``, ``diverged``). It jits, and it is
+    differentiable (``jax.grad(lambda lg: loss(lg, problem)[0])``), but one diverged world's NaN
+    would poison that gradient: :func:`make_value_and_grad` masks per-world gradients instead.
+    ``loss.per_world(log_gains, world, steps, num_steps)`` is one world's ``(loss, metrics)``.
+    """
+    backends = tuple(backends)
+
+    def per_world(log_gains, world, steps, num_steps):
+        m = world_metrics(engine, model, backends, from_log(log_gains), world, steps, num_steps, checkpoint)
+        return _combine(m, weights), m
+
+    def loss(log_gains, problem):
+        one = functools.partial(per_world, num_steps=problem.num_steps)
+        value, m = jax.vmap(one, in_axes=(None, 0, 0))(log_gains, problem.worlds, problem.steps)
+        bad = m["diverged"] | ~jnp.isfinite(value)
+        value = jnp.where(bad, jnp.asarray(weights.diverged, value.dtype), value)
+        return jnp.mean(value), {**m, "loss": value, "diverged": bad}
+
+    loss.per_world = per_world  # type: ignore[attr-defined]
+    return loss
+
+
+def _value_and_grad_impl(engine, model, backends, weights, checkpoint):
+    per_world = make_loss(engine, model, backends, weights, checkpoint=checkpoint).per_world
+
+    def value_and_grad(log_gains, problem):
+        vg = jax.value_and_grad(functools.partial(per_world, num_steps=problem.num_steps), has_aux=True)
+        (value, m), g = jax.vmap(vg, in_axes=(None, 0, 0))(log_gains, problem.worlds, problem.steps)
+        g_ok = jnp.all(jnp.stack([jnp.all(jnp.isfinite(x), axis=-1) for x in jax.tree_util.tree_leaves(g)]), axis=0)
+        bad = m["diverged"] | ~jnp.isfinite(value) | ~g_ok
+        value = jnp.where(bad, jnp.asarray(weights.diverged, value.dtype), value)
+        n = value.shape[0]
+        grad = jax.tree_util.tree_map(lambda x: jnp.sum(jnp.where(bad[:, None], 0.0, x), axis=0) / n, g)
+        return (jnp.mean(value), {**m, "loss": value, "diverged": bad}), grad
+
+    return value_and_grad
+
+
+def make_value_and_grad(
+    engine: Any, model: Any, backends: Sequence, weights: LossWeights = LossWeights(),
+    *, checkpoint: bool = False,
+) -> Callable[[Gains, Problem], tuple[tuple[Array, dict], Gains]]:
+    """Jitted ``(log_gains, problem) -> ((loss, metrics), grad)`` with per-world gradients.
+
+    Every world's value and gradient come from ``vmap(value_and_grad(world_loss))``, one batched
+    reverse pass; a world that diverged or whose loss or gradient is non-finite is charged
+    ``weights.diverged`` and gives no gradient. ``grad`` is the gradient of the returned mean with
+    the charged worlds held constant.
+    """
+    return jax.jit(_value_and_grad_impl(engine, model, tuple(backends), weights, checkpoint))
+
+
+class _ByValue:
+    """Hashable by content: lets compiled functions be cached per (concrete) vehicle."""
+
+    def __init__(self, tree: Any):
+        self.value = tree
+        leaves, treedef = jax.tree_util.tree_flatten(tree)
+        self._key = (treedef, tuple((np.asarray(x).dtype.str, np.asarray(x).shape, np.asarray(x).tobytes())
+                                    for x in leaves))
+
+    def __hash__(self):
+        return hash(self._key)
+
+    def __eq__(self, other):
+        return isinstance(other, _ByValue) and self._key == other._key
+
+
+def _controller(vehicle: Vehicle, sampling: str) -> tuple:
+    # a nominal controller; its placeholder trajectory is replaced by each world's own
+    placeholder = traj_mod.from_array(np.array([[0.0] * 15, [1.0] + [0.0] * 14]), source="placeholder")
+    return (NonlinearController(trajectory=placeholder, model=vehicle, sampling=sampling),)
+
+
+@functools.lru_cache(maxsize=16)
+def _compiled(kind: str, engine: Any, vehicle: _ByValue, weights: LossWeights, checkpoint: bool, sampling: str):
+    """Jitted ``f(log_gains or gains, problem, model)``, cached so repeated calls compile once."""
+    backends = _controller(vehicle.value, sampling)
+    if kind == "value_and_grad":
+        return jax.jit(lambda lg, problem, model: _value_and_grad_impl(
+            engine, model, backends, weights, checkpoint)(lg, problem))
+
+    def metrics(gains, problem, model):
+        return jax.vmap(lambda w, s: world_metrics(engine, model, backends, gains, w, s, problem.num_steps))(
+            problem.worlds, problem.steps)
+
+    return jax.jit(metrics)
+
+
+# ------------------------------------------------------------------------------ optimiser
+def make_optimizer(optimizer: str | optax.GradientTransformation | None = None,
+                   learning_rate: float = 0.05) -> optax.GradientTransformation:
+    """An optax transform: None -> ``optax.adam(learning_rate)``; a name of an optax optimiser
+    (``"adam"``, ``"sgd"``, ``"adamw"``, ``"lion"``, ...) -> ``optax.<name>(learning_rate)``;
+    any ``optax.GradientTransformation`` as it is."""
+    if not (isinstance(learning_rate, (int, float)) and math.isfinite(learning_rate) and learning_rate > 0):
+        raise ValueError(f"learning_rate must be a positive number; got {learning_rate!r}")
+    if optimizer is None:
+        return optax.adam(learning_rate)
+    if isinstance(optimizer, optax.GradientTransformation):
+        return optimizer
+    if isinstance(optimizer, str):
+        factory = getattr(optax, optimizer, None)
+        names = ("adam", "adamw", "sgd", "rmsprop", "lion", "adabelief", "nadam", "radam", "lamb", "adagrad")
+        if optimizer.startswith("_") or not callable(factory):
+            raise ValueError(f"unknown optimizer {optimizer!r}: not an optax optimiser (e.g. {', '.join(names)})")
+        try:
+            opt = factory(learning_rate)
+        except TypeError as e:
+            raise ValueError(f"unknown optimizer {optimizer!r}: optax.{optimizer} is not an optimiser that takes "
+                             f"a learning rate ({e})") from None
+        if not isinstance(opt, optax.GradientTransformation):
+            raise ValueError(f"unknown optimizer {optimizer!r}: optax.{optimizer}(lr) is not a GradientTransformation")
+        return opt
+    raise TypeError(f"optimizer must be None, an optax optimiser name or an optax.GradientTransformation; "
+                    f"got {type(optimizer).__name__}")
+
+
+@dataclasses.dataclass(frozen=True)
+class TuneResult:
+    """What :func:`tune` returns.
+
+    Attributes
+    ----------
+    gains: the gains with the lowest loss seen (:class:`quadjax.Gains`).
+    initial_gains: the gains tuning started from.
+    loss_history: (k,) the loss at every evaluated iterate; entry 0 is the initial gains' loss.
+    info: one dict per evaluated iterate: ``loss``, ``position``/``attitude``/``effort`` (means over
+        non-diverged worlds), ``diverged`` (count), ``grad_norm`` (of the log-gain gradient),
+        ``gains`` (dict), ``time_s`` (since the start, compile included).
+    best_iteration: index into ``loss_history`` of ``gains``.
+    stopped_early: whether early stopping ended the run before ``iterations``.
+    wall_time_s: total time, compile included.
+    """
+
+    gains: Gains
+    initial_gains: Gains
+    loss_history: np.ndarray
+    info: tuple
+    best_iteration: int
+    stopped_early: bool
+    wall_time_s: float
+
+    @property
+    def initial_loss(self) -> float:
+        return float(self.loss_history[0])
+
+    @property
+    def best_loss(self) -> float:
+        return float(self.loss_history[self.best_iteration])
+
+    def save(self, path: str | os.PathLike, **metadata: Any) -> str:
+        """:func:`save_gains` of the tuned gains, with the loss history and initial gains."""
+        return save_gains(path, self.gains, initial_gains=gains_dict(self.initial_gains),
+                          loss_history=[float(x) for x in self.loss_history], best_iteration=self.best_iteration,
+                          stopped_early=self.stopped_early, **metadata)
+
+
+def _setup(engine, scene, vehicle, dt):
+    if isinstance(engine, str):
+        if scene is None:
+            scene = Scene(ground=True)
+        engine = get_engine(engine, scene=scene)
+    model = engine.build(vehicle, dt)
+    return engine, model
+
+
+def tune(
+    trajectories: Sequence[str | os.PathLike | Trajectory],
+    *,
+    gains: Gains | Mapping[str, Any] | None = None,
+    key: Array | None = None,
+    samples: int = 16,
+    sweep: Sweep = DEFAULT_SWEEP,
+    engine: str | Any = "rigid",
+    scene: Scene | None = None,
+    vehicle: Vehicle = IRIS,
+    dt: float = 1.0 / 250.0,
+    settle: float = 1.0,
+    sampling: str = "row",
+    weights: LossWeights = LossWeights(),
+    optimizer: str | optax.GradientTransformation | None = None,
+    learning_rate: float = 0.05,
+    iterations: int = 100,
+    patience: int = 10,
+    min_delta: float = 1e-4,
+    checkpoint: bool = False,
+    progress: bool = True,
+) -> TuneResult:
+    """Tune the geometric controller's gains by gradient descent on :func:`make_loss`.
+
+    Parameters
+    ----------
+    trajectories: CSV paths or :class:`quadjax.Trajectory` objects (at least one).
+    gains: where to start (:class:`Gains`, a dict, or None for the tutorial's
+        Kp 10, Kd 8.5, Ki 0.5, Kr 2.0, Kw 0.5); every gain must be positive.
+    key: PRNG key of the Monte Carlo samples (default ``PRNGKey(0)``); ``samples`` per trajectory,
+        drawn from ``sweep`` (default :data:`DEFAULT_SWEEP`).
+    engine: ``"rigid"`` (default, fast), ``"mjx"`` or an engine object; ``scene`` (default: ground
+        plane on) is used when ``engine`` is a name.
+    vehicle, dt: the nominal vehicle (the controller's model, and what ``sweep`` scales) and step.
+    settle: seconds after each trajectory's end that still count in its loss.
+    weights: :class:`LossWeights`.
+    optimizer, learning_rate: see :func:`make_optimizer` (default Adam, 0.05 in log-gain units).
+    iterations: maximum number of optimiser updates.
+    patience, min_delta: stop when the loss has not fallen below (best - ``min_delta``) for
+        ``patience`` consecutive iterations.
+    checkpoint: rematerialise the rollout's steps in the backward pass (see the module docstring:
+        costlier here, not cheaper).
+    progress: show a tqdm progress bar.
+    """
+    t_start = time.perf_counter()
+    if int(iterations) < 0:
+        raise ValueError(f"iterations must be >= 0; got {iterations}")
+    if int(patience) < 1:
+        raise ValueError(f"patience must be at least 1 iteration; got {patience}")
+    if not (math.isfinite(min_delta) and min_delta >= 0):
+        raise ValueError(f"min_delta must be a number >= 0; got {min_delta}")
+    if not isinstance(weights, LossWeights):
+        raise TypeError(f"weights must be a quadjax.tune.LossWeights; got {type(weights).__name__}")
+    opt = make_optimizer(optimizer, learning_rate)
+    dtype = jnp.asarray(vehicle.mass).dtype
+    gains0 = as_gains(gains, dtype)
+    key = jax.random.PRNGKey(0) if key is None else key
+    problem = make_problem(trajectories, key, samples, sweep=sweep, vehicle=vehicle, dt=dt, settle=settle)
+    engine, model = _setup(engine, scene, vehicle, dt)
+    compiled = _compiled("value_and_grad", engine, _ByValue(vehicle), weights, bool(checkpoint), sampling)
+
+    def value_and_grad(log_gains, problem):
+        return compiled(log_gains, problem, model)  # positional: one jit cache entry per shape
+
+    @jax.jit
+    def update(params, opt_state, grad):
+        updates, opt_state = opt.update(grad, opt_state, params)
+        return optax.apply_updates(params, updates), opt_state
+
+    params = to_log(gains0)
+    opt_state = opt.init(params)
+    history, info = [], []
+    best, best_i, best_params = math.inf, 0, params
+    stopped_early = False
+    from tqdm.auto import tqdm
+
+    bar = tqdm(total=int(iterations) + 1, desc="tune", unit="it", disable=not progress)
+    try:
+        for i in range(int(iterations) + 1):
+            (value, m), grad = value_and_grad(params, problem)
+            value = float(value)
+            bad = np.asarray(m["diverged"])
+            ok = ~bad
+            entry = dict(
+                iteration=i, loss=value, diverged=int(bad.sum()),
+                grad_norm=float(optax.tree.norm(grad)),
+                gains=gains_dict(from_log(params)), time_s=time.perf_counter() - t_start,
+            )
+            for k in ("position", "attitude", "effort"):
+                entry[k] = float(np.mean(np.asarray(m[k])[ok])) if ok.any() else float("nan")
+            history.append(value)
+            info.append(entry)
+            if value < best - min_delta:
+                best, best_i, best_params = value, i, params
+            bar.set_postfix(loss=f"{value:.4f}", best=f"{best:.4f}", diverged=entry["diverged"])
+            bar.update(1)
+            if i == int(iterations):
+                break
+            if i - best_i >= int(patience):
+                stopped_early = True
+                break
+            params, opt_state = update(params, opt_state, grad)
+    finally:
+        bar.close()
+    return TuneResult(
+        gains=from_log(best_params), initial_gains=gains0, loss_history=np.asarray(history),
+        info=tuple(info), best_iteration=best_i, stopped_early=stopped_early,
+        wall_time_s=time.perf_counter() - t_start,
+    )
+
+
+# ----------------------------------------------------------------------------- evaluation
+@dataclasses.dataclass(frozen=True)
+class Evaluation:
+    """Per-world metrics of one set of gains, each (num_trajectories, samples), numpy.
+
+    ``position`` RMS position error (m), ``attitude``, ``effort``, ``max_position`` (m), ``loss``
+    (the tuning loss per world, ``weights.diverged`` where diverged), ``diverged`` (bool).
+    Error statistics exclude diverged worlds (NaN there).
+    """
+
+    position: np.ndarray
+    attitude: np.ndarray
+    effort: np.ndarray
+    max_position: np.ndarray
+    loss: np.ndarray
+    diverged: np.ndarray
+
+    def per_trajectory(self, name: str = "position", stat: str = "mean") -> np.ndarray:
+        """``stat`` (``"mean"``, ``"median"`` or ``"pNN"`` e.g. ``"p95"``) over samples of
+        ``name``, ignoring diverged worlds: one number per trajectory."""
+        x = np.where(self.diverged, np.nan, getattr(self, name))
+        if stat == "mean":
+            return np.nanmean(x, axis=1)
+        if stat == "median":
+            return np.nanmedian(x, axis=1)
+        if stat.startswith("p") and stat[1:].replace(".", "", 1).isdigit():
+            return np.nanpercentile(x, float(stat[1:]), axis=1)
+        raise ValueError(f"unknown statistic {stat!r}; use 'mean', 'median' or 'pNN' (e.g. 'p95')")
+
+
+def evaluate(
+    gains: Gains | Mapping[str, Any] | None,
+    trajectories: Sequence[str | os.PathLike | Trajectory] | None = None,
+    *,
+    problem: Problem | None = None,
+    key: Array | None = None,
+    samples: int = 16,
+    sweep: Sweep = DEFAULT_SWEEP,
+    engine: str | Any = "rigid",
+    scene: Scene | None = None,
+    vehicle: Vehicle = IRIS,
+    dt: float = 1.0 / 250.0,
+    settle: float = 1.0,
+    sampling: str = "row",
+    weights: LossWeights = LossWeights(),
+) -> Evaluation:
+    """Fly ``gains`` on every (trajectory, sample) world with the tuning's own machinery
+    (:func:`world_metrics`, forward only). Give ``trajectories`` (and ``key``, ``samples``,
+    ``sweep``) or a ready ``problem``; use another ``key`` than the tuning's for held-out samples."""
+    dtype = jnp.asarray(vehicle.mass).dtype
+    gains = as_gains(gains, dtype)
+    if problem is None:
+        if trajectories is None:
+            raise ValueError("give trajectories or a problem to evaluate on")
+        key = jax.random.PRNGKey(0) if key is None else key
+        problem = make_problem(trajectories, key, samples, sweep=sweep, vehicle=vehicle, dt=dt, settle=settle)
+    engine, model = _setup(engine, scene, vehicle, dt)
+    run = _compiled("metrics", engine, _ByValue(vehicle), LossWeights(), False, sampling)
+    m = jax.device_get(run(gains, problem, model))
+    loss = np.asarray(_combine(m, weights))
+    bad = np.asarray(m["diverged"]) | ~np.isfinite(loss)
+    loss = np.where(bad, weights.diverged, loss)
+    shape = (problem.num_trajectories, problem.samples)
+    return Evaluation(
+        position=np.asarray(m["position"]).reshape(shape), attitude=np.asarray(m["attitude"]).reshape(shape),
+        effort=np.asarray(m["effort"]).reshape(shape), max_position=np.asarray(m["max_position"]).reshape(shape),
+        loss=loss.reshape(shape), diverged=bad.reshape(shape),
+    )

@@ -1,0 +1,300 @@
+"""Gain tuning (quadjax.tune): loss, gradient, optimiser loop, early stopping, JSON, CLI.
+
+Everything here flies short (1-1.6 s) pieces of the project's trajectories with 2 Monte Carlo
+samples so that the default run stays well under a minute; the full tuning run is
+examples/tune_gains.py (and the slow test at the end).
+"""
+
+from __future__ import annotations
+
+import json
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+import pytest
+
+import quadjax as qj
+from quadjax import cli, sim
+from quadjax import tune as qt
+
+from conftest import PROJECT_DIR
+
+TRAJ = PROJECT_DIR / "trajectories"
+
+
+def _piece(name: str, seconds: float) -> qj.Trajectory:
+    rows = qj.load_csv(TRAJ / name).to_numpy()
+    return qj.trajectories.from_array(rows[: int(round(seconds * 100)) + 1], source=name)
+
+
+@pytest.fixture(scope="module")
+def pieces():
+    # the ellipse starts in the air at 1.5 m; the fast back-and-forth accelerates hard at once
+    return [_piece("ellipse.csv", 1.0), _piece("back_and_forth_fast.csv", 1.6)]
+
+
+@pytest.fixture(scope="module")
+def csvs(tmp_path_factory, pieces):
+    paths = [tmp_path_factory.mktemp("tune") / "ellipse_1s.csv", tmp_path_factory.mktemp("tune") / "bf_1.6s.csv"]
+    for path, piece in zip(paths, pieces):
+        qj.save_csv(path, piece)
+    return paths
+
+
+@pytest.fixture(scope="module")
+def problem(pieces):
+    # the worlds tune(pieces, samples=2, settle=0) flies (key PRNGKey(0)); every test below uses
+    # this shape so that the loss and its gradient compile once
+    return qt.make_problem(pieces, jax.random.PRNGKey(0), samples=2, settle=0.0)
+
+
+def _value_and_grad():
+    engine = qj.RigidEngine(qj.Scene(ground=True))
+    vg = qt._compiled("value_and_grad", engine, qt._ByValue(qj.IRIS), qt.LossWeights(), False, "row")
+    return vg, engine.build(qj.IRIS, 1 / 250)
+
+
+@pytest.fixture(scope="module")
+def tuned(pieces):
+    return qt.tune(pieces, samples=2, iterations=8, settle=0.0, learning_rate=0.1, progress=False)
+
+
+# ------------------------------------------------------------------------------ input checks
+def test_gain_validation():
+    g = qt.as_gains(None)
+    for name, value in qt.TUTORIAL_GAINS.items():
+        np.testing.assert_array_equal(np.asarray(getattr(g, name)), np.full(3, value, np.float32))
+    with pytest.raises(ValueError, match=r"unknown gain\(s\) \['Kq'\]"):
+        qt.as_gains({"Kq": 1.0})
+    with pytest.raises(ValueError, match="gain Ki .* not positive"):
+        qt.as_gains({"Ki": 0.0})
+    with pytest.raises(ValueError, match="gain Kr .* not positive"):
+        qt.as_gains(qj.Gains.create(Kr=[1.0, -1.0, 1.0]))
+    with pytest.raises(ValueError, match="no trajectories"):
+        qt.tune([], iterations=1)
+    with pytest.raises(ValueError, match="unknown optimizer 'adamm'"):
+        qt.tune([TRAJ / "ellipse.csv"], optimizer="adamm")
+    with pytest.raises(ValueError, match="patience"):
+        qt.tune([TRAJ / "ellipse.csv"], patience=0)
+    with pytest.raises(ValueError, match="loss weight attitude"):
+        qt.LossWeights(attitude=-1.0)
+    with pytest.raises(ValueError, match="samples"):
+        qt.make_problem([TRAJ / "ellipse.csv"], jax.random.PRNGKey(0), samples=0)
+
+
+def test_optimizers():
+    assert isinstance(qt.make_optimizer(), optax.GradientTransformation)
+    assert isinstance(qt.make_optimizer("sgd", 0.1), optax.GradientTransformation)
+    chain = optax.chain(optax.clip_by_global_norm(1.0), optax.adam(1e-2))
+    assert qt.make_optimizer(chain) is chain
+    with pytest.raises(ValueError, match="unknown optimizer"):
+        qt.make_optimizer("apply_updates")  # an optax function, not an optimiser
+    with pytest.raises(ValueError, match="learning_rate"):
+        qt.make_optimizer("adam", 0.0)
+
+
+def test_log_parametrisation_keeps_gains_positive():
+    g = qt.as_gains({"Kp": [1e-3, 10.0, 1e3]})
+    back = qt.from_log(qt.to_log(g))
+    for name in qt.GAIN_NAMES:
+        np.testing.assert_allclose(np.asarray(getattr(back, name)), np.asarray(getattr(g, name)), rtol=1e-6)
+    # any real parameters map to positive gains, however far an optimiser steps
+    wild = jax.tree_util.tree_map(lambda x: x + jnp.array([-30.0, 0.0, 30.0]), qt.to_log(g))
+    assert all(bool(jnp.all(x > 0)) for x in jax.tree_util.tree_leaves(qt.from_log(wild)))
+
+
+# ------------------------------------------------------------------------------------- loss
+def test_metrics_match_rollout_outcome(problem, pieces):
+    """The tuning's masked RMS position error equals the rollout's own Outcome accumulator
+    (a separate code path in quadjax.sim) over each world's own horizon."""
+    assert problem.num_steps == 400 and problem.size == 4 and list(np.asarray(problem.steps)) == [250, 250, 400, 400]
+    ev = qt.evaluate(None, problem=problem)
+    engine = qj.RigidEngine(qj.Scene(ground=True))
+    model = engine.build(qj.IRIS, 1 / 250)
+    backends = (qj.NonlinearController(trajectory=pieces[0], model=qj.IRIS),)
+    gains = qt.as_gains(None)
+    run = jax.jit(lambda m, s0: sim.rollout(engine, m, backends, s0, 250, record_states=False,
+                                            record_statistics=False)[1].outcome)
+    for i in (0, 1):  # the ellipse worlds: horizon 250 steps
+        world = jax.tree_util.tree_map(lambda x: x[i], problem.worlds).replace(gains=gains)
+        m, s0 = qj.batch.init_world(engine, model, backends, world)
+        outcome = run(m, s0)
+        np.testing.assert_allclose(ev.position[0, i], float(outcome.rms_position_error), rtol=1e-5)
+        np.testing.assert_allclose(ev.max_position[0, i], float(outcome.max_position_error), rtol=1e-5)
+    assert ev.position.shape == (2, 2) and not ev.diverged.any()
+    # the per-world loss is the documented weighted sum
+    np.testing.assert_allclose(ev.loss, ev.position + 0.1 * ev.attitude + 0.1 * ev.effort, rtol=1e-6)
+
+
+def test_diverged_worlds_are_flagged_not_averaged(problem):
+    """A world that goes non-finite is charged LossWeights.diverged and adds nothing to the
+    gradient: with g_i world i's gradient, (w0, NaN, w2, w3) gives (g0 + g2 + g3) / 4,
+    (w0, w0, w2, w3) (world 0 copied whole: vehicle and start) gives (2 g0 + g2 + g3) / 4 and (NaN, NaN, w2, w3) gives (g2 + g3) / 4, so the
+    first minus the third equals the second minus the first."""
+    vg, model = _value_and_grad()
+    state = problem.worlds.state
+    p = state.position
+
+    def worlds(pos):
+        return problem.replace(worlds=problem.worlds.replace(state=state.replace(position=pos)))
+
+    lg = qt.to_log(qt.as_gains(None))
+    (l_ok, m_ok), _ = vg(lg, problem, model)
+    (l_a, m_a), g_a = vg(lg, worlds(p.at[1, 0].set(jnp.nan)), model)
+    copy0 = problem.replace(worlds=jax.tree_util.tree_map(lambda x: x.at[1].set(x[0]), problem.worlds))
+    (_, m_b), g_b = vg(lg, copy0, model)
+    (l_c, m_c), g_c = vg(lg, worlds(p.at[0:2, 0].set(jnp.nan)), model)
+    assert list(np.asarray(m_a["diverged"])) == [False, True, False, False]
+    assert list(np.asarray(m_c["diverged"])) == [True, True, False, False]
+    assert not np.asarray(m_ok["diverged"]).any() and float(m_a["loss"][1]) == qt.LossWeights().diverged
+    loss = np.asarray(m_ok["loss"], float)
+    np.testing.assert_allclose(float(l_a), (loss[0] + 10.0 + loss[2] + loss[3]) / 4, rtol=1e-6)
+    np.testing.assert_allclose(float(l_c), (20.0 + loss[2] + loss[3]) / 4, rtol=1e-6)
+    g0_quarter = []
+    for a, b, c in zip(*(jax.tree_util.tree_leaves(g) for g in (g_a, g_b, g_c))):
+        a, b, c = (np.asarray(x, float) for x in (a, b, c))
+        assert np.all(np.isfinite(a)) and np.all(np.isfinite(c))
+        np.testing.assert_allclose(a - c, b - a, rtol=2e-3, atol=1e-6)
+        g0_quarter.append(b - a)
+    assert max(float(np.max(np.abs(x))) for x in g0_quarter) > 1e-3  # a real gradient was compared
+
+
+def _directional(vg, lg, problem, h, seed=0):
+    """(analytic, central-difference) derivative of the loss along a random unit direction."""
+    (_, m), grad = vg(lg, problem)
+    assert not np.asarray(m["diverged"]).any()
+    leaves, treedef = jax.tree_util.tree_flatten(lg)
+    rng = np.random.default_rng(seed)
+    d = [rng.normal(size=x.shape) for x in leaves]
+    norm = np.sqrt(sum(float(np.sum(x * x)) for x in d))
+    direction = jax.tree_util.tree_unflatten(treedef, [jnp.asarray(x / norm, l.dtype) for x, l in zip(d, leaves)])
+    analytic = sum(float(jnp.vdot(a, b)) for a, b in zip(jax.tree_util.tree_leaves(grad),
+                                                          jax.tree_util.tree_leaves(direction)))
+    plus = jax.tree_util.tree_map(lambda x, y: x + h * y, lg, direction)
+    minus = jax.tree_util.tree_map(lambda x, y: x - h * y, lg, direction)
+    fd = (float(vg(plus, problem)[0][0]) - float(vg(minus, problem)[0][0])) / (2 * h)
+    return analytic, fd
+
+
+def test_gradient_matches_central_differences(problem):
+    """d loss / d log-gains along one random direction vs central differences (float32: a step
+    of 1e-2 in log-gain space: rounding and truncation errors both near 1e-3 relative)."""
+    vg, model = _value_and_grad()
+    lg = qt.to_log(qt.as_gains({"Kp": [10.0, 11.0, 12.0]}))
+    analytic, fd = _directional(lambda g, p: vg(g, p, model), lg, problem, h=1e-2)
+    assert abs(analytic) > 1e-3  # a direction the loss actually depends on
+    np.testing.assert_allclose(analytic, fd, rtol=1e-2)
+
+
+@pytest.mark.slow
+def test_gradient_matches_central_differences_float64(pieces):
+    """The same in float64, to 1e-5 (slow: a float64 compile)."""
+    with jax.enable_x64(True):
+        vehicle = qj.astype(qj.IRIS, jnp.float64)
+        problem = qt.make_problem([pieces[1]], jax.random.PRNGKey(5), samples=2, vehicle=vehicle, settle=0.0)
+        engine = qj.RigidEngine(qj.Scene(ground=True))
+        model = engine.build(vehicle, 1 / 250)
+        backends = (qj.NonlinearController(trajectory=pieces[1], model=vehicle),)
+        vg = qt.make_value_and_grad(engine, model, backends)
+        lg = qt.to_log(qt.as_gains({"Kp": [10.0, 11.0, 12.0]}, jnp.float64))
+        (value, m), _ = vg(lg, problem)
+        assert np.asarray(m["position"]).dtype == np.float64
+        analytic, fd = _directional(vg, lg, problem, h=1e-5)
+        assert abs(analytic) > 1e-3
+        np.testing.assert_allclose(analytic, fd, rtol=1e-5)
+        # the pure loss (make_loss, no per-world gradient masking) agrees with the value
+        loss = qt.make_loss(engine, model, backends)
+        np.testing.assert_allclose(float(loss(lg, problem)[0]), float(value), rtol=1e-12)
+
+
+# ---------------------------------------------------------------------------- optimiser loop
+def test_tuning_lowers_the_loss(tuned):
+    r = tuned
+    assert len(r.loss_history) == 9 and len(r.info) == 9 and not r.stopped_early
+    assert r.initial_loss == pytest.approx(float(r.loss_history[0]))
+    assert r.best_iteration == int(np.argmin(r.loss_history))
+    assert r.best_loss < 0.85 * r.initial_loss, r.loss_history
+    assert all(e["diverged"] == 0 for e in r.info)
+    for name in qt.GAIN_NAMES:
+        assert np.all(np.asarray(getattr(r.gains, name)) > 0)
+        np.testing.assert_allclose(np.asarray(getattr(r.gains, name)), r.info[r.best_iteration]["gains"][name],
+                                   rtol=1e-6)
+    np.testing.assert_allclose(np.asarray(r.initial_gains.Kp), 10.0)
+
+
+def test_evaluate_reproduces_the_tuning_loss(tuned, problem):
+    # the same worlds (same key, samples, settle) flown forward only give the recorded loss
+    for i in (0, tuned.best_iteration):
+        gains = qj.Gains.create(**tuned.info[i]["gains"])
+        ev = qt.evaluate(gains, problem=problem)
+        assert ev.loss.shape == (2, 2)
+        np.testing.assert_allclose(float(ev.loss.mean()), tuned.loss_history[i], rtol=1e-5)
+    assert ev.per_trajectory("position", "p95").shape == (2,)
+
+
+def test_early_stopping(pieces):
+    # no improvement can reach min_delta: stops after `patience` iterations, keeps the start
+    r = qt.tune(pieces, samples=2, iterations=8, settle=0.0, min_delta=1e9, patience=2, progress=False)
+    assert r.stopped_early and len(r.loss_history) == 3 and r.best_iteration == 0
+    np.testing.assert_allclose(np.asarray(r.gains.Kd), 8.5)
+    # a runaway optimiser (plain SGD, huge steps) makes the loss worse: early stopping ends it and
+    # the best gains seen (the initial ones) are returned
+    r = qt.tune(pieces, samples=2, iterations=8, settle=0.0, optimizer=optax.sgd(300.0), patience=2,
+                progress=False)
+    assert r.stopped_early and r.best_iteration < len(r.loss_history) - 1
+    assert r.best_loss == pytest.approx(float(np.min(r.loss_history)))
+
+
+# ------------------------------------------------------------------------------------- JSON
+def test_save_load_roundtrip(tmp_path, tuned):
+    path = tuned.save(tmp_path / "gains.json", note="test")
+    doc = json.loads((tmp_path / "gains.json").read_text())
+    assert doc["format"] == qt.FORMAT and doc["note"] == "test" and len(doc["loss_history"]) == 9
+    g = qj.Gains.create(**doc["gains"])  # what the JSON is for
+    back = qt.load_gains(path)
+    fly = qj.Gains.create(**cli.parse_gains(doc["fly_gains"]))
+    for name in qt.GAIN_NAMES:
+        np.testing.assert_array_equal(np.asarray(getattr(back, name)), np.asarray(getattr(g, name)))
+        np.testing.assert_allclose(np.asarray(getattr(g, name)), np.asarray(getattr(tuned.gains, name)), rtol=1e-7)
+        np.testing.assert_allclose(np.asarray(getattr(fly, name)), np.asarray(getattr(g, name)), rtol=1e-5)
+    (tmp_path / "plain.json").write_text('{"Kp": 12, "Kr": [1, 2, 3]}')
+    assert np.asarray(qt.load_gains(tmp_path / "plain.json").Kr).tolist() == [1.0, 2.0, 3.0]
+    (tmp_path / "bad.json").write_text('{"gains": {"Kq": 1}}')
+    with pytest.raises(ValueError, match="no gains found"):
+        qt.load_gains(tmp_path / "bad.json")
+
+
+def test_cli_tune(tmp_path, csvs, capsys):
+    out = tmp_path / "gains.json"
+    args = ["tune", "--samples", "2", "--iterations", "2", "--settle", "0", "--out", str(out), "--no-progress",
+            "--json", "--gains", "Kp=10"]
+    for path in csvs:
+        args += ["--trajectory", str(path)]
+    assert cli.main(args) == 0
+    summary = json.loads(capsys.readouterr().out)
+    doc = json.loads(out.read_text())
+    assert summary["iterations"] == 2 and summary["tuned_loss"] <= summary["initial_loss"]
+    assert doc["trajectories"] == [str(p) for p in csvs] and doc["samples"] == 2 and len(doc["info"]) == 3
+    qj.Gains.create(**doc["gains"])
+    assert all(v > 0 for vs in doc["gains"].values() for v in vs)
+    # `quadjax fly --gains-file` accepts the file
+    code = cli.main(["fly", "--trajectory", str(csvs[0]), "--duration", "1", "--gains-file", str(out), "--json"])
+    assert code == 0, capsys.readouterr().err
+    assert json.loads(capsys.readouterr().out)["rms_position_error_m"] < 0.5
+
+
+def test_cli_tune_bad_input(tmp_path, csvs, capsys):
+    base = ["tune", "--trajectory", str(csvs[0]), "--out", str(tmp_path / "g.json"), "--no-progress"]
+    assert cli.main(base + ["--gains", "Kq=1"]) == 2
+    assert "unknown gain 'Kq'" in capsys.readouterr().err
+    assert cli.main(base + ["--gains", "Ki=0"]) == 2
+    err = capsys.readouterr().err
+    assert "gain Ki" in err and "not positive" in err
+    assert cli.main(base + ["--optimizer", "adamm"]) == 2
+    assert "unknown optimizer 'adamm'" in capsys.readouterr().err
+    assert cli.main(base + ["--samples", "0"]) == 2
+    assert "--samples must be at least 1" in capsys.readouterr().err
+    assert cli.main(["tune", "--trajectory", str(tmp_path / "missing.csv"), "--out", str(tmp_path / "g.json")]) == 2
+    assert not (tmp_path / "g.json").exists()
