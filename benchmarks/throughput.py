@@ -122,7 +122,7 @@ def _worlds(n: int, dtype) -> batch.Worlds:
 
 
 def quadjax_case(engine_name: str, ground: bool, mode: str, n: int, steps: int, repeats: int,
-                 dt: float) -> dict:
+                 dt: float, unroll: int = 1) -> dict:
     scene = qj.Scene(ground=ground)
     engine = qj.get_engine(engine_name, scene=scene)
     model = engine.build(qj.IRIS, dt)
@@ -133,7 +133,8 @@ def quadjax_case(engine_name: str, ground: bool, mode: str, n: int, steps: int, 
         def one(world, g):
             m, s0 = batch.init_world(engine, model, backends, world.replace(gains=g))
             _, r = sim.rollout(engine, m, backends, s0, steps, record_states=False,
-                               record_statistics=False, checkpoint=(mode == "grad"))
+                               record_statistics=False, checkpoint=(mode == "grad"),
+                               unroll=unroll)
             return r.outcome
         return jax.vmap(one)(worlds, gains)
 
@@ -155,7 +156,7 @@ def quadjax_case(engine_name: str, ground: bool, mode: str, n: int, steps: int, 
     best = min(times[1:])
     return dict(peer="quadjax", engine=engine_name, ground=ground, mode=mode, batch=n, steps=steps,
                 compile_s=round(compile_s, 3), best_s=best, steps_per_s=n * steps / best,
-                kernels_per_step=kernels, finite=finite)
+                kernels_per_step=kernels, finite=finite, unroll=unroll)
 
 
 # --------------------------------------------------------------------------- crazyflow case
@@ -241,6 +242,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--crazyflow-steps", type=int, default=500)
     p.add_argument("--no-crazyflow", action="store_true")
     p.add_argument("--repeats", type=int, default=3)
+    p.add_argument("--unroll", type=int, default=1, help="scan unroll of the rigid engine's loop")
     p.add_argument("--dt", type=float, default=1.0 / 250.0)
     p.add_argument("--device-label", default=None)
     p.add_argument("--json", default=None)
@@ -278,7 +280,8 @@ def main(argv: list[str] | None = None) -> int:
                         continue
                     steps = _steps_for(engine, mode, n, args)
                     try:
-                        rec = quadjax_case(engine, ground == "on", mode, n, steps, args.repeats, args.dt)
+                        rec = quadjax_case(engine, ground == "on", mode, n, steps, args.repeats, args.dt,
+                                           unroll=args.unroll if engine == "rigid" else 1)
                     except Exception as exc:
                         print(f"{engine} ground={ground} {mode} batch {n} failed: "
                               f"{type(exc).__name__}: {str(exc)[:300]}", flush=True)

@@ -150,6 +150,7 @@ def rollout(
     record_statistics: bool = True,
     record_every: int = 1,
     checkpoint: bool = False,
+    unroll: int = 1,
 ) -> tuple[SimState, Rollout]:
     """Fly ``num_steps`` physics steps with ``lax.scan``; pure, jittable (``num_steps`` static).
 
@@ -164,6 +165,9 @@ def rollout(
     checkpoint:
         Rematerialise each step in the backward pass (``jax.checkpoint``): far less memory when
         differentiating long rollouts, same values.
+    unroll:
+        Steps per iteration of the compiled loop (``lax.scan``'s ``unroll``): fewer loop
+        iterations and kernel launches on a GPU at large batch, longer compile; same values.
     """
     if num_steps < 1:
         raise ValueError(f"num_steps must be at least 1; got {num_steps}")
@@ -216,8 +220,10 @@ def rollout(
         sq=jnp.zeros((), dtype), max=jnp.zeros((), dtype), last=jnp.zeros((), dtype),
         zmin=jnp.asarray(jnp.inf, dtype), sat=jnp.zeros((), dtype), bad=jnp.asarray(False),
     )
+    if unroll < 1:
+        raise ValueError(f"unroll must be a positive number of steps; got {unroll}")
     (final, acc), (stats, states, rotor_ref) = jax.lax.scan(
-        block, (sim_state, acc0), None, length=num_steps // record_every
+        block, (sim_state, acc0), None, length=num_steps // record_every, unroll=int(unroll)
     )
     diverged = acc["bad"] | ~_finite(engine.read_state(model, final.physics))
     outcome = Outcome(
