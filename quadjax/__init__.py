@@ -14,9 +14,12 @@ Modules, in pipeline order:
 * :mod:`quadjax.sim`: :func:`step`, :func:`rollout`, :class:`Multirotor`, :class:`World`, statistics npz.
 * :mod:`quadjax.batch`: batched rollouts over many worlds (vmap, chunking, device sharding).
 * :mod:`quadjax.montecarlo`: sampled sweeps, per-world outcomes and summaries.
+* :mod:`quadjax.tune`: gradient-based gain tuning with optax (:func:`quadjax.tune.tune`).
 """
 
 from quadjax import batch, controllers, minsnap, montecarlo, rigid, wind, physics, rotations, scene, sim, state, trajectories, vehicle
+from quadjax import tune
+from quadjax.tune import LossWeights, TuneResult
 from quadjax._pytree import astype
 from quadjax.controllers import (
     Backend,
@@ -65,5 +68,5 @@ __all__ = [
     "Vehicle", "allocate", "astype", "controllers", "force_and_torques_to_velocities",
     "geometric_control", "get_engine", "hover_rotor_speeds", "load_csv", "load_statistics",
     "physics", "rollout", "rotations", "save_csv", "save_statistics", "scene", "sim", "state",
-    "trajectories", "vehicle",
+    "trajectories", "vehicle", "tune", "LossWeights", "TuneResult",
 ]

@@ -135,7 +135,7 @@ def _tune(args: argparse.Namespace) -> int:
     result = qt.tune(
         args.trajectory, gains=gains, key=jax.random.PRNGKey(args.seed), samples=args.samples, sweep=sweep,
         engine=args.engine, scene=qj.Scene(ground=not args.no_ground), vehicle=qj.ROBOTS[args.vehicle],
-        dt=args.dt, settle=args.settle, weights=weights, optimizer=args.optimizer,
+        dt=args.dt, settle=args.settle, weights=weights, share=args.share, optimizer=args.optimizer,
         learning_rate=args.learning_rate, iterations=args.iterations, patience=args.patience,
         min_delta=args.min_delta, progress=not args.no_progress,
     )
@@ -156,7 +156,7 @@ def _tune(args: argparse.Namespace) -> int:
     result.save(
         args.out, trajectories=[str(t) for t in args.trajectory], samples=args.samples, seed=args.seed,
         engine=args.engine, vehicle=args.vehicle, dt=args.dt, settle_s=args.settle,
-        optimizer=args.optimizer, learning_rate=args.learning_rate,
+        optimizer=args.optimizer, learning_rate=args.learning_rate, share=args.share,
         sweep={"mass_scale": [1 - args.mass_range, 1 + args.mass_range],
                "drag_scale": [max(0.0, 1 - args.drag_range), 1 + args.drag_range],
                "start_offset_std_m": args.start_offset},
@@ -206,6 +206,8 @@ def build_parser() -> argparse.ArgumentParser:
     tune.add_argument("--iterations", type=int, default=50, help="maximum optimiser iterations (default 50)")
     tune.add_argument("--engine", default="rigid", choices=["rigid", "mjx"], help="physics engine (default rigid)")
     tune.add_argument("--optimizer", default="adam", help="optax optimiser name (default adam)")
+    tune.add_argument("--share", default="xy", choices=["xy", "none", "all"],
+                      help="axes sharing one gain: xy (x = y, roll = pitch; default), none (15 gains), all (5)")
     tune.add_argument("--learning-rate", type=float, default=0.05, help="in log-gain units (default 0.05)")
     tune.add_argument("--patience", type=int, default=10, help="early stopping patience, iterations (default 10)")
     tune.add_argument("--min-delta", type=float, default=1e-4, help="smallest loss improvement that counts (default 1e-4)")

@@ -84,6 +84,12 @@ DEFAULT_SWEEP = Sweep(mass=Uniform(0.8, 1.2), drag=Uniform(0.5, 1.5), position=N
 
 FORMAT = "quadjax.gains/1"
 
+#: Which axes of each gain share one parameter. ``"xy"``: x = y for Kp, Kd, Ki and roll = pitch
+#: for Kr, Kw (10 parameters; the Iris is nearly symmetric, and trajectories that excite one
+#: horizontal axis more than the other would otherwise detune the other); ``"none"``: all 15;
+#: ``"all"``: one number per gain (5).
+SHARE_MODES = {"none": (0, 1, 2), "xy": (0, 0, 1), "all": (0, 0, 0)}
+
 
 # ------------------------------------------------------------------------------- weights
 @dataclasses.dataclass(frozen=True)
@@ -143,6 +149,27 @@ def to_log(gains: Gains) -> Gains:
 def from_log(log_gains: Gains) -> Gains:
     """Gains from their logarithms (always positive)."""
     return jax.tree_util.tree_map(jnp.exp, log_gains)
+
+
+def _share_index(share: str) -> np.ndarray:
+    if share not in SHARE_MODES:
+        raise ValueError(f"unknown share {share!r}; choose one of {list(SHARE_MODES)}")
+    return np.asarray(SHARE_MODES[share])
+
+
+def tie(log_gains: Gains, share: str = "xy") -> Gains:
+    """The optimiser's parameters for ``share`` (see :data:`SHARE_MODES`): each leaf holds one
+    entry per distinct axis group; tied axes take the mean of their logs (geometric mean)."""
+    idx = _share_index(share)
+    k = int(idx.max()) + 1
+    counts = np.bincount(idx, minlength=k)
+    return jax.tree_util.tree_map(lambda x: jax.ops.segment_sum(x, jnp.asarray(idx), k) / counts, log_gains)
+
+
+def untie(params: Gains, share: str = "xy") -> Gains:
+    """Per-axis log-gains (each leaf (3,)) from the parameters of :func:`tie`."""
+    idx = jnp.asarray(_share_index(share))
+    return jax.tree_util.tree_map(lambda x: x[idx], params)
 
 
 def gains_dict(gains: Gains) -> dict[str, list[float]]:
@@ -519,6 +546,7 @@ def tune(
     settle: float = 1.0,
     sampling: str = "row",
     weights: LossWeights = LossWeights(),
+    share: str = "xy",
     optimizer: str | optax.GradientTransformation | None = None,
     learning_rate: float = 0.05,
     iterations: int = 100,
@@ -541,6 +569,8 @@ def tune(
     vehicle, dt: the nominal vehicle (the controller's model, and what ``sweep`` scales) and step.
     settle: seconds after each trajectory's end that still count in its loss.
     weights: :class:`LossWeights`.
+    share: which axes share a parameter (:data:`SHARE_MODES`; default ``"xy"``: x = y and
+        roll = pitch). Tied axes of the starting gains start from their geometric mean.
     optimizer, learning_rate: see :func:`make_optimizer` (default Adam, 0.05 in log-gain units).
     iterations: maximum number of optimiser updates.
     patience, min_delta: stop when the loss has not fallen below (best - ``min_delta``) for
@@ -559,6 +589,7 @@ def tune(
     if not isinstance(weights, LossWeights):
         raise TypeError(f"weights must be a quadjax.tune.LossWeights; got {type(weights).__name__}")
     opt = make_optimizer(optimizer, learning_rate)
+    idx = _share_index(share)
     dtype = jnp.asarray(vehicle.mass).dtype
     gains0 = as_gains(gains, dtype)
     key = jax.random.PRNGKey(0) if key is None else key
@@ -569,12 +600,16 @@ def tune(
     def value_and_grad(log_gains, problem):
         return compiled(log_gains, problem, model)  # positional: one jit cache entry per shape
 
+    groups = int(idx.max()) + 1
+
     @jax.jit
     def update(params, opt_state, grad):
+        # chain rule through untie: a shared parameter collects the gradients of its axes
+        grad = jax.tree_util.tree_map(lambda g: jax.ops.segment_sum(g, jnp.asarray(idx), groups), grad)
         updates, opt_state = opt.update(grad, opt_state, params)
         return optax.apply_updates(params, updates), opt_state
 
-    params = to_log(gains0)
+    params = tie(to_log(gains0), share)
     opt_state = opt.init(params)
     history, info = [], []
     best, best_i, best_params = math.inf, 0, params
@@ -584,14 +619,14 @@ def tune(
     bar = tqdm(total=int(iterations) + 1, desc="tune", unit="it", disable=not progress)
     try:
         for i in range(int(iterations) + 1):
-            (value, m), grad = value_and_grad(params, problem)
+            (value, m), grad = value_and_grad(untie(params, share), problem)
             value = float(value)
             bad = np.asarray(m["diverged"])
             ok = ~bad
             entry = dict(
                 iteration=i, loss=value, diverged=int(bad.sum()),
                 grad_norm=float(optax.tree.norm(grad)),
-                gains=gains_dict(from_log(params)), time_s=time.perf_counter() - t_start,
+                gains=gains_dict(from_log(untie(params, share))), time_s=time.perf_counter() - t_start,
             )
             for k in ("position", "attitude", "effort"):
                 entry[k] = float(np.mean(np.asarray(m[k])[ok])) if ok.any() else float("nan")
@@ -610,7 +645,7 @@ def tune(
     finally:
         bar.close()
     return TuneResult(
-        gains=from_log(best_params), initial_gains=gains0, loss_history=np.asarray(history),
+        gains=from_log(untie(best_params, share)), initial_gains=gains0, loss_history=np.asarray(history),
         info=tuple(info), best_iteration=best_i, stopped_early=stopped_early,
         wall_time_s=time.perf_counter() - t_start,
     )

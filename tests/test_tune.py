@@ -95,6 +95,16 @@ def test_optimizers():
         qt.make_optimizer("adam", 0.0)
 
 
+def test_shared_axes():
+    lg = qt.to_log(qt.as_gains({"Kp": [4.0, 9.0, 2.0]}))
+    p = qt.tie(lg, "xy")
+    assert p.Kp.shape == (2,) and qt.tie(lg, "all").Kp.shape == (1,) and qt.tie(lg, "none").Kp.shape == (3,)
+    np.testing.assert_allclose(np.exp(np.asarray(qt.untie(p, "xy").Kp)), [6.0, 6.0, 2.0], rtol=1e-6)  # geometric mean
+    np.testing.assert_allclose(np.asarray(qt.untie(qt.tie(lg, "none"), "none").Kp), np.asarray(lg.Kp))
+    with pytest.raises(ValueError, match="unknown share 'yz'"):
+        qt.tie(lg, "yz")
+
+
 def test_log_parametrisation_keeps_gains_positive():
     g = qt.as_gains({"Kp": [1e-3, 10.0, 1e3]})
     back = qt.from_log(qt.to_log(g))
@@ -222,6 +232,9 @@ def test_tuning_lowers_the_loss(tuned):
         np.testing.assert_allclose(np.asarray(getattr(r.gains, name)), r.info[r.best_iteration]["gains"][name],
                                    rtol=1e-6)
     np.testing.assert_allclose(np.asarray(r.initial_gains.Kp), 10.0)
+    for name in qt.GAIN_NAMES:  # share="xy" (default): x = y, roll = pitch
+        g = np.asarray(getattr(r.gains, name))
+        assert g[0] == g[1] and g[0] != g[2]
 
 
 def test_evaluate_reproduces_the_tuning_loss(tuned, problem):
