@@ -39,10 +39,13 @@ differentiate, so with a ground plane (or walls) ``grad`` through ``mjx.step`` f
 converged: in float32 a vehicle resting on the ground gets a spurious kick and NaN gradients.
 ``solver_loop="scan"`` (the default) runs the *same* solver iteration under the *same* stopping
 test in a ``lax.scan`` of ``opt.iterations`` steps whose body is a ``lax.cond`` (MJX's own
-``_while_loop_scan``, already used for its line search): the forward values are those of MJX's
-while loop, and reverse mode works. ``solver_loop="while"`` calls ``mjx.step`` unchanged
-(forward mode only through contacts). Without constraint rows (no ground, no walls) both are
-``mjx.step``. See ``docs/gradients.md``.
+``_while_loop_scan``, already used for its line search): the values are those of MJX's while
+loop (equal up to XLA's fusion choices, ~1e-7 relative in float32) and reverse mode works.
+Under ``vmap`` the ``cond`` becomes a ``select``, so a batch always pays ``opt.iterations``
+solver iterations where the while loop stops when the slowest world has converged.
+``solver_loop="while"`` calls ``mjx.step`` unchanged: forward runs only (forward-mode ``jvp``
+works, ``grad`` through contacts does not). Without constraint rows (no ground, no walls) both
+are ``mjx.step``. See ``docs/gradients.md``.
 """
 
 from __future__ import annotations
@@ -86,7 +89,7 @@ class Engine(Protocol):
 
 # ------------------------------------------------------------------ differentiable MJX step
 #: How :class:`MjxEngine` runs MJX's constraint solver loop (see the module docstring).
-SOLVER_LOOPS = ("auto", "scan", "while")
+SOLVER_LOOPS = ("scan", "while")
 
 
 def _mjx_internals():
@@ -201,54 +204,20 @@ def _step_scan(m: mjx.Model, d: mjx.Data) -> mjx.Data:
     raise NotImplementedError(f"integrator {m.opt.integrator} is not supported")
 
 
-def _step_auto(m: mjx.Model, d: mjx.Data) -> mjx.Data:
-    """``mjx.step`` (while loop) for values, :func:`_step_scan` for derivatives.
-
-    A ``jax.custom_jvp`` whose primal is MJX's own step and whose JVP is that of the scan
-    version: plain forward runs keep MJX's speed (the while loop stops as soon as every world of
-    a batch has converged), and ``jvp`` / ``grad`` (JAX transposes the scan's JVP) both work. The
-    two give the same values, so the derivative is the derivative of the primal. Leaves that are
-    not JAX arrays (MJX keeps some model fields as numpy arrays for trace-time decisions) stay
-    Python constants of the closure.
-    """
-    leaves, treedef = jax.tree_util.tree_flatten((m, d))
-    dynamic = [isinstance(x, jax.Array) for x in leaves]
-    args = [x for x, dyn in zip(leaves, dynamic) if dyn]
-
-    def rebuild(values):
-        it = iter(values)
-        full = [next(it) if dyn else x for x, dyn in zip(leaves, dynamic)]
-        return jax.tree_util.tree_unflatten(treedef, full)
-
-    out_tree = jax.tree_util.tree_structure(d)  # a step returns data of the same structure
-
-    @jax.custom_jvp
-    def step(*values):
-        return jax.tree_util.tree_leaves(mjx.step(*rebuild(values)))
-
-    @step.defjvp
-    def step_jvp(primals, tangents):
-        return jax.jvp(lambda *v: jax.tree_util.tree_leaves(_step_scan(*rebuild(v))), primals, tangents)
-
-    return jax.tree_util.tree_unflatten(out_tree, step(*args))
-
-
-def mjx_step(m: mjx.Model, d: mjx.Data, solver_loop: str = "auto") -> mjx.Data:
+def mjx_step(m: mjx.Model, d: mjx.Data, solver_loop: str = "scan") -> mjx.Data:
     """``mjx.step``, with the constraint solver loop chosen by ``solver_loop``.
 
     ``"while"`` is ``mjx.step`` itself (values and forward-mode derivatives only through
-    contacts). ``"scan"`` (:func:`_solve_scan`) gives the same values and supports reverse mode;
-    it composes MJX's own stage functions (Euler, implicitfast and RK4 integrators) around that
-    solver. ``"auto"`` computes values with ``"while"`` and derivatives with ``"scan"``
-    (:func:`_step_auto`). Without constraint rows all three are ``mjx.step``.
+    contacts). ``"scan"`` (:func:`_solve_scan`) gives the same values (to the last bits of XLA's
+    fusion choices) and supports reverse mode; it composes MJX's own stage functions (Euler,
+    implicitfast and RK4 integrators) around that solver. Without constraint rows both are
+    ``mjx.step``.
     """
     if solver_loop not in SOLVER_LOOPS:
         raise ValueError(f"unknown solver_loop {solver_loop!r}; choose one of {SOLVER_LOOPS}")
     if solver_loop == "while" or d._impl.efc_J.size == 0:  # no constraint rows: no solver loop
         return mjx.step(m, d)
-    if solver_loop == "scan":
-        return _step_scan(m, d)
-    return _step_auto(m, d)
+    return _step_scan(m, d)
 
 
 def rotor_lag(vehicle: Vehicle, omega: Array, omega_ref: Array, dt: Array) -> Array:
@@ -315,10 +284,14 @@ class MjxEngine:
     ``scene`` sets the ground, walls, integrator, solver options and whether several vehicles
     collide with each other. ``build`` takes one vehicle or a list of them (one MJX model with a
     free body each).
+
+    ``solver_loop``: ``"scan"`` (default) runs MJX's constraint solver in a fixed-length scan so
+    that ``jax.grad`` works through contacts (same values as MJX's while loop); ``"while"`` is
+    plain ``mjx.step``, for forward-only runs (see the module docstring for the cost).
     """
 
     scene: Scene = Scene()
-    solver_loop: str = "auto"
+    solver_loop: str = "scan"
 
     def __post_init__(self):
         if self.solver_loop not in SOLVER_LOOPS:
