@@ -124,7 +124,8 @@ def _worlds(n: int, dtype) -> batch.Worlds:
 def quadjax_case(engine_name: str, ground: bool, mode: str, n: int, steps: int, repeats: int,
                  dt: float, unroll: int = 1) -> dict:
     scene = qj.Scene(ground=ground)
-    engine = qj.get_engine(engine_name, scene=scene)
+    fused = engine_name.endswith("-fused")  # quadjax.fused: the closed loop as one scalar step
+    engine = qj.get_engine(engine_name.removesuffix("-fused"), scene=scene)
     model = engine.build(qj.IRIS, dt)
     backends = (qj.NonlinearController(trajectory=str(TRAJECTORY), Ki=0.5, Kr=2.0),)
     worlds = _worlds(n, jnp.float32)
@@ -134,7 +135,7 @@ def quadjax_case(engine_name: str, ground: bool, mode: str, n: int, steps: int, 
             m, s0 = batch.init_world(engine, model, backends, world.replace(gains=g))
             _, r = sim.rollout(engine, m, backends, s0, steps, record_states=False,
                                record_statistics=False, checkpoint=(mode == "grad"),
-                               unroll=unroll)
+                               unroll=unroll, fused=fused)
             return r.outcome
         return jax.vmap(one)(worlds, gains)
 
@@ -230,7 +231,9 @@ def plot(records: list[dict], path: Path, title: str) -> None:
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--batches", type=int, nargs="+", default=[1, 16, 256, 4096, 16384])
-    p.add_argument("--engines", nargs="+", default=["rigid", "mjx"], choices=["rigid", "mjx"])
+    p.add_argument("--engines", nargs="+", default=["rigid-fused", "rigid", "mjx"],
+                   choices=["rigid-fused", "rigid", "mjx"],
+                   help="rigid-fused: the rigid engine through quadjax.fused (sim.rollout(fused=True))")
     p.add_argument("--grounds", nargs="+", default=["off", "on"], choices=["on", "off"])
     p.add_argument("--modes", nargs="+", default=["forward", "grad"], choices=["forward", "grad"])
     p.add_argument("--steps", type=int, default=500, help="steps per call, rigid engine")
@@ -281,7 +284,7 @@ def main(argv: list[str] | None = None) -> int:
                     steps = _steps_for(engine, mode, n, args)
                     try:
                         rec = quadjax_case(engine, ground == "on", mode, n, steps, args.repeats, args.dt,
-                                           unroll=args.unroll if engine == "rigid" else 1)
+                                           unroll=args.unroll if engine.startswith("rigid") else 1)
                     except Exception as exc:
                         print(f"{engine} ground={ground} {mode} batch {n} failed: "
                               f"{type(exc).__name__}: {str(exc)[:300]}", flush=True)

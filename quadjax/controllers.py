@@ -42,13 +42,16 @@ class Backend:
     ``update(state, sensors, ctrl_state, dt) -> (rotor_ref, ctrl_state)``, both pure.
 
     ``results_file`` (optional) is where :meth:`quadjax.Multirotor.stop` saves the statistics this
-    backend records, as Pegasus' ``stop()`` does.
+    backend records, as Pegasus' ``stop()`` does. ``meta`` is a tuple of ``(key, value)`` pairs
+    describing the backend's static configuration (how :mod:`quadjax.fused` recognises a
+    :func:`NonlinearController` it can fuse); it never changes what ``update`` computes.
     """
 
     init: Callable[[Vehicle], Any]
     update: Callable[[State, Any, Any, Array], tuple[Array, Any]]
     name: str = "backend"
     results_file: str | None = None
+    meta: tuple = ()
 
 
 # ------------------------------------------------------------------------------- pytrees
@@ -284,7 +287,10 @@ def NonlinearController(
         stats = out.statistics.replace(time=time)
         return rotor_ref, cs.replace(time=time, index=index, integral=out.integral, statistics=stats)
 
-    return Backend(init=init, update=update, name="NonlinearController", results_file=results_file)
+    meta = (("kind", "NonlinearController"), ("sampling", sampling), ("builtin", builtin),
+            ("reverse", bool(reverse)), ("saturation", saturation))
+    return Backend(init=init, update=update, name="NonlinearController", results_file=results_file,
+                   meta=meta)
 
 
 def ConstantRotorSpeeds(rotor_speeds: Sequence[float] | Array) -> Backend:

@@ -151,6 +151,7 @@ def rollout(
     record_every: int = 1,
     checkpoint: bool = False,
     unroll: int = 1,
+    fused: bool | str = False,
 ) -> tuple[SimState, Rollout]:
     """Fly ``num_steps`` physics steps with ``lax.scan``; pure, jittable (``num_steps`` static).
 
@@ -168,6 +169,11 @@ def rollout(
     unroll:
         Steps per iteration of the compiled loop (``lax.scan``'s ``unroll``): fewer loop
         iterations and kernel launches on a GPU at large batch, longer compile; same values.
+    fused:
+        ``True``: fly the closed loop with :mod:`quadjax.fused` (the rigid engine and one
+        NonlinearController as a single scalar step, a few times faster on a GPU; raises if the
+        configuration is not covered); ``"auto"``: do so whenever it applies; ``False`` (default):
+        the generic loop. Both give the same values to rounding.
     """
     if num_steps < 1:
         raise ValueError(f"num_steps must be at least 1; got {num_steps}")
@@ -175,6 +181,19 @@ def rollout(
         raise ValueError(
             f"record_every ({record_every}) must be a positive divisor of num_steps ({num_steps})"
         )
+    if fused not in (True, False, "auto"):
+        raise ValueError(f"fused must be True, False or 'auto'; got {fused!r}")
+    if fused:
+        from quadjax import fused as fused_loop
+
+        options = dict(record_states=record_states, record_statistics=record_statistics,
+                       record_every=record_every)
+        reason = fused_loop.supports(engine, model, backends, sim_state, **options)
+        if reason is None:
+            return fused_loop.rollout(engine, model, backends, sim_state, num_steps,
+                                      checkpoint=checkpoint, unroll=unroll, **options)
+        if fused is True:
+            raise ValueError(f"fused=True, but the fused rollout does not cover this: {reason}")
     vehicle = model.vehicle
     limit = vehicle.max_rotor_speed * (1.0 - 1e-6)
 

@@ -1,0 +1,132 @@
+"""The fused closed loop (quadjax.fused) against the generic rollout it replaces."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import quadjax as qj
+from quadjax import batch, fused, sim
+
+ROOT = Path(__file__).resolve().parents[1]
+RELAY = ROOT / "trajectories" / "relay_90deg.csv"
+DT = 1.0 / 250.0
+
+
+def _setup(ground=True, dtype=jnp.float32, vehicle=qj.IRIS, **ctrl):
+    engine = qj.RigidEngine(qj.Scene(ground=ground))
+    vehicle = qj.astype(vehicle, dtype)
+    model = engine.build(vehicle, DT)
+    backends = (qj.NonlinearController(trajectory=str(RELAY), Ki=0.5, Kr=2.0, **ctrl),)
+    start = qj.load_csv(RELAY).row(0).p
+    return engine, model, backends, start
+
+
+def _both(engine, model, backends, s0, steps, **kw):
+    run = lambda f: jax.jit(lambda s: sim.rollout(engine, model, backends, s, steps, record_states=False,
+                                                  record_statistics=False, fused=f, **kw))(s0)
+    return run(False), run(True)
+
+
+def _compare(a, b, pos_tol, rel=1e-5):
+    (fa, ra), (fb, rb) = a, b
+    np.testing.assert_allclose(fb.physics.position, fa.physics.position, atol=pos_tol)
+    np.testing.assert_allclose(fb.physics.quaternion, fa.physics.quaternion, atol=pos_tol * 10)
+    np.testing.assert_allclose(fb.physics.linear_velocity, fa.physics.linear_velocity, atol=pos_tol * 100)
+    np.testing.assert_allclose(fb.physics.rotor_speed, fa.physics.rotor_speed, rtol=1e-3, atol=pos_tol * 1e4)
+    np.testing.assert_allclose(fb.ctrl[0].integral, fa.ctrl[0].integral, atol=pos_tol * 10)
+    assert int(fb.ctrl[0].index) == int(fa.ctrl[0].index)
+    assert int(fb.step) == int(fa.step)
+    for k in ("rms_position_error", "max_position_error", "final_position_error", "min_altitude",
+              "saturation_fraction"):
+        np.testing.assert_allclose(getattr(rb.outcome, k), getattr(ra.outcome, k), rtol=rel, atol=pos_tol,
+                                   err_msg=k)
+    assert bool(rb.outcome.diverged) == bool(ra.outcome.diverged)
+
+
+@pytest.mark.parametrize("ground", [True, False])
+def test_take_off_and_relay_match_the_generic_loop_float32(ground):
+    engine, model, backends, start = _setup(ground)
+    s0 = sim.init(engine, model, backends, qj.State.create(start))
+    _compare(*_both(engine, model, backends, s0, 2500), pos_tol=2e-4, rel=1e-3)
+
+
+def test_float64_agrees_to_rounding():
+    with jax.enable_x64(True):
+        engine, model, backends, start = _setup(True, jnp.float64)
+        s0 = sim.init(engine, model, backends, qj.State.create(start, dtype=jnp.float64))
+        _compare(*_both(engine, model, backends, s0, 1500), pos_tol=1e-10, rel=1e-9)
+
+
+def test_hexacopter_rotor_lag_and_saturation():
+    hexa = qj.HEXACOPTER.replace(rotor_time_constant=np.asarray(0.02))
+    engine, model, backends, start = _setup(True, vehicle=hexa)
+    s0 = sim.init(engine, model, backends, qj.State.create(start))
+    a, b = _both(engine, model, backends, s0, 1000)
+    _compare(a, b, pos_tol=2e-4, rel=1e-3)
+
+
+def test_gradients_match_the_generic_loop():
+    engine, model, backends, start = _setup(False)
+    s0 = sim.init(engine, model, backends, qj.State.create(start + jnp.array([0.3, -0.2, 0.5])))
+
+    def loss(kp, f):
+        cs = s0.ctrl[0]
+        s = s0.replace(ctrl=(cs.replace(gains=cs.gains.replace(Kp=kp)),))
+        _, r = sim.rollout(engine, model, backends, s, 300, record_states=False,
+                           record_statistics=False, fused=f, checkpoint=True)
+        return r.outcome.rms_position_error
+
+    kp = s0.ctrl[0].gains.Kp
+    ga = jax.jit(jax.grad(lambda k: loss(k, False)))(kp)
+    gb = jax.jit(jax.grad(lambda k: loss(k, True)))(kp)
+    assert np.all(np.isfinite(gb))
+    np.testing.assert_allclose(gb, ga, rtol=1e-3, atol=1e-6)
+
+
+def test_batched_worlds_with_per_world_gains_and_vehicles():
+    engine, model, backends, start = _setup(True)
+    n = 8
+    key = jax.random.PRNGKey(3)
+    states = jax.vmap(lambda d: qj.State.create(start + d))(0.1 * jax.random.normal(key, (n, 3)) * jnp.array([1, 1, 0]))
+    masses = jnp.linspace(1.3, 1.7, n)
+    vehicles = jax.vmap(lambda m: qj.IRIS.replace(mass=m))(masses)
+    gains = jax.vmap(lambda k: qj.Gains.create(Kp=k, Ki=0.5, Kr=2.0))(jnp.linspace(6.0, 12.0, n))
+    worlds = batch.Worlds(state=states, vehicle=vehicles, gains=gains)
+    kw = dict(record_states=False, record_statistics=False)
+    _, ra = batch.rollout(engine, model, backends, worlds, 800, **kw)
+    _, rb = batch.rollout(engine, model, backends, worlds, 800, fused=True, **kw)
+    np.testing.assert_allclose(rb.outcome.rms_position_error, ra.outcome.rms_position_error, rtol=1e-3)
+    assert len(set(np.round(np.asarray(rb.outcome.rms_position_error), 4))) > 1  # worlds differ
+
+
+def test_a_diverged_world_is_flagged():
+    engine, model, backends, start = _setup(False)
+    s0 = sim.init(engine, model, backends, qj.State.create(start))
+    bad = s0.replace(physics=s0.physics.replace(linear_velocity=jnp.array([jnp.nan, 0.0, 0.0])))
+    _, r = sim.rollout(engine, model, backends, bad, 50, record_states=False, record_statistics=False,
+                       fused=True)
+    assert bool(r.outcome.diverged)
+
+
+def test_uncovered_configurations_say_why():
+    engine, model, backends, start = _setup(True)
+    s0 = sim.init(engine, model, backends, qj.State.create(start))
+    with pytest.raises(ValueError, match="recording"):
+        sim.rollout(engine, model, backends, s0, 10, fused=True)
+    mjx = qj.MjxEngine(qj.Scene(ground=False))
+    m2 = mjx.build(qj.IRIS, DT)
+    assert "RigidEngine" in fused.supports(mjx, m2, backends, sim.init(mjx, m2, backends, qj.State.create(start)))
+    builtin = (qj.NonlinearController(),)
+    assert "tabulated" in fused.supports(engine, model, builtin, sim.init(engine, model, builtin, qj.State.create(start)))
+    smooth = (qj.NonlinearController(trajectory=str(RELAY), saturation="smooth"),)
+    assert "smooth" in fused.supports(engine, model, smooth, sim.init(engine, model, smooth, qj.State.create(start)))
+    with pytest.raises(ValueError, match="fused must be"):
+        sim.rollout(engine, model, backends, s0, 10, fused="yes")
+    # "auto" falls back to the generic loop (and records) where the fused one does not apply
+    _, r = sim.rollout(engine, model, backends, s0, 10, fused="auto")
+    assert r.states is not None
