@@ -5,16 +5,25 @@ For every configuration (one option changed at a time from a base; the first row
 defaults, the reference) this script measures, on the machine it runs on:
 
 * steps/s of a closed-loop rollout (geometric controller flying the ellipse trajectory from its
-  hover start, controller every step) at batch 1 and batch B (default 256), best of ``--repeats``
-  timed runs after a compile run;
+  hover start, controller every step; free flight, no contact active) at batch 1 and batch B
+  (default 256), best of ``--repeats`` timed runs after a compile run;
+* steps/s at batch B with contacts active: the three ground cases below tiled to B worlds
+  (vehicles standing on or dropping onto the ground; this is where solver iterations cost);
+  every timing is the best of ``--repeats`` runs right after compiling plus ``--rounds`` rounds of
+  round-robin re-timing of all configurations at the end (so that load drift on a shared machine
+  hits every configuration alike);
 * free-flight correctness: the largest position deviation over a 4 s closed-loop flight from the
   reference configuration and from the rigid Newton-Euler engine (which is exactly MuJoCo's
   semi-implicit Euler for this body, :mod:`quadjax.rigid`);
 * resting on the ground (configurations with a ground): an Iris standing on its landing box with
-  the rotors off, one at 60 % of hover thrust, and one dropped from 0.3 m with 0.1 rad tilt, 2 s
-  each: final height error from the standing height, largest upward excursion, final speed and
+  the rotors off, one at 60 % of hover thrust, one dropped from 0.3 m with 0.1 rad tilt, and one
+  landing 2 cm up while sliding at (1, 0.5) m/s (friction must stop it), 2 s each: final height error from the standing height, largest upward excursion, final speed and
   tilt, and whether it *rests correctly* (height within 3 mm, speed below 1 cm/s, no upward kick
   above 3 mm, tilt below 0.02 rad, all finite).
+
+``solver_loop`` is the engine's (:class:`quadjax.MjxEngine`): ``"scan"`` (its default, reverse-mode
+gradients through contacts, always pays ``iterations`` solver iterations under vmap) or
+``"while"`` (MJX's own loop, stops when converged, forward only).
 
 The force path "actuators" is implemented here (it is not the engine's): one site per rotor and a
 ``general`` actuator with ``gear = [0 0 1 0 0 dir*kM/kT]``, ``ctrl`` = rotor thrust ``kT w^2``; the
@@ -40,11 +49,17 @@ from pathlib import Path
 HERE = Path(__file__).resolve().parent
 
 
+def _fmt(x, spec: str) -> str:
+    return "-" if x is None else format(x, spec)
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--batch", type=int, default=256)
     parser.add_argument("--stepsB", type=int, default=100, help="timed steps at batch B")
     parser.add_argument("--repeats", type=int, default=3)
+    parser.add_argument("--rounds", type=int, default=4,
+                        help="round-robin re-timing rounds over all configurations after the loop")
     parser.add_argument("--only", default="", help="comma-separated configuration names")
     parser.add_argument("--out", default=str(HERE / "results" / "mjx_options_cpu.json"))
     parser.add_argument("--append", action="store_true",
@@ -101,7 +116,7 @@ def main() -> None:
             wrench = jnp.concatenate([drag_world, jnp.zeros(3, drag_world.dtype)])
             data = data.replace(ctrl=(v.thrust_coefficient * omega**2).astype(data.ctrl.dtype),
                                 xfrc_applied=data.xfrc_applied.at[model.body_id].set(wrench))
-            data = mjx.step(model.mjx_model, data)
+            data = physics.mjx_step(model.mjx_model, data, self.solver_loop)  # same solver loop as the engine
             acc = (data.qvel[0:3] - v_world) / model.mjx_model.opt.timestep
             return MjxState(data=data, rotor_speed=omega, linear_acceleration=acc)
 
@@ -111,12 +126,12 @@ def main() -> None:
                 eulerdamp=False, contact="auto")
     mujoco_defaults = dict(base, solver_iterations=100, ls_iterations=50, eulerdamp=True)
 
-    def cfg(name, note, force="xfrc", **changes):
-        return dict(name=name, note=note, force=force, scene=dict(base, **changes))
+    def cfg(name, note, force="xfrc", solver_loop="scan", **changes):
+        return dict(name=name, note=note, force=force, solver_loop=solver_loop, scene=dict(base, **changes))
 
     configs = [
-        dict(name="mujoco_defaults", note="reference: MuJoCo defaults (Newton 100/50, eulerdamp on), xfrc",
-             force="xfrc", scene=mujoco_defaults),
+        dict(name="mujoco_defaults", note="reference: MuJoCo defaults (Newton 100/50, eulerdamp on), xfrc, while loop",
+             force="xfrc", solver_loop="while", scene=mujoco_defaults),
         cfg("base", "engine defaults before this study: Newton 4/4, eulerdamp off, ground, auto contacts"),
         cfg("actuators", "force path: site actuators (+ drag via xfrc)", force="actuators"),
         cfg("eulerdamp_on", "eulerdamp enabled", eulerdamp=True),
@@ -128,10 +143,16 @@ def main() -> None:
         cfg("cg", "CG solver (4/4)", solver="CG"),
         cfg("implicitfast", "integrator implicitfast", integrator="implicitfast"),
         cfg("rk4", "integrator RK4", integrator="RK4"),
-        cfg("elliptic", "elliptic friction cone", cone="elliptic"),
-        cfg("jacobian_sparse", "sparse constraint Jacobian", jacobian="sparse"),
-        dict(name="chosen", note="the new Scene defaults (quadjax.Scene())", force="xfrc",
-             scene={k: getattr(S(), k) for k in base}),
+        cfg("while_loop", "MJX's own while-loop solver (forward only, no grad through contacts)",
+            solver_loop="while"),
+        cfg("while_iter_100_50", "while loop, iterations 100/50", solver_loop="while",
+            solver_iterations=100, ls_iterations=50),
+        cfg("pairs_iter_2_2", "explicit pair + Newton 2/2", contact="pairs", solver_iterations=2, ls_iterations=2),
+        cfg("pairs_cg_2_2", "explicit pair + CG 2/2", contact="pairs", solver="CG", solver_iterations=2,
+            ls_iterations=2),
+        cfg("pairs_iter_1_1", "explicit pair + Newton 1/1", contact="pairs", solver_iterations=1, ls_iterations=1),
+        dict(name="chosen", note="the new Scene defaults (quadjax.Scene()), engine default solver loop",
+             force="xfrc", solver_loop="scan", scene={k: getattr(S(), k) for k in base}),
     ]
     if args.only:
         keep = set(args.only.split(","))
@@ -139,7 +160,8 @@ def main() -> None:
 
     def make_engine(c):
         scene = S(**c["scene"])
-        return (ActuatorEngine if c["force"] == "actuators" else MjxEngine)(scene), scene
+        cls = ActuatorEngine if c["force"] == "actuators" else MjxEngine
+        return cls(scene, solver_loop=c["solver_loop"]), scene
 
     # ------------------------------------------------------------ measurements
     def timed(fn, *a):
@@ -174,22 +196,29 @@ def main() -> None:
         "rest_off": (qj.State.create((0.0, 0.0, landing)), 0.0),
         "rest_60pct": (qj.State.create((0.0, 0.0, landing)), hover * np.sqrt(0.6)),
         "drop": (qj.State.create((0.0, 0.0, landing + 0.3), qj.rotations.from_rpy(0.1, 0.05, 0.0)), 0.0),
+        "slide": (qj.State.create((0.0, 0.0, landing + 0.02), linear_velocity=(1.0, 0.5, 0.0)), 0.0),
     }
     rest_steps = 500  # 2 s
 
     def rest_test(engine, model):
-        """The three ground cases in one vmapped call (one compile)."""
+        """The three ground cases tiled to batch B in one vmapped call (one compile); the timed
+        runs give the steps/s with contacts active (most worlds standing on the ground)."""
         names = list(rest_cases)
         backends = (qj.ConstantRotorSpeeds([0.0] * 4),)
         inits = [sim.init(engine, model, backends, st) for st, _ in rest_cases.values()]
         inits = [s.replace(ctrl=(jnp.full((4,), sp, jnp.float32),)) for s, (_, sp) in zip(inits, rest_cases.values())]
-        s0 = jax.tree_util.tree_map(lambda *xs: jnp.stack(xs), *inits)
+        tiled = [inits[i % len(inits)] for i in range(max(args.batch, len(inits)))]
+        s0 = jax.tree_util.tree_map(lambda *xs: jnp.stack(xs), *tiled)
 
         def one(m, s):
-            final, out = sim.rollout(engine, m, backends, s, rest_steps, record_statistics=False)
+            final, out = sim.rollout(engine, m, backends, s, rest_steps, record_statistics=False,
+                                     record_every=5)
             return out.states.position, engine.read_state(m, final.physics)
 
-        P, ST = jax.jit(jax.vmap(one, in_axes=(None, 0)))(model, s0)
+        fn = jax.jit(jax.vmap(one, in_axes=(None, 0)))
+        t, (P, ST) = timed(fn, model, s0)
+        contact_steps_per_s = len(tiled) * rest_steps / t
+        timers.append((current[0], "steps_per_s_bB_on_ground", len(tiled) * rest_steps, fn, (model, s0)))
         P = np.asarray(P)
         res = {}
         for k, name in enumerate(names):
@@ -198,16 +227,19 @@ def main() -> None:
             speed_end = float(np.linalg.norm(np.asarray(ST.linear_velocity[k])))
             q = np.asarray(ST.attitude[k])
             tilt = float(2 * np.arcsin(min(1.0, np.linalg.norm(q[:2]))))
-            kick = float(np.max(p[:, 2]) - (landing + (0.3 if name == "drop" else 0.0)))
+            kick = float(np.max(p[:, 2]) - (landing + {"drop": 0.3, "slide": 0.02}.get(name, 0.0)))
             finite = bool(np.all(np.isfinite(p)) and np.isfinite(z_end))
             ok = finite and abs(z_end - landing) < 3e-3 and speed_end < 1e-2 and kick < 3e-3 and tilt < 0.02
             res[name] = dict(z_error_mm=1e3 * (z_end - landing), upward_kick_mm=1e3 * kick,
                              final_speed=speed_end, final_tilt_rad=tilt, finite=finite, ok=bool(ok))
-        return res
+        return res, contact_steps_per_s
 
     rows = []
     ref_p = None
+    timers = []  # (config, key, steps, fn, args) for the interleaved re-timing
+    current = [None]
     for c in configs:
+        current[0] = c["name"]
         t_cfg = time.perf_counter()
         engine, scene = make_engine(c)
         model = engine.build(iris, dt)
@@ -220,6 +252,7 @@ def main() -> None:
         compile_s = time.perf_counter() - t_c
         p = np.asarray(p)
         t1, _ = timed(f1, model, s0)  # the recorded 4 s flight itself (recording is a small cost)
+        timers.append((c["name"], "steps_per_s_b1", flight_steps, f1, (model, s0)))
         # batch B
         sB = jax.tree_util.tree_map(lambda x: jnp.broadcast_to(x, (args.batch,) + jnp.shape(x)), s0)
 
@@ -229,11 +262,12 @@ def main() -> None:
 
         gB = jax.jit(jax.vmap(oneB, in_axes=(None, 0)))
         tB, _ = timed(gB, model, sB)
+        timers.append((c["name"], "steps_per_s_bB", args.batch * args.stepsB, gB, (model, sB)))
         if ref_p is None:
             ref_p = p
         rk4 = scene.integrator == "RK4"
         row = dict(
-            name=c["name"], note=c["note"], force=c["force"], scene=c["scene"],
+            name=c["name"], note=c["note"], force=c["force"], solver_loop=c["solver_loop"], scene=c["scene"],
             steps_per_s_b1=flight_steps / t1, steps_per_s_bB=args.batch * args.stepsB / tB,
             compile_s=compile_s,
             free_flight_dev_vs_reference_m=float(np.max(np.linalg.norm(p - ref_p, axis=-1))),
@@ -241,20 +275,33 @@ def main() -> None:
             free_flight_diverged=bool(div),
         )
         if scene.ground:
-            row["rest"] = rest_test(engine, model)
+            row["rest"], row["steps_per_s_bB_on_ground"] = rest_test(engine, model)
             row["rests_correctly"] = all(v["ok"] for v in row["rest"].values())
         else:
-            row["rest"], row["rests_correctly"] = None, None
+            row["rest"], row["rests_correctly"], row["steps_per_s_bB_on_ground"] = None, None, None
         row["wall_s"] = time.perf_counter() - t_cfg
         rows.append(row)
         print(f"{row['name']:<22} b1 {row['steps_per_s_b1']:9.0f}  b{args.batch} {row['steps_per_s_bB']:9.0f}  "
+              f"ground {row['steps_per_s_bB_on_ground'] or 0:9.0f}  "
               f"dev_ref {row['free_flight_dev_vs_reference_m']:.1e}  dev_rigid {row['free_flight_dev_vs_rigid_m']:.1e}  "
               f"rest {row['rests_correctly']}  ({row['wall_s']:.0f} s)", flush=True)
+
+    # ------------------------------------------------------------ interleaved re-timing
+    # On a shared machine the load drifts over the minutes the loop above takes; timing every
+    # compiled function again round-robin, several rounds, and keeping each one's best, puts all
+    # configurations under the same drift.
+    by_name = {r["name"]: r for r in rows}
+    for _ in range(args.rounds):
+        for name, key, steps, fn, fargs in timers:
+            t0 = time.perf_counter()
+            jax.block_until_ready(fn(*fargs))
+            by_name[name][key] = max(by_name[name][key], steps / (time.perf_counter() - t0))
 
     # ------------------------------------------------------------ table and JSON
     base_row = next((r for r in rows if r["name"] == "base"), rows[0])
     print()
     hdr = (f"{'configuration':<22}{'steps/s b1':>11}{'x base':>7}{f'steps/s b{args.batch}':>13}{'x base':>7}"
+           f"{'on ground':>11}{'x base':>7}"
            f"{'dev ref [m]':>12}{'dev rigid [m]':>14}{'rests':>7}{'z err [mm]':>11}{'kick [mm]':>10}  note")
     print(hdr)
     print("-" * len(hdr))
@@ -264,14 +311,16 @@ def main() -> None:
         kick = max((v["upward_kick_mm"] for v in rest.values()), default=float("nan"))
         print(f"{r['name']:<22}{r['steps_per_s_b1']:>11.0f}{r['steps_per_s_b1'] / base_row['steps_per_s_b1']:>7.2f}"
               f"{r['steps_per_s_bB']:>13.0f}{r['steps_per_s_bB'] / base_row['steps_per_s_bB']:>7.2f}"
+              f"{_fmt(r['steps_per_s_bB_on_ground'], '.0f'):>11}"
+              f"{_fmt(r['steps_per_s_bB_on_ground'] and r['steps_per_s_bB_on_ground'] / base_row['steps_per_s_bB_on_ground'], '.2f'):>7}"
               f"{r['free_flight_dev_vs_reference_m']:>12.1e}{r['free_flight_dev_vs_rigid_m']:>14.1e}"
               f"{str(r['rests_correctly']):>7}{zerr:>11.2f}{kick:>10.2f}  {r['note']}")
     out = dict(
         benchmark="mjx_options", machine=dict(platform=platform.platform(), processor=platform.processor(),
                                               cpus=os.cpu_count(), device=str(jax.devices()[0])),
         versions=dict(jax=jax.__version__, mujoco=mujoco.__version__),
-        settings=dict(batch=args.batch, steps_b1=1000, steps_bB=args.stepsB, repeats=args.repeats,
-                      timing="best of repeats after one compile run", dt=dt, flight_steps=flight_steps,
+        settings=dict(batch=args.batch, steps_b1=1000, steps_bB=args.stepsB, repeats=args.repeats, rounds=args.rounds,
+                      timing="best of (repeats after one compile run, then rounds of round-robin re-timing)", dt=dt, flight_steps=flight_steps,
                       rest_steps=rest_steps, trajectory="trajectories/ellipse.csv"),
         rows=rows,
     )

@@ -142,7 +142,9 @@ def plot_monte_carlo(result, path: str | os.PathLike, reference: np.ndarray | No
         ax.set_ylabel("worlds")
         ax.grid(alpha=0.3)
     if "success_threshold_m" in s:
-        axes[0, 0].axvline(s["success_threshold_m"], color="tab:red", lw=1.2)
+        axes[0, 0].axvline(s["success_threshold_m"], color="tab:red", lw=1.2,
+                           label=f"success < {s['success_threshold_m']:g} m")
+        axes[0, 0].legend(loc="best")
     axes[0, 0].set_title(
         f"{s['worlds']} worlds: success {100 * s['success_rate']:.1f} %, diverged {s['diverged']}, "
         f"hit ground {s['hit_ground']}, saturated {s['saturated']}, invalid {s['invalid']}", fontsize=9)
@@ -158,6 +160,7 @@ def plot_monte_carlo(result, path: str | os.PathLike, reference: np.ndarray | No
             axes[1, 1].plot(result.time, P[k, :, 2], lw=0.6, alpha=alpha, color=color)
         if reference is not None:
             ref = np.asarray(reference)
+            ref = ref[ref[:, 0] <= float(np.max(result.time)) + 1e-9]  # the flown part
             axes[1, 0].plot(ref[:, 1], ref[:, 2], "k--", lw=1.5, label="reference")
             axes[1, 1].plot(ref[:, 0], ref[:, 3], "k--", lw=1.5, label="reference")
             axes[1, 0].legend(loc="best")
