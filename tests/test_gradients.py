@@ -1,0 +1,306 @@
+"""Gradients through the closed loop, both engines, against float64 central finite differences.
+
+Each check takes one random direction per parameter group (gains, mass, inertia, thrust
+coefficient, drag, rotor lag, initial state; see ``quadjax.gradients.DEFAULT_GROUPS``) and compares
+the reverse-mode directional derivative with a float64 central difference along it (relative step
+1e-6): relative error <= 1e-4 for float64 gradients, <= 1e-2 for float32 gradients (against the
+same float64 reference). Rollouts are 2 s (500 steps at 250 Hz) of the geometric controller on its
+built-in trajectory, with 20 ms rotor lag, starting in flight or standing on the ground (take-off).
+
+The take-off starts from the vehicle *resting* on the ground (MJX's soft contact settles the box
+0.3 mm into the plane): a start exactly at the landing height sits on the contact's activation
+kink, where the one-sided reverse-mode derivative and a central difference straddling the kink
+disagree by construction (``docs/gradients.md``).
+
+Default (CI) part: the rigid engine in full, MJX at take-off in float64 for three groups, the
+solver-loop equivalence and the non-smooth helpers. ``-m slow``: MJX in full (both starts, both
+dtypes, every group), the system identification example, and the 2,500-step batch-1,024 gradient.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import quadjax as qj
+from quadjax import gradients, sim
+
+DT = 1.0 / 250.0
+LANDING = qj.Scene().landing_height
+TAU = 0.02
+REST_DEPTH = 3e-4  # how far MJX's soft contact lets the resting Iris sink into the ground, m
+STARTS = {
+    # in flight, off the reference, moving and rotating
+    "flight": dict(position=(-5.0, 0.1, 1.1), rpy=(0.05, -0.05, 0.1), v=(0.2, -0.1, 0.1), w=(0.1, 0.0, -0.1)),
+    # standing on the ground at the landing height: the rotors spin up (lag) and it takes off
+    "takeoff": dict(position=(-5.0, 0.0, LANDING - REST_DEPTH), rpy=(0.0, 0.0, 0.0), v=(0.0, 0.0, 0.0),
+                    w=(0.0, 0.0, 0.0)),
+}
+
+
+def _params(model, name, dtype):
+    s = STARTS[name]
+    state = qj.State.create(s["position"], qj.rotations.from_rpy(*s["rpy"]), linear_velocity=s["v"],
+                            angular_velocity=s["w"], dtype=dtype)
+    vehicle = qj.astype(model.vehicle, dtype)
+    return gradients.Params(state=state, gains=qj.Gains.create(Kp=10.0, Kd=8.5, Ki=1.5, Kr=3.5, Kw=0.5,
+                                                                dtype=dtype), vehicle=vehicle)
+
+
+_SETUPS = {}
+
+
+def _setup(engine_name, num_steps, dtype):
+    """Engine, model and loss in ``dtype`` (cached: one compilation per engine and dtype).
+
+    Call it with float64 inside ``jax.enable_x64(True)`` and with float32 outside it.
+    """
+    key = (engine_name, num_steps, jnp.dtype(dtype).name)
+    if key not in _SETUPS:
+        engine = qj.get_engine(engine_name, scene=qj.Scene())
+        iris = qj.astype(qj.IRIS, dtype).replace(rotor_time_constant=jnp.asarray(TAU, dtype))
+        model = engine.build(iris, DT)
+        backends = (qj.NonlinearController(),)
+        run = gradients.rollout_fn(engine, model, backends, num_steps, record_states=False,
+                                   record_statistics=False)
+
+        def loss(p):
+            final, out = run(p)
+            return gradients.tracking_loss(out)
+
+        _SETUPS[key] = (engine, model, loss, jax.jit(jax.grad(loss)))
+    return _SETUPS[key]
+
+
+def _check(engine_name, start, num_steps=500, seed=0):
+    """Float64 and float32 reverse-mode gradients against float64 central differences."""
+    with jax.enable_x64(True):
+        engine, model, loss, grad = _setup(engine_name, num_steps, jnp.float64)
+        params = _params(model, start, jnp.float64)
+        dirs = gradients.directions(params, jax.random.PRNGKey(seed))
+        fd = gradients.finite_difference(loss, params, dirs)
+        r64 = gradients.compare(grad(params), dirs, fd)
+    engine, model32, loss32, grad32 = _setup(engine_name, num_steps, jnp.float32)
+    params32 = _params(model32, start, jnp.float32)
+    g32 = grad32(params32)
+    assert jax.tree_util.tree_leaves(g32)[0].dtype == jnp.float32
+    r32 = gradients.compare(g32, dirs, fd)
+    return r64, r32
+
+
+def _report(tag, r64, r32):
+    for g in r64:
+        print(f"{tag:18s} {g:20s} fd {r64[g]['fd']: .6e}  f64 rel {r64[g]['rel_error']:.1e}  "
+              f"f32 rel {r32[g]['rel_error']:.1e}")
+
+
+def _assert(r64, r32):
+    bad64 = {g: r["rel_error"] for g, r in r64.items() if not r["rel_error"] <= 1e-4}
+    bad32 = {g: r["rel_error"] for g, r in r32.items() if not r["rel_error"] <= 1e-2}
+    assert not bad64, f"float64 gradients off: {bad64}"
+    assert not bad32, f"float32 gradients off: {bad32}"
+    for g, r in r64.items():
+        assert abs(r["fd"]) > 1e-8, f"{g}: the loss does not depend on this group (fd {r['fd']})"
+
+
+@pytest.mark.parametrize("start", ["flight", "takeoff"])
+def test_rigid_gradients_match_finite_differences(start):
+    r64, r32 = _check("rigid", start)
+    _report(f"rigid/{start}", r64, r32)
+    _assert(r64, r32)
+
+
+def test_mjx_takeoff_gradients_match_finite_differences_float64():
+    """CI-sized MJX check: one value_and_grad compilation, three groups, take-off from rest."""
+    with jax.enable_x64(True):
+        engine, model, loss, _ = _setup("mjx", 500, jnp.float64)
+        params = _params(model, "takeoff", jnp.float64)
+        groups = {k: gradients.DEFAULT_GROUPS[k] for k in ("gains", "thrust_coefficient", "initial_state")}
+        dirs = gradients.directions(params, jax.random.PRNGKey(1), groups)
+        fd = gradients.finite_difference(loss, params, dirs, batched=False)
+        value, grads = jax.jit(jax.value_and_grad(loss))(params)
+        result = gradients.compare(grads, dirs, fd)
+    for g, r in result.items():
+        print(f"mjx/takeoff {g:20s} fd {r['fd']: .6e} rel {r['rel_error']:.1e}")
+        assert abs(r["fd"]) > 1e-6
+        assert r["rel_error"] <= 1e-4, (g, r)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("start", ["flight", "takeoff"])
+def test_mjx_gradients_match_finite_differences(start):
+    r64, r32 = _check("mjx", start)
+    _report(f"mjx/{start}", r64, r32)
+    _assert(r64, r32)
+
+
+# ------------------------------------------------------------------- MJX solver loops
+def _resting_steps(solver_loop, steps=5):
+    engine = qj.MjxEngine(qj.Scene(), solver_loop=solver_loop)
+    model = engine.build(qj.IRIS, DT)
+    ps = engine.init(model, qj.State.create((0.0, 0.0, LANDING), qj.rotations.from_rpy(0.02, -0.01, 0.0)))
+    step = jax.jit(engine.step)
+    cmd = 0.8 * jnp.asarray(qj.hover_rotor_speeds(qj.IRIS), jnp.float32)
+    out = []
+    for _ in range(steps):
+        ps = step(model, ps, cmd)
+        out.append(np.concatenate([np.asarray(ps.data.qpos), np.asarray(ps.data.qvel)]))
+    return np.array(out)
+
+
+def test_solver_loops_give_the_same_values_on_the_ground():
+    """``scan`` runs MJX's iteration under MJX's stopping test: MJX's values up to XLA's fusion."""
+    ref = _resting_steps("while")
+    np.testing.assert_allclose(_resting_steps("scan"), ref, rtol=1e-5, atol=1e-8)
+    assert np.all(np.isfinite(ref))
+
+
+def test_while_loop_refuses_reverse_mode_and_scan_does_not():
+    engine = qj.MjxEngine(qj.Scene(), solver_loop="while")
+    model = engine.build(qj.IRIS, DT)
+    ps = engine.init(model, qj.State.create((0.0, 0.0, LANDING)))
+
+    def z_after(eng, scale):
+        return eng.step(model, ps, scale * jnp.full(4, 600.0)).data.qpos[2]
+
+    with pytest.raises(ValueError, match="[Rr]everse-mode"):
+        jax.jit(jax.grad(lambda s: z_after(engine, s))).lower(1.0)
+    scan = qj.MjxEngine(qj.Scene())
+    assert scan.solver_loop == "scan"
+    jax.jit(jax.grad(lambda s: z_after(scan, s))).lower(1.0)  # traces: no error
+
+
+def test_bad_solver_loop_is_named():
+    with pytest.raises(ValueError, match="solver_loop 'fast'"):
+        qj.MjxEngine(qj.Scene(), solver_loop="fast")
+
+
+# ------------------------------------------------------------------ non-smooth helpers
+def test_clip_passes_gradient_on_the_limit_and_blocks_it_outside():
+    g = jax.grad(lambda x: jnp.sum(qj.vehicle.clip(x, 0.0, 1100.0)))
+    np.testing.assert_array_equal(g(jnp.array([0.0, 500.0, 1100.0, 1200.0, -1.0])), [1, 1, 1, 0, 0])
+    x = jnp.array([-3.0, 0.0, 7.0, 1100.0, 1101.0])
+    np.testing.assert_array_equal(qj.vehicle.clip(x, 0.0, 1100.0), jnp.clip(x, 0.0, 1100.0))
+
+
+def test_safe_sqrt_and_norm_have_zero_gradient_at_zero():
+    assert float(jax.grad(qj.vehicle.safe_sqrt)(0.0)) == 0.0
+    np.testing.assert_array_equal(jax.grad(qj.vehicle.safe_norm)(jnp.zeros(3)), np.zeros(3))
+    np.testing.assert_allclose(jax.grad(qj.vehicle.safe_norm)(jnp.array([3.0, 4.0, 0.0])), [0.6, 0.8, 0.0])
+
+
+def test_controller_normalisation_finite_at_zero():
+    from quadjax.controllers import _normalize
+
+    assert np.all(np.asarray(_normalize(jnp.zeros(3))) == 0.0)
+    jac = jax.jacobian(_normalize)(jnp.zeros(3))
+    assert np.all(np.isfinite(np.asarray(jac)))
+
+
+def test_smooth_saturation_is_close_to_exact_and_differentiable_at_the_corners():
+    with jax.enable_x64(True):
+        iris = qj.astype(qj.IRIS, jnp.float64)
+        exact = qj.Allocation.from_vehicle(iris)
+        smooth = qj.Allocation.from_vehicle(iris, saturation="smooth", sharpness=100.0)
+        hover = qj.allocate(exact, 1.5 * 9.81, jnp.zeros(3))
+        np.testing.assert_allclose(qj.allocate(smooth, 1.5 * 9.81, jnp.zeros(3)), hover, rtol=1e-6)
+        # saturated (ratio-preserving): the smooth rule stays below the limit, close to the exact one
+        tau = jnp.array([0.3, 0.0, 0.0])
+        w_exact, w_smooth = qj.allocate(exact, 40.0, tau), qj.allocate(smooth, 40.0, tau)
+        assert float(jnp.max(w_exact)) == pytest.approx(1100.0, rel=1e-12)
+        assert float(jnp.max(w_smooth)) < 1100.0
+        np.testing.assert_allclose(w_smooth, w_exact, rtol=2e-3)
+        # at the exact rule's corners (a rotor at zero, the ratio exactly 1) the smooth one has a
+        # gradient that central differences confirm; the exact one is finite there too
+        ratio_one = 4 * 1100.0**2 * iris.thrust_coefficient[0]
+        for force, torque in [(ratio_one, jnp.zeros(3)), (3.0, jnp.array([0.5, -0.2, 0.01]))]:
+            f = lambda F: jnp.sum(qj.allocate(smooth, F, torque) ** 1.5)
+            g, h = float(jax.grad(f)(force)), 1e-5
+            fd = (float(f(force + h)) - float(f(force - h))) / (2 * h)
+            assert g == pytest.approx(fd, rel=1e-6)
+            assert np.all(np.isfinite(np.asarray(jax.grad(lambda F: jnp.sum(qj.allocate(exact, F, torque)))(force))))
+
+
+def test_smooth_saturation_reaches_the_controller():
+    backend = qj.NonlinearController(saturation="smooth", saturation_sharpness=50.0)
+    cs = backend.init(qj.IRIS)
+    assert cs.model.allocation.saturation == "smooth" and cs.model.allocation.sharpness == 50.0
+    with pytest.raises(ValueError, match="unknown saturation 'soft'"):
+        qj.NonlinearController(saturation="soft")
+    with pytest.raises(ValueError, match="sharpness must be a positive"):
+        qj.NonlinearController(saturation="smooth", saturation_sharpness=0.0)
+
+
+def test_rotor_lag_gradient_at_zero_time_constant_is_finite():
+    """tau = 0 is instantaneous; the where-guard gives d/dtau = 0 there (exp(-dt/tau) is flat at 0+)."""
+    from quadjax.physics import rotor_lag
+
+    g = jax.grad(lambda tau: jnp.sum(rotor_lag(qj.IRIS.replace(rotor_time_constant=tau), jnp.zeros(4),
+                                               jnp.full(4, 600.0), DT)))(0.0)
+    assert float(g) == 0.0
+
+
+# ------------------------------------------------------------------------------ API
+def test_rollout_fn_errors_are_named():
+    engine = qj.RigidEngine(qj.Scene())
+    model = engine.build(qj.IRIS, DT)
+    run = gradients.rollout_fn(engine, model, (qj.ConstantRotorSpeeds(jnp.full(4, 600.0)),), 10)
+    with pytest.raises(TypeError, match="gradients.Params"):
+        run(qj.State.create((0.0, 0.0, 1.0)))
+    with pytest.raises(ValueError, match="no 'gains'"):
+        run(gradients.Params(state=qj.State.create((0.0, 0.0, 1.0)), gains=qj.Gains.create()))
+    with pytest.raises(ValueError, match="num_steps"):
+        gradients.rollout_fn(engine, model, (qj.NonlinearController(),), 0)
+
+
+def test_controller_follows_vehicle_changes_the_gradient_path():
+    """With the controller's model following the vehicle, a heavier vehicle is flown as well as the
+    nominal one: d(loss)/d(mass) is much smaller than with a fixed nominal controller."""
+    engine = qj.RigidEngine(qj.Scene(ground=False))
+    model = engine.build(qj.IRIS, DT)
+    params = gradients.Params(state=qj.State.create((-5.0, 0.0, 1.0)), vehicle=model.vehicle)
+    out = {}
+    for follows in (False, True):
+        run = gradients.rollout_fn(engine, model, (qj.NonlinearController(),), 250,
+                                   controller_follows_vehicle=follows)
+        g = jax.jit(jax.grad(lambda p: gradients.tracking_loss(run(p)[1])))(params)
+        out[follows] = float(g.vehicle.mass)
+        assert np.isfinite(out[follows])
+    assert abs(out[True]) < 0.5 * abs(out[False])
+
+
+# --------------------------------------------------------------------- slow: sysid, memory
+@pytest.mark.slow
+def test_system_identification_within_two_percent():
+    import importlib.util
+
+    from conftest import PROJECT_DIR
+
+    spec = importlib.util.spec_from_file_location("identify_params", PROJECT_DIR / "examples" / "identify_params.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    estimate, truth, errors = module.identify("rigid", verbose=False)
+    print(errors)
+    assert max(errors.values()) <= 0.02, errors
+
+
+@pytest.mark.slow
+def test_gradient_of_2500_steps_at_batch_1024_fits_in_memory():
+    """The benchmark's gradient (rigid engine): runs, is finite, and XLA's temporaries stay small."""
+    import subprocess
+    import sys
+
+    from conftest import PROJECT_DIR
+
+    proc = subprocess.run([sys.executable, str(PROJECT_DIR / "benchmarks" / "gradients.py"), "--one", "rigid",
+                           "gradient", "--batch", "1024", "--steps", "2500", "--repeats", "1"],
+                          capture_output=True, text=True, timeout=1800)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    import json
+
+    row = json.loads(proc.stdout.strip().splitlines()[-1])
+    print(row)
+    assert row["finite"]
+    assert row["peak_rss_mib"] < 8 * 1024
