@@ -147,6 +147,11 @@ def quadjax_case(engine_name: str, ground: bool, mode: str, n: int, steps: int, 
     compiled = fn.lower(worlds.gains).compile()
     compile_s = time.perf_counter() - t0
     kernels = kernels_per_step(compiled.as_text()) if jax.devices()[0].platform != "cpu" else None
+    try:  # XLA's own accounting of the compiled call: temporaries + arguments + outputs
+        mem = compiled.memory_analysis()
+        memory_mb = (mem.temp_size_in_bytes + mem.argument_size_in_bytes + mem.output_size_in_bytes) / 2**20
+    except Exception:
+        memory_mb = None
     times, finite = [], True
     for _ in range(repeats + 1):
         t0 = time.perf_counter()
@@ -157,7 +162,8 @@ def quadjax_case(engine_name: str, ground: bool, mode: str, n: int, steps: int, 
     best = min(times[1:])
     return dict(peer="quadjax", engine=engine_name, ground=ground, mode=mode, batch=n, steps=steps,
                 compile_s=round(compile_s, 3), best_s=best, steps_per_s=n * steps / best,
-                kernels_per_step=kernels, finite=finite, unroll=unroll)
+                kernels_per_step=kernels, finite=finite, unroll=unroll,
+                memory_mb=None if memory_mb is None else round(memory_mb, 1))
 
 
 # --------------------------------------------------------------------------- crazyflow case
@@ -168,9 +174,12 @@ def crazyflow_case(n: int, steps: int, repeats: int) -> dict:
     cmd[..., 2] = 1.0  # hover 1 m up
     cmd[..., 12] = 1.0  # qw of the (xyzw) quaternion
     cf.state_control(jnp.asarray(cmd))
+    # two warm-up calls: the first output flips a static flag of crazyflow's data
+    # (core.mjx_synced), so the second call compiles once more
     t0 = time.perf_counter()
-    cf.step(steps)
-    jax.block_until_ready(cf.data)
+    for _ in range(2):
+        cf.step(steps)
+        jax.block_until_ready(cf.data)
     compile_s = time.perf_counter() - t0
     times = []
     for _ in range(repeats):
