@@ -4,9 +4,11 @@
 Starting point: the tutorial's gains (Kp 10, Kd 8.5, Ki 0.5, Kr 2.0, Kw 0.5). Training worlds: the
 relay (take-off from the ground, then ~87 degree pitch), the slow and the fast back-and-forth, each
 with ``--samples`` (16) Monte Carlo samples of mass (+-20 %), linear drag (0.5..1.5 x) and a 0.1 m
-start offset (key ``--seed``, 0). The controller keeps the nominal Iris model. Loss: mean over worlds of RMS position
-error + 0.1 RMS attitude error + 0.1 RMS normalised rotor effort (docs/tuning.md); Adam on log-gains
-with early stopping, rigid engine.
+start offset (key ``--seed``, 0), and 64 validation samples per trajectory (another stream of the same key)
+whose 95th percentile (per trajectory, then averaged) decides early stopping and which iterate
+is returned. The controller keeps the nominal Iris model. Loss: mean over worlds of RMS position
+error + 0.1 RMS attitude error + 0.1 RMS normalised rotor effort (docs/tuning.md); Adam (learning
+rate 0.03) on log-gains, x = y and roll = pitch shared, early stopping (patience 15), rigid engine.
 
 Evaluation, same machinery, forward only, on *held-out samples* (key ``--eval-seed``, 1;
 ``--eval-samples`` (32) per trajectory): the held-out ellipse (and the mirrored relay, a reflection of a training trajectory),
@@ -39,9 +41,13 @@ def main() -> int:
     parser.add_argument("--seed", type=int, default=0, help="PRNG seed of the training samples")
     parser.add_argument("--eval-seed", type=int, default=1, help="PRNG seed of the held-out samples")
     parser.add_argument("--eval-samples", type=int, default=32, help="held-out samples per trajectory")
-    parser.add_argument("--iterations", type=int, default=60)
-    parser.add_argument("--learning-rate", type=float, default=0.05)
-    parser.add_argument("--patience", type=int, default=10)
+    parser.add_argument("--validation-samples", type=int, default=64,
+                        help="validation samples per training trajectory (early stopping); 0: none")
+    parser.add_argument("--validation-statistic", default="p95",
+                        help="'mean' or 'pNN': reduction of the validation losses over samples (default p95)")
+    parser.add_argument("--iterations", type=int, default=80)
+    parser.add_argument("--learning-rate", type=float, default=0.03)
+    parser.add_argument("--patience", type=int, default=15)
     parser.add_argument("--mjx-samples", type=int, default=8, help="held-out samples per trajectory on MJX")
     parser.add_argument("--no-mjx", action="store_true", help="skip the MJX evaluation")
     parser.add_argument("--no-plot", action="store_true")
@@ -60,11 +66,15 @@ def main() -> int:
 
     t0 = time.perf_counter()
     result = qt.tune(train, gains=seed_gains, key=jax.random.PRNGKey(args.seed), samples=args.samples,
-                     iterations=args.iterations, learning_rate=args.learning_rate, patience=args.patience)
+                     iterations=args.iterations, learning_rate=args.learning_rate, patience=args.patience,
+                     validation=args.validation_samples or None, validation_statistic=args.validation_statistic)
     tune_s = time.perf_counter() - t0
     gains_path = result.save(out / "tuned_gains.json", trajectories=[str(p) for p in train], samples=args.samples,
                              engine="rigid", seed_gains=qt.gains_dict(seed_gains))
-    print(f"tuned in {tune_s:.1f} s: loss {result.initial_loss:.4f} -> {result.best_loss:.4f} "
+    if result.validation_history is not None:
+        print(f"validation loss {result.validation_history[0]:.4f} -> "
+              f"{result.validation_history[result.best_iteration]:.4f}")
+    print(f"tuned in {tune_s:.1f} s: training loss {result.initial_loss:.4f} -> {result.best_loss:.4f} "
           f"(iteration {result.best_iteration} of {len(result.loss_history) - 1}, "
           f"{'stopped early' if result.stopped_early else 'iteration limit'})")
     print(f"tuned gains: {qt.gains_string(result.gains, 4)}")
@@ -78,7 +88,7 @@ def main() -> int:
     ev = {label: qt.evaluate(g, problem=problem) for label, g in (("seed", seed_gains), ("tuned", result.gains))}
     eval_s = time.perf_counter() - t1
     rows = {}
-    header = f"{'trajectory':<24}{'':>9}{'RMS seed':>10}{'RMS tuned':>10}{'change':>9}{'p95 seed':>10}{'p95 tuned':>10}{'diverged':>9}"
+    header = f"{'trajectory':<24}{'':>9}{'RMS seed':>10}{'RMS tuned':>10}{'change':>9}{'p95 seed':>10}{'p95 tuned':>10}{'worst s/t':>13}{'diverged':>9}"
     print(f"\nheld-out samples (key {args.eval_seed}, {args.eval_samples} per trajectory), rigid engine; "
           "RMS position error, m")
     print(header)
@@ -88,13 +98,15 @@ def main() -> int:
         for label in ("seed", "tuned"):
             r[f"mean_{label}"] = float(ev[label].per_trajectory("position", "mean")[i])
             r[f"p95_{label}"] = float(ev[label].per_trajectory("position", "p95")[i])
+            r[f"worst_{label}"] = float(ev[label].per_trajectory("position", "p100")[i])
             r[f"diverged_{label}"] = int(ev[label].diverged[i].sum())
         r["change"] = r["mean_tuned"] / r["mean_seed"] - 1
         r["p95_change"] = r["p95_tuned"] / r["p95_seed"] - 1
         r["role"] = "held out" if name in HELD_OUT else "training"
         rows[name] = r
         print(f"{name:<24}{r['role']:>9}{r['mean_seed']:>10.4f}{r['mean_tuned']:>10.4f}{100 * r['change']:>8.1f}%"
-              f"{r['p95_seed']:>10.4f}{r['p95_tuned']:>10.4f}{r['diverged_seed']:>5}/{r['diverged_tuned']}")
+              f"{r['p95_seed']:>10.4f}{r['p95_tuned']:>10.4f}{r['worst_seed']:>7.3f}/{r['worst_tuned']:.3f}"
+              f"{r['diverged_seed']:>5}/{r['diverged_tuned']}")
 
     mjx_rows = {}
     if not args.no_mjx:
@@ -131,6 +143,9 @@ def main() -> int:
         "tuned_gains_file": gains_path, "train": list(TRAIN), "held_out": list(HELD_OUT),
         "samples": args.samples, "eval_samples": args.eval_samples, "seed": args.seed, "eval_seed": args.eval_seed,
         "loss_history": [float(x) for x in result.loss_history], "best_iteration": result.best_iteration,
+        "validation_history": None if result.validation_history is None else [
+            float(x) for x in result.validation_history], "validation_samples": args.validation_samples,
+        "validation_statistic": args.validation_statistic, "learning_rate": args.learning_rate, "iterations": args.iterations, "patience": args.patience,
         "stopped_early": result.stopped_early, "rigid": rows, "mjx_ellipse": mjx_rows,
         "claims": claims, "wall_time_s": {"tune": tune_s, "evaluate": eval_s, "total": total_s},
         "jax": jax.__version__, "device": str(jax.devices()[0]),
@@ -151,7 +166,9 @@ def _plot(result, rows, names, path):
     import numpy as np
 
     fig, (a, b) = plt.subplots(1, 2, figsize=(13, 4.5))
-    a.plot(result.loss_history, "o-", ms=3)
+    a.plot(result.loss_history, "o-", ms=3, label="training")
+    if result.validation_history is not None:
+        a.plot(result.validation_history, "s-", ms=3, label="validation")
     a.axvline(result.best_iteration, color="k", ls="--", lw=1, label=f"best (iteration {result.best_iteration})")
     a.set_xlabel("iteration")
     a.set_ylabel("training loss")

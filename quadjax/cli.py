@@ -116,6 +116,8 @@ def _tune(args: argparse.Namespace) -> int:
     from quadjax import montecarlo as mc
     from quadjax import tune as qt
 
+    if args.validation_samples < 0:
+        raise ValueError(f"--validation-samples must be >= 0; got {args.validation_samples}")
     for name, value in (("--samples", args.samples), ("--patience", args.patience)):
         if value < 1:
             raise ValueError(f"{name} must be at least 1; got {value}")
@@ -137,7 +139,8 @@ def _tune(args: argparse.Namespace) -> int:
         engine=args.engine, scene=qj.Scene(ground=not args.no_ground), vehicle=qj.ROBOTS[args.vehicle],
         dt=args.dt, settle=args.settle, weights=weights, share=args.share, optimizer=args.optimizer,
         learning_rate=args.learning_rate, iterations=args.iterations, patience=args.patience,
-        min_delta=args.min_delta, progress=not args.no_progress,
+        min_delta=args.min_delta, validation=args.validation_samples or None,
+        validation_statistic=args.validation_statistic, progress=not args.no_progress,
     )
     last = result.info[result.best_iteration]
     summary = {
@@ -149,6 +152,8 @@ def _tune(args: argparse.Namespace) -> int:
         "iterations": len(result.loss_history) - 1,
         "best_iteration": result.best_iteration,
         "stopped_early": result.stopped_early,
+        "validation_loss": (None if result.validation_history is None
+                            else float(result.validation_history[result.best_iteration])),
         "diverged_worlds": last["diverged"],
         "wall_time_s": result.wall_time_s,
         "gains": qt.gains_string(result.gains, digits=4),
@@ -157,6 +162,7 @@ def _tune(args: argparse.Namespace) -> int:
         args.out, trajectories=[str(t) for t in args.trajectory], samples=args.samples, seed=args.seed,
         engine=args.engine, vehicle=args.vehicle, dt=args.dt, settle_s=args.settle,
         optimizer=args.optimizer, learning_rate=args.learning_rate, share=args.share,
+        validation_samples=args.validation_samples, validation_statistic=args.validation_statistic,
         sweep={"mass_scale": [1 - args.mass_range, 1 + args.mass_range],
                "drag_scale": [max(0.0, 1 - args.drag_range), 1 + args.drag_range],
                "start_offset_std_m": args.start_offset},
@@ -212,6 +218,11 @@ def build_parser() -> argparse.ArgumentParser:
     tune.add_argument("--patience", type=int, default=10, help="early stopping patience, iterations (default 10)")
     tune.add_argument("--min-delta", type=float, default=1e-4, help="smallest loss improvement that counts (default 1e-4)")
     tune.add_argument("--seed", type=int, default=0, help="PRNG seed of the Monte Carlo samples")
+    tune.add_argument("--validation-samples", type=int, default=0,
+                      help="validation samples per trajectory; early stopping and the result then use the "
+                           "validation loss (default 0: the training loss)")
+    tune.add_argument("--validation-statistic", default="mean",
+                      help="reduction of the validation losses over samples: mean or pNN, e.g. p95 (default mean)")
     tune.add_argument("--mass-range", type=float, default=0.2, help="mass scale uniform in 1 +- this (default 0.2)")
     tune.add_argument("--drag-range", type=float, default=0.5, help="drag scale uniform in 1 +- this (default 0.5)")
     tune.add_argument("--start-offset", type=float, default=0.1, help="std of the start position offset, m (default 0.1)")

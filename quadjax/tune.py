@@ -495,9 +495,11 @@ class TuneResult:
     info: one dict per evaluated iterate: ``loss``, ``position``/``attitude``/``effort`` (means over
         non-diverged worlds), ``diverged`` (count), ``grad_norm`` (of the log-gain gradient),
         ``gains`` (dict), ``time_s`` (since the start, compile included).
-    best_iteration: index into ``loss_history`` of ``gains``.
+    best_iteration: index into ``loss_history`` of ``gains`` (the lowest validation loss when
+        there is a validation set, else the lowest training loss).
     stopped_early: whether early stopping ended the run before ``iterations``.
     wall_time_s: total time, compile included.
+    validation_history: (k,) the validation loss at every iterate, or None without validation.
     """
 
     gains: Gains
@@ -507,6 +509,7 @@ class TuneResult:
     best_iteration: int
     stopped_early: bool
     wall_time_s: float
+    validation_history: np.ndarray | None = None
 
     @property
     def initial_loss(self) -> float:
@@ -518,6 +521,8 @@ class TuneResult:
 
     def save(self, path: str | os.PathLike, **metadata: Any) -> str:
         """:func:`save_gains` of the tuned gains, with the loss history and initial gains."""
+        if self.validation_history is not None:
+            metadata = {"validation_history": [float(x) for x in self.validation_history], **metadata}
         return save_gains(path, self.gains, initial_gains=gains_dict(self.initial_gains),
                           loss_history=[float(x) for x in self.loss_history], best_iteration=self.best_iteration,
                           stopped_early=self.stopped_early, **metadata)
@@ -530,6 +535,19 @@ def _setup(engine, scene, vehicle, dt):
         engine = get_engine(engine, scene=scene)
     model = engine.build(vehicle, dt)
     return engine, model
+
+
+def _percentile(statistic: str) -> float | None:
+    if statistic == "mean":
+        return None
+    if isinstance(statistic, str) and statistic.startswith("p"):
+        try:
+            q = float(statistic[1:])
+        except ValueError:
+            q = -1.0
+        if 0 <= q <= 100:
+            return q
+    raise ValueError(f"unknown validation_statistic {statistic!r}; use 'mean' or 'pNN' with 0 <= NN <= 100 (e.g. 'p95')")
 
 
 def tune(
@@ -552,6 +570,8 @@ def tune(
     iterations: int = 100,
     patience: int = 10,
     min_delta: float = 1e-4,
+    validation: int | Problem | None = None,
+    validation_statistic: str = "mean",
     checkpoint: bool = False,
     progress: bool = True,
 ) -> TuneResult:
@@ -575,6 +595,15 @@ def tune(
     iterations: maximum number of optimiser updates.
     patience, min_delta: stop when the loss has not fallen below (best - ``min_delta``) for
         ``patience`` consecutive iterations.
+    validation: a number of validation samples per trajectory (drawn with
+        ``fold_in(key, 2**30)``, disjoint from the training samples) or a ready :class:`Problem`.
+        With it, early stopping and the returned gains use the validation loss (forward only,
+        each iteration) instead of the training loss: the guard against gains that fit the
+        training samples and fail on others.
+    validation_statistic: how the validation worlds' losses are reduced: ``"mean"`` (the
+        training loss's own reduction) or ``"pNN"`` (e.g. ``"p95"``: per trajectory the NNth
+        percentile over its samples, then the mean over trajectories), which guards the tail of
+        the sample distribution rather than its mean.
     checkpoint: rematerialise the rollout's steps in the backward pass (see the module docstring:
         costlier here, not cheaper).
     progress: show a tqdm progress bar.
@@ -590,12 +619,27 @@ def tune(
         raise TypeError(f"weights must be a quadjax.tune.LossWeights; got {type(weights).__name__}")
     opt = make_optimizer(optimizer, learning_rate)
     idx = _share_index(share)
+    _percentile(validation_statistic)
     dtype = jnp.asarray(vehicle.mass).dtype
     gains0 = as_gains(gains, dtype)
     key = jax.random.PRNGKey(0) if key is None else key
     problem = make_problem(trajectories, key, samples, sweep=sweep, vehicle=vehicle, dt=dt, settle=settle)
+    if validation is not None and not isinstance(validation, Problem):
+        validation = make_problem(trajectories, jax.random.fold_in(key, 2**30), validation, sweep=sweep,
+                                  vehicle=vehicle, dt=dt, settle=settle)
     engine, model = _setup(engine, scene, vehicle, dt)
     compiled = _compiled("value_and_grad", engine, _ByValue(vehicle), weights, bool(checkpoint), sampling)
+    forward = _compiled("metrics", engine, _ByValue(vehicle), LossWeights(), False, sampling)
+
+    percentile = _percentile(validation_statistic)
+
+    def validation_loss(log_gains):
+        m = jax.device_get(forward(from_log(log_gains), validation, model))
+        loss = np.asarray(_combine(m, weights))
+        bad = np.asarray(m["diverged"]) | ~np.isfinite(loss)
+        loss = np.where(bad, weights.diverged, loss).reshape(validation.num_trajectories, validation.samples)
+        per_traj = loss.mean(axis=1) if percentile is None else np.percentile(loss, percentile, axis=1)
+        return float(per_traj.mean()), int(bad.sum())
 
     def value_and_grad(log_gains, problem):
         return compiled(log_gains, problem, model)  # positional: one jit cache entry per shape
@@ -611,7 +655,7 @@ def tune(
 
     params = tie(to_log(gains0), share)
     opt_state = opt.init(params)
-    history, info = [], []
+    history, val_history, info = [], [], []
     best, best_i, best_params = math.inf, 0, params
     stopped_early = False
     from tqdm.auto import tqdm
@@ -630,11 +674,19 @@ def tune(
             )
             for k in ("position", "attitude", "effort"):
                 entry[k] = float(np.mean(np.asarray(m[k])[ok])) if ok.any() else float("nan")
+            criterion = value
+            if validation is not None:
+                criterion, entry["validation_diverged"] = validation_loss(untie(params, share))
+                entry["validation_loss"] = criterion
+                val_history.append(criterion)
             history.append(value)
             info.append(entry)
-            if value < best - min_delta:
-                best, best_i, best_params = value, i, params
-            bar.set_postfix(loss=f"{value:.4f}", best=f"{best:.4f}", diverged=entry["diverged"])
+            if criterion < best - min_delta:
+                best, best_i, best_params = criterion, i, params
+            postfix = dict(loss=f"{value:.4f}", best=f"{best:.4f}", diverged=entry["diverged"])
+            if validation is not None:
+                postfix["val"] = f"{criterion:.4f}"
+            bar.set_postfix(**postfix)
             bar.update(1)
             if i == int(iterations):
                 break
@@ -648,6 +700,7 @@ def tune(
         gains=from_log(untie(best_params, share)), initial_gains=gains0, loss_history=np.asarray(history),
         info=tuple(info), best_iteration=best_i, stopped_early=stopped_early,
         wall_time_s=time.perf_counter() - t_start,
+        validation_history=np.asarray(val_history) if validation is not None else None,
     )
 
 

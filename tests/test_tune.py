@@ -260,6 +260,20 @@ def test_early_stopping(pieces):
     assert r.best_loss == pytest.approx(float(np.min(r.loss_history)))
 
 
+def test_validation_decides_early_stopping(pieces, problem):
+    # validation worlds of the same shape as the training ones (2 per trajectory): one compile
+    val = qt.make_problem(pieces, jax.random.PRNGKey(9), samples=2, settle=0.0)
+    r = qt.tune(pieces, samples=2, iterations=3, settle=0.0, validation=val, validation_statistic="p95",
+                progress=False)
+    assert r.validation_history.shape == r.loss_history.shape == (4,)
+    assert r.best_iteration == int(np.argmin(r.validation_history))
+    # the recorded validation loss is evaluate()'s per-world loss, p95 per trajectory, averaged
+    ev = qt.evaluate(qj.Gains.create(**r.info[2]["gains"]), problem=val)
+    np.testing.assert_allclose(r.info[2]["validation_loss"], np.percentile(ev.loss, 95, axis=1).mean(), rtol=1e-5)
+    with pytest.raises(ValueError, match="unknown validation_statistic 'p200'"):
+        qt.tune(pieces, validation=2, validation_statistic="p200")
+
+
 # ------------------------------------------------------------------------------------- JSON
 def test_save_load_roundtrip(tmp_path, tuned):
     path = tuned.save(tmp_path / "gains.json", note="test")
