@@ -122,7 +122,7 @@ def _step(c, consts):
     nxt = jnp.minimum(index + 1, tr["length"] - 1)
     index = jnp.where((index < tr["length"] - 1) & (time >= tr["t"][nxt]), index + 1, index)
     ref_p, ref_v, ref_a, ref_j = (_split(tr[k][index]) for k in ("p", "v", "a", "j"))
-    yaw, yaw_rate = tr["yaw"][index], tr["yaw_rate"][index]
+    cos_yaw, sin_yaw, yaw_rate = tr["cos_yaw"][index], tr["sin_yaw"][index], tr["yaw_rate"][index]
 
     qn = jax.lax.rsqrt(_dot(q, q))
     R = _rotation(tuple(x * qn for x in q))
@@ -135,7 +135,7 @@ def _step(c, consts):
     F = (F[0], F[1], F[2] + m_ctrl * g_ctrl)
     u1 = _dot(F, _col(R, 2))
     zb = _normalize(F)
-    xc = (jnp.cos(yaw), jnp.sin(yaw), jnp.zeros_like(yaw))
+    xc = (cos_yaw, sin_yaw, jnp.zeros_like(cos_yaw))
     yb = _normalize(_cross(zb, xc))
     xb = _cross(yb, zb)
     Rd_cols = (xb, yb, zb)
@@ -279,7 +279,9 @@ def rollout(engine: Any, model: Any, backends: Sequence[Any], sim_state: Any, nu
                radius=model.contact_radius, friction=model.friction, ground=model.ground,
                limit=tuple(limit[i] for i in range(n)))
     tr = dict(t=cs.trajectory.t, p=cs.trajectory.p, v=cs.trajectory.v, a=cs.trajectory.a,
-              j=cs.trajectory.j, yaw=cs.trajectory.yaw, yaw_rate=cs.trajectory.yaw_rate,
+              j=cs.trajectory.j, yaw_rate=cs.trajectory.yaw_rate,
+              # the heading's cos / sin once per row, not once per step
+              cos_yaw=jnp.cos(cs.trajectory.yaw), sin_yaw=jnp.sin(cs.trajectory.yaw),
               length=cs.trajectory.length)
     g = cs.gains
     gains = tuple(_split(jnp.broadcast_to(k, (3,))) for k in (g.Kp, g.Kd, g.Ki, g.Kr, g.Kw))
