@@ -171,8 +171,8 @@ def _plot(result, rows, names, path):
         a.plot(result.validation_history, "s-", ms=3, label="validation")
     a.axvline(result.best_iteration, color="k", ls="--", lw=1, label=f"best (iteration {result.best_iteration})")
     a.set_xlabel("iteration")
-    a.set_ylabel("training loss")
-    a.set_title("tuning loss (mean over training worlds)")
+    a.set_ylabel("loss")
+    a.set_title("training loss (mean) and validation loss (p95)")
     a.legend()
     x = np.arange(len(names))
     for k, (label, color) in enumerate((("seed", "tab:gray"), ("tuned", "tab:blue"))):
@@ -182,7 +182,7 @@ def _plot(result, rows, names, path):
         b.scatter(x + (k - 0.5) * 0.38, p95, color="k", marker="_", s=200, zorder=3,
                   label="95th percentile" if k else None)
     b.set_xticks(x)
-    b.set_xticklabels([f"{n}\n({rows[n]['role']})" for n in names], fontsize=8)
+    b.set_xticklabels([f"{n}\n({rows[n]['role']})" for n in names], fontsize=7)
     b.set_ylabel("RMS position error [m]")
     b.set_title("held-out samples")
     b.legend()

@@ -325,3 +325,34 @@ def test_cli_tune_bad_input(tmp_path, csvs, capsys):
     assert "--samples must be at least 1" in capsys.readouterr().err
     assert cli.main(["tune", "--trajectory", str(tmp_path / "missing.csv"), "--out", str(tmp_path / "g.json")]) == 2
     assert not (tmp_path / "g.json").exists()
+
+
+# ------------------------------------------------------------------------------------- slow
+@pytest.mark.slow
+def test_tune_on_mjx_matches_rigid(pieces):
+    """engine="mjx": the same loss as the rigid engine (the ellipse piece flies clear of the ground,
+    where the two engines agree to rounding) and a finite gradient; one MJX gradient compile."""
+    kw = dict(samples=2, iterations=1, settle=0.0, progress=False)
+    mjx = qt.tune(pieces[:1], engine="mjx", **kw)
+    rigid = qt.tune(pieces[:1], engine="rigid", **kw)
+    np.testing.assert_allclose(mjx.loss_history, rigid.loss_history, rtol=1e-4)
+    assert np.isfinite(mjx.info[0]["grad_norm"]) and mjx.info[0]["grad_norm"] > 0
+    np.testing.assert_allclose(mjx.info[0]["grad_norm"], rigid.info[0]["grad_norm"], rtol=1e-3)
+
+
+@pytest.mark.slow
+def test_example_script(tmp_path):
+    import subprocess
+    import sys
+
+    proc = subprocess.run(
+        [sys.executable, str(PROJECT_DIR / "examples" / "tune_gains.py"), "--results-dir", str(tmp_path),
+         "--samples", "4", "--validation-samples", "8", "--eval-samples", "8", "--iterations", "6", "--no-mjx"],
+        capture_output=True, text=True, timeout=1200,
+    )
+    assert proc.returncode in (0, 1), proc.stderr  # 1: a claim failed (possible with this tiny run)
+    doc = json.loads((tmp_path / "tune_gains.json").read_text())
+    assert set(doc["rigid"]) == {"ellipse", "relay_90deg_mirrored", "relay_90deg", "back_and_forth_slow",
+                                 "back_and_forth_fast"}
+    qj.Gains.create(**json.loads((tmp_path / "tuned_gains.json").read_text())["gains"])
+    assert (tmp_path / "tune_gains.png").stat().st_size > 10_000
