@@ -234,6 +234,26 @@ def main() -> None:
                              final_speed=speed_end, final_tilt_rad=tilt, finite=finite, ok=bool(ok))
         return res, contact_steps_per_s
 
+    def write(rows):
+        """Write the JSON (called after every configuration, so a cut-off run keeps its rows)."""
+        out = dict(
+            benchmark="mjx_options", machine=dict(platform=platform.platform(), processor=platform.processor(),
+                                                  cpus=os.cpu_count(), device=str(jax.devices()[0])),
+            versions=dict(jax=jax.__version__, mujoco=mujoco.__version__),
+            settings=dict(batch=args.batch, steps_b1=1000, steps_bB=args.stepsB, repeats=args.repeats,
+                          rounds=args.rounds,
+                          timing="best of (repeats after one compile run, then rounds of round-robin re-timing)",
+                          dt=dt, flight_steps=flight_steps, rest_steps=rest_steps,
+                          trajectory="trajectories/ellipse.csv"),
+            rows=rows,
+        )
+        if args.append and Path(args.out).is_file():
+            old = json.loads(Path(args.out).read_text())
+            new_names = {r["name"] for r in rows}
+            out["rows"] = [r for r in old["rows"] if r["name"] not in new_names] + rows
+        Path(args.out).parent.mkdir(parents=True, exist_ok=True)
+        Path(args.out).write_text(json.dumps(out, indent=1))
+
     rows = []
     ref_p = None
     timers = []  # (config, key, steps, fn, args) for the interleaved re-timing
@@ -285,6 +305,7 @@ def main() -> None:
               f"ground {row['steps_per_s_bB_on_ground'] or 0:9.0f}  "
               f"dev_ref {row['free_flight_dev_vs_reference_m']:.1e}  dev_rigid {row['free_flight_dev_vs_rigid_m']:.1e}  "
               f"rest {row['rests_correctly']}  ({row['wall_s']:.0f} s)", flush=True)
+        write(rows)
 
     # ------------------------------------------------------------ interleaved re-timing
     # On a shared machine the load drifts over the minutes the loop above takes; timing every
@@ -315,21 +336,7 @@ def main() -> None:
               f"{_fmt(r['steps_per_s_bB_on_ground'] and r['steps_per_s_bB_on_ground'] / base_row['steps_per_s_bB_on_ground'], '.2f'):>7}"
               f"{r['free_flight_dev_vs_reference_m']:>12.1e}{r['free_flight_dev_vs_rigid_m']:>14.1e}"
               f"{str(r['rests_correctly']):>7}{zerr:>11.2f}{kick:>10.2f}  {r['note']}")
-    out = dict(
-        benchmark="mjx_options", machine=dict(platform=platform.platform(), processor=platform.processor(),
-                                              cpus=os.cpu_count(), device=str(jax.devices()[0])),
-        versions=dict(jax=jax.__version__, mujoco=mujoco.__version__),
-        settings=dict(batch=args.batch, steps_b1=1000, steps_bB=args.stepsB, repeats=args.repeats, rounds=args.rounds,
-                      timing="best of (repeats after one compile run, then rounds of round-robin re-timing)", dt=dt, flight_steps=flight_steps,
-                      rest_steps=rest_steps, trajectory="trajectories/ellipse.csv"),
-        rows=rows,
-    )
-    if args.append and Path(args.out).is_file():
-        old = json.loads(Path(args.out).read_text())
-        new_names = {r["name"] for r in rows}
-        out["rows"] = [r for r in old["rows"] if r["name"] not in new_names] + rows
-    Path(args.out).parent.mkdir(parents=True, exist_ok=True)
-    Path(args.out).write_text(json.dumps(out, indent=1))
+    write(rows)
     print(f"\nwrote {args.out}")
 
 

@@ -59,8 +59,8 @@ class Scene:
     room_center: tuple[float, float] = (0.0, 0.0)
     room_height: float = 4.0
     integrator: str = "Euler"
-    solver_iterations: int = 4
-    ls_iterations: int = 4
+    solver_iterations: int = 2
+    ls_iterations: int = 2
     landing_height: float = 0.07
     gravity: float = GRAVITY
     vehicle_contacts: bool = True
