@@ -16,15 +16,17 @@ The pipeline, one stage per function::
   model mismatch. The controller keeps the *nominal* mass and allocation
   (``NonlinearController(model=vehicle)``); it does not know the sampled vehicle.
 * **Parametrisation.** The optimiser works on ``log(gains)`` (a :class:`quadjax.Gains` pytree of
-  logarithms, 15 numbers: five diagonal 3-vectors); ``exp`` maps back, so every gain stays
-  positive whatever step the optimiser takes, and steps are relative (0.05 in log space is 5 %).
+  logarithms); ``exp`` maps back, so every gain stays positive whatever step the optimiser takes,
+  and steps are relative (0.05 in log space is 5 %). ``share`` (:data:`SHARE_MODES`) ties axes:
+  by default x = y for Kp, Kd, Ki and roll = pitch for Kr, Kw (10 parameters of the 15).
 * **Loss.** Per world, over its own horizon (trajectory duration + ``settle`` seconds)::
 
       loss_w = RMS_t |e_p|  +  w_att * RMS_t |e_R|  +  w_eff * RMS_{t,i} (omega_i - omega_hover) / omega_max
 
   ``e_p`` the position error (m), ``e_R`` the controller's attitude error vector
   (``1/2 vee(R_d^T R - R^T R_d)``, dimensionless, ~ sin of the tilt error), ``omega_i`` the
-  commanded rotor speeds and ``omega_hover`` those that hover the world's vehicle, normalised by
+  commanded rotor speeds and ``omega_hover = sqrt(m g / sum k_T)`` the equal-share hover speed of
+  the world's vehicle, both normalised by
   the rotor speed limit (dimensionless effort). Weights in :class:`LossWeights` (default
   ``position=1, attitude=0.1, effort=0.1``: metres, metres per unit of ``|e_R|``, metres per unit
   of normalised rotor speed). The tuning loss is the mean of ``loss_w`` over all worlds.
@@ -36,7 +38,8 @@ The pipeline, one stage per function::
   gradients in one batched reverse pass (that is what allows masking diverged worlds); it is
   ``jax.jit``-compiled once. The optimiser loop (``iterations``, not a time loop) runs in Python
   with a tqdm progress bar, early stopping (stop when the loss has not improved by ``min_delta``
-  for ``patience`` iterations) and keeps the gains of the lowest loss seen.
+  for ``patience`` iterations) and keeps the gains of the lowest loss seen; with ``validation``
+  samples, early stopping and the choice of gains use their loss (mean or a percentile).
 
 ``jax.checkpoint`` (``checkpoint=True``) is *off* by default on purpose: ``quadjax.sim.rollout``
 checkpoints the scanned step, whose carry holds the whole controller state including the
@@ -529,6 +532,8 @@ class TuneResult:
 
 
 def _setup(engine, scene, vehicle, dt):
+    if scene is not None and not isinstance(engine, str):
+        raise ValueError("scene is used with an engine name only; an engine object brings its own scene")
     if isinstance(engine, str):
         if scene is None:
             scene = Scene(ground=True)
