@@ -183,15 +183,19 @@ def directional_derivative(grads: Params, direction: Mapping[str, np.ndarray]) -
 
 def finite_difference(loss: Callable[[Params], Array], params: Params,
                       dirs: Mapping[str, Mapping[str, np.ndarray]], h: float = 1e-6,
-                      batched: bool = True) -> dict[str, float]:
+                      batched: bool = True, jit: bool = True) -> dict[str, float]:
     """Central differences ``(L(x + h d) - L(x - h d)) / 2h`` for every direction ``d``.
 
     With ``batched`` (default) all ``2 * len(dirs)`` evaluations are one ``vmap``-ed call of
-    ``loss`` (one compilation); ``loss`` must then be vmappable. Run it in float64.
+    ``loss`` (one compilation); ``loss`` must then be vmappable. ``batched=False, jit=False``
+    calls ``loss`` as given, point by point (e.g. an already compiled ``value_and_grad``'s
+    value, to save a compilation). Run it in float64.
     """
     names = list(dirs)
     points = [_shift(params, dirs[n], s * h) for n in names for s in (1.0, -1.0)]
-    if batched:
+    if not jit:
+        values = np.array([float(loss(p)) for p in points])
+    elif batched:
         stacked = jax.tree_util.tree_map(lambda *xs: jnp.stack(xs), *points)
         values = np.asarray(_compiled(loss, "vmap")(stacked), np.float64)
     else:

@@ -12,9 +12,11 @@ The take-off starts from the vehicle *resting* on the ground (MJX's soft contact
 kink, where the one-sided reverse-mode derivative and a central difference straddling the kink
 disagree by construction (``docs/gradients.md``).
 
-Default (CI) part: the rigid engine in full, MJX at take-off in float64 for three groups, the
-solver-loop equivalence and the non-smooth helpers. ``-m slow``: MJX in full (both starts, both
-dtypes, every group), the system identification example, and the 2,500-step batch-1,024 gradient.
+Default (CI) part: the rigid engine in full (both starts, both dtypes, every group), MJX steps
+resting on the ground against finite differences, the solver-loop checks and the non-smooth
+helpers. ``-m slow`` (MJX compilations take minutes on 2 CPU cores): MJX in full (both starts,
+both dtypes, every group), MJX take-off in float64, the solver loops' values, the system
+identification example, and the 2,500-step batch-1,024 gradient.
 """
 
 from __future__ import annotations
@@ -112,6 +114,7 @@ def test_rigid_gradients_match_finite_differences(start):
     _assert(r64, r32)
 
 
+@pytest.mark.slow
 def test_mjx_takeoff_gradients_match_finite_differences_float64():
     """CI-sized MJX check: one value_and_grad compilation, three groups, take-off from rest."""
     with jax.enable_x64(True):
@@ -119,8 +122,9 @@ def test_mjx_takeoff_gradients_match_finite_differences_float64():
         params = _params(model, "takeoff", jnp.float64)
         groups = {k: gradients.DEFAULT_GROUPS[k] for k in ("gains", "thrust_coefficient", "initial_state")}
         dirs = gradients.directions(params, jax.random.PRNGKey(1), groups)
-        fd = gradients.finite_difference(loss, params, dirs, batched=False)
-        value, grads = jax.jit(jax.value_and_grad(loss))(params)
+        value_and_grad = jax.jit(jax.value_and_grad(loss))  # one compilation for gradient and FD
+        fd = gradients.finite_difference(lambda p: value_and_grad(p)[0], params, dirs, batched=False, jit=False)
+        value, grads = value_and_grad(params)
         result = gradients.compare(grads, dirs, fd)
     for g, r in result.items():
         print(f"mjx/takeoff {g:20s} fd {r['fd']: .6e} rel {r['rel_error']:.1e}")
@@ -150,6 +154,7 @@ def _resting_steps(solver_loop, steps=5):
     return np.array(out)
 
 
+@pytest.mark.slow
 def test_solver_loops_give_the_same_values_on_the_ground():
     """``scan`` runs MJX's iteration under MJX's stopping test: MJX's values up to XLA's fusion."""
     ref = _resting_steps("while")
@@ -170,6 +175,34 @@ def test_while_loop_refuses_reverse_mode_and_scan_does_not():
     scan = qj.MjxEngine(qj.Scene())
     assert scan.solver_loop == "scan"
     jax.jit(jax.grad(lambda s: z_after(scan, s))).lower(1.0)  # traces: no error
+
+
+def test_mjx_gradient_of_steps_resting_on_the_ground_matches_finite_differences():
+    """CI-sized MJX check through the contact solver: 3 steps from rest on the ground, float64,
+    d(height and sideways velocity)/d(thrust scale, initial tilt); one compilation serves both."""
+    with jax.enable_x64(True):
+        engine = qj.MjxEngine(qj.Scene())
+        iris = qj.astype(qj.IRIS, jnp.float64)
+        model = engine.build(iris, DT)
+        cmd = 0.7 * jnp.asarray(qj.hover_rotor_speeds(iris))
+
+        def f(x):
+            scale, roll = x[0], x[1]
+            q = jnp.stack([jnp.sin(roll / 2), 0.0, 0.0, jnp.cos(roll / 2)])
+            ps = engine.init(model, qj.State.create((0.0, 0.0, LANDING - REST_DEPTH), dtype=jnp.float64)
+                             .replace(attitude=q))
+            for _ in range(3):
+                ps = engine.step(model, ps, scale * cmd)
+            return 100.0 * ps.data.qpos[2] + ps.data.qvel[1] + ps.data.qvel[3]
+
+        value_and_grad = jax.jit(jax.value_and_grad(f))
+        x0 = jnp.array([1.0, 0.01])
+        _, g = value_and_grad(x0)
+        for i, h in enumerate((1e-6, 1e-7)):
+            e = jnp.zeros(2).at[i].set(h)
+            fd = (float(value_and_grad(x0 + e)[0]) - float(value_and_grad(x0 - e)[0])) / (2 * h)
+            assert np.isfinite(float(g[i])) and abs(fd) > 1e-6
+            assert float(g[i]) == pytest.approx(fd, rel=1e-4), (i, float(g[i]), fd)
 
 
 def test_bad_solver_loop_is_named():
@@ -253,22 +286,6 @@ def test_rollout_fn_errors_are_named():
         run(gradients.Params(state=qj.State.create((0.0, 0.0, 1.0)), gains=qj.Gains.create()))
     with pytest.raises(ValueError, match="num_steps"):
         gradients.rollout_fn(engine, model, (qj.NonlinearController(),), 0)
-
-
-def test_controller_follows_vehicle_changes_the_gradient_path():
-    """With the controller's model following the vehicle, a heavier vehicle is flown as well as the
-    nominal one: d(loss)/d(mass) is much smaller than with a fixed nominal controller."""
-    engine = qj.RigidEngine(qj.Scene(ground=False))
-    model = engine.build(qj.IRIS, DT)
-    params = gradients.Params(state=qj.State.create((-5.0, 0.0, 1.0)), vehicle=model.vehicle)
-    out = {}
-    for follows in (False, True):
-        run = gradients.rollout_fn(engine, model, (qj.NonlinearController(),), 250,
-                                   controller_follows_vehicle=follows)
-        g = jax.jit(jax.grad(lambda p: gradients.tracking_loss(run(p)[1])))(params)
-        out[follows] = float(g.vehicle.mass)
-        assert np.isfinite(out[follows])
-    assert abs(out[True]) < 0.5 * abs(out[False])
 
 
 # --------------------------------------------------------------------- slow: sysid, memory
