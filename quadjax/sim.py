@@ -31,6 +31,7 @@ from quadjax.controllers import Backend, StepStatistics
 from quadjax.physics import Engine, get_engine
 from quadjax.scene import Scene
 from quadjax.state import State
+from quadjax.trajectories import Trajectory
 from quadjax.vehicle import IRIS, HEXACOPTER, Vehicle, safe_sqrt
 from quadjax.wind import Wind
 
@@ -131,6 +132,22 @@ def init(engine: Engine, model: Any, backends: Sequence[Backend], state: State,
     )
 
 
+def _trajectory_of(cs: Any) -> Any:
+    traj = getattr(cs, "trajectory", None)
+    return traj if isinstance(traj, Trajectory) and hasattr(cs, "replace") else None
+
+
+def _with_trajectories(ctrl: tuple, trajectories: tuple) -> tuple:
+    """``ctrl`` with each backend state's tabulated trajectory set (or removed, with None)."""
+    out = []
+    for cs, traj in zip(ctrl, trajectories):
+        if hasattr(cs, "replace") and isinstance(getattr(cs, "trajectory", None), Trajectory) or (
+                traj is not None):
+            cs = cs.replace(trajectory=traj)
+        out.append(cs)
+    return tuple(out)
+
+
 def _first_statistics(ctrl: tuple) -> StepStatistics | None:
     for cs in ctrl:
         stats = getattr(cs, "statistics", None)
@@ -151,7 +168,7 @@ def rollout(
     record_every: int = 1,
     checkpoint: bool = False,
     unroll: int = 1,
-    fused: bool | str = False,
+    fused: bool | str = "auto",
 ) -> tuple[SimState, Rollout]:
     """Fly ``num_steps`` physics steps with ``lax.scan``; pure, jittable (``num_steps`` static).
 
@@ -171,9 +188,10 @@ def rollout(
         iterations and kernel launches on a GPU at large batch, longer compile; same values.
     fused:
         ``True``: fly the closed loop with :mod:`quadjax.fused` (the rigid engine and one
-        NonlinearController as a single scalar step, a few times faster on a GPU; raises if the
-        configuration is not covered); ``"auto"``: do so whenever it applies; ``False`` (default):
-        the generic loop. Both give the same values to rounding.
+        NonlinearController as a single scalar step, about 3x faster at large batch; raises if
+        the configuration is not covered); ``"auto"`` (default): do so whenever it applies (one
+        rigid-engine vehicle, one row-sampled NonlinearController, no wind, nothing recorded);
+        ``False``: always the generic loop. Both give the same values to rounding.
     """
     if num_steps < 1:
         raise ValueError(f"num_steps must be at least 1; got {num_steps}")
@@ -197,9 +215,18 @@ def rollout(
     vehicle = model.vehicle
     limit = vehicle.max_rotor_speed * (1.0 - 1e-6)
 
+    # Tabulated trajectories never change during a flight: keep them out of the loop carry, so
+    # that jax.checkpoint does not save a copy of every trajectory at every step (with it, the
+    # gradient of 4000 steps x 20 worlds needed 6.9 GiB instead of 83 MiB).
+    trajectories = tuple(_trajectory_of(cs) for cs in sim_state.ctrl)
+    sim_state = sim_state.replace(ctrl=_with_trajectories(sim_state.ctrl, (None,) * len(trajectories)))
+
     def one_step(carry, _):
         sim_state, acc = carry
+        sim_state = sim_state.replace(ctrl=_with_trajectories(sim_state.ctrl, trajectories))
         new_state, (state, rotor_ref) = step(engine, model, backends, sim_state)
+        new_state = new_state.replace(
+            ctrl=_with_trajectories(new_state.ctrl, (None,) * len(trajectories)))
         stats = _first_statistics(new_state.ctrl)
         # worst vehicle when several share the scene (statistics then carry a vehicle axis);
         # written per component so the bookkeeping fuses with the step (quadjax.linalg)
@@ -244,6 +271,7 @@ def rollout(
     (final, acc), (stats, states, rotor_ref) = jax.lax.scan(
         block, (sim_state, acc0), None, length=num_steps // record_every, unroll=int(unroll)
     )
+    final = final.replace(ctrl=_with_trajectories(final.ctrl, trajectories))
     diverged = acc["bad"] | ~_finite(engine.read_state(model, final.physics))
     outcome = Outcome(
         rms_position_error=jnp.sqrt(acc["sq"] / num_steps),
