@@ -114,6 +114,13 @@ def init_world(engine: Engine, model: Any, backends: Sequence[Backend], world: W
 
 
 @functools.lru_cache(maxsize=32)
+#: From this many worlds per call, ``rollout(fused="auto")`` (the default) flies the rigid engine
+#: with one NonlinearController through :mod:`quadjax.fused`: measured (benchmarks/results/
+#: throughput_*.json) 2.2x faster than the generic loop at 4,096 worlds on a 2-core CPU and 3x at
+#: 262,144 on an H100; at 256 worlds the generic loop is faster on both.
+FUSED_MIN_WORLDS = 4096
+
+
 def _compiled(engine: Engine, backends: tuple, num_steps: int, options: tuple, sharded: bool):
     kwargs = dict(options)
 
@@ -167,12 +174,15 @@ def rollout(
     """Fly every world of ``worlds`` for ``num_steps`` steps; results have a leading batch axis.
 
     ``rollout_kwargs`` go to :func:`quadjax.sim.rollout` (``record_states``, ``record_statistics``,
-    ``record_every``, ``checkpoint``); for large batches turn recording off and read
-    ``Rollout.outcome``. Returns host (numpy) arrays when ``chunk_size`` is given or the batch is
+    ``record_every``, ``checkpoint``, ``unroll``, ``fused``); for large batches turn recording off
+    and read ``Rollout.outcome``. ``fused="auto"`` (the default here) uses the fused closed loop
+    of :mod:`quadjax.fused` from :data:`FUSED_MIN_WORLDS` worlds per call where it applies.
+    Returns host (numpy) arrays when ``chunk_size`` is given or the batch is
     sharded over several processes, device arrays otherwise.
     """
     backends = tuple(backends)
     n = worlds.size
+    fused = rollout_kwargs.pop("fused", "auto")
     if n < 1:
         raise ValueError("worlds is empty")
     devices = len(jax.devices()) if shard else 1
@@ -181,6 +191,9 @@ def rollout(
         raise ValueError(f"chunk_size must be positive; got {chunk_size}")
     chunk = min(chunk, n)
     chunk = math.ceil(chunk / devices) * devices  # every device gets the same number of worlds
+    if fused == "auto" and chunk < FUSED_MIN_WORLDS:
+        fused = False  # the generic loop is as fast or faster for small batches
+    rollout_kwargs["fused"] = fused
     fn = _compiled(engine, backends, int(num_steps), tuple(sorted(rollout_kwargs.items())), devices > 1)
     mesh = _mesh() if devices > 1 else None
     if mesh is not None:

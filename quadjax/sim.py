@@ -168,7 +168,7 @@ def rollout(
     record_every: int = 1,
     checkpoint: bool = False,
     unroll: int = 1,
-    fused: bool | str = "auto",
+    fused: bool | str = False,
 ) -> tuple[SimState, Rollout]:
     """Fly ``num_steps`` physics steps with ``lax.scan``; pure, jittable (``num_steps`` static).
 
@@ -188,10 +188,11 @@ def rollout(
         iterations and kernel launches on a GPU at large batch, longer compile; same values.
     fused:
         ``True``: fly the closed loop with :mod:`quadjax.fused` (the rigid engine and one
-        NonlinearController as a single scalar step, about 3x faster at large batch; raises if
-        the configuration is not covered); ``"auto"`` (default): do so whenever it applies (one
-        rigid-engine vehicle, one row-sampled NonlinearController, no wind, nothing recorded);
-        ``False``: always the generic loop. Both give the same values to rounding.
+        NonlinearController as a single scalar step, about 3x faster from thousands of worlds
+        up, slower for a few; raises if the configuration is not covered); ``"auto"``: do so
+        whenever it applies (one rigid-engine vehicle, one row-sampled NonlinearController, no
+        wind, nothing recorded); ``False`` (default): the generic loop. Both give the same values
+        to rounding. :func:`quadjax.batch.rollout` picks ``"auto"`` for large chunks.
     """
     if num_steps < 1:
         raise ValueError(f"num_steps must be at least 1; got {num_steps}")
