@@ -113,7 +113,6 @@ def init_world(engine: Engine, model: Any, backends: Sequence[Backend], world: W
     return model, s0.replace(ctrl=ctrl)
 
 
-@functools.lru_cache(maxsize=32)
 #: From this many worlds per call, ``rollout(fused="auto")`` (the default) flies the rigid engine
 #: with one NonlinearController through :mod:`quadjax.fused`: measured (benchmarks/results/
 #: throughput_*.json) 2.2x faster than the generic loop at 4,096 worlds on a 2-core CPU and 3x at
@@ -121,6 +120,7 @@ def init_world(engine: Engine, model: Any, backends: Sequence[Backend], world: W
 FUSED_MIN_WORLDS = 4096
 
 
+@functools.lru_cache(maxsize=32)
 def _compiled(engine: Engine, backends: tuple, num_steps: int, options: tuple, sharded: bool):
     kwargs = dict(options)
 
