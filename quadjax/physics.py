@@ -37,15 +37,18 @@ MJX's constraint solver iterates in a ``lax.while_loop``, which reverse-mode ``j
 differentiate, so with a ground plane (or walls) ``grad`` through ``mjx.step`` fails. Setting
 ``opt.iterations = 1`` makes MJX skip the loop, but one Newton step from the warm start is not
 converged: in float32 a vehicle resting on the ground gets a spurious kick and NaN gradients.
-``solver_loop="scan"`` (the default) runs the *same* solver iteration under the *same* stopping
+``solver_loop="scan"`` runs the *same* solver iteration under the *same* stopping
 test in a ``lax.scan`` of ``opt.iterations`` steps whose body is a ``lax.cond`` (MJX's own
 ``_while_loop_scan``, already used for its line search): the values are those of MJX's while
 loop (equal up to XLA's fusion choices, ~1e-7 relative in float32) and reverse mode works.
 Under ``vmap`` the ``cond`` becomes a ``select``, so a batch always pays ``opt.iterations``
 solver iterations where the while loop stops when the slowest world has converged.
 ``solver_loop="while"`` calls ``mjx.step`` unchanged: forward runs only (forward-mode ``jvp``
-works, ``grad`` through contacts does not). Without constraint rows (no ground, no walls) both
-are ``mjx.step``. See ``docs/gradients.md``.
+works, ``grad`` through contacts does not). ``solver_loop="auto"`` (the default) is a
+``jax.custom_vjp`` joining the two: evaluating it runs ``mjx.step`` (MJX's while loop, which stops
+when the batch has converged and compiles faster), differentiating it in reverse mode runs the
+scan solver and its VJP; only ``jvp`` is unavailable there. Without constraint rows (no ground, no
+walls) all are ``mjx.step``. See ``docs/gradients.md``.
 """
 
 from __future__ import annotations
@@ -89,7 +92,7 @@ class Engine(Protocol):
 
 # ------------------------------------------------------------------ differentiable MJX step
 #: How :class:`MjxEngine` runs MJX's constraint solver loop (see the module docstring).
-SOLVER_LOOPS = ("scan", "while")
+SOLVER_LOOPS = ("auto", "scan", "while")
 
 
 def _mjx_internals():
@@ -204,19 +207,59 @@ def _step_scan(m: mjx.Model, d: mjx.Data) -> mjx.Data:
     raise NotImplementedError(f"integrator {m.opt.integrator} is not supported")
 
 
-def mjx_step(m: mjx.Model, d: mjx.Data, solver_loop: str = "scan") -> mjx.Data:
+def _step_auto(m: mjx.Model, d: mjx.Data) -> mjx.Data:
+    """Values from ``mjx.step`` (MJX's while loop); reverse-mode derivatives from :func:`_step_scan`.
+
+    A ``jax.custom_vjp``: evaluated (jit, vmap) it is ``mjx.step``; under ``jax.grad`` / ``vjp`` its
+    forward pass is the scan solver, whose values are the same, and its backward pass that
+    solver's VJP. The model's numpy leaves (MJX dispatches on them while tracing) stay constants
+    of the rule; only JAX-array leaves are differentiated. Forward-mode ``jvp`` is not defined for
+    a ``custom_vjp``: use ``solver_loop="while"`` (or ``"scan"``) for that.
+    """
+    m_leaves, m_tree = jax.tree_util.tree_flatten(m)
+    d_leaves, d_tree = jax.tree_util.tree_flatten(d)
+    m_idx = [i for i, x in enumerate(m_leaves) if not isinstance(x, np.ndarray)]
+    d_idx = [i for i, x in enumerate(d_leaves) if not isinstance(x, np.ndarray)]
+
+    def rebuild(tree, leaves, idx, dynamic):
+        leaves = list(leaves)
+        for i, x in zip(idx, dynamic):
+            leaves[i] = x
+        return jax.tree_util.tree_unflatten(tree, leaves)
+
+    def run(step, m_dyn, d_dyn):
+        return step(rebuild(m_tree, m_leaves, m_idx, m_dyn), rebuild(d_tree, d_leaves, d_idx, d_dyn))
+
+    @jax.custom_vjp
+    def stepped(m_dyn, d_dyn):
+        return run(mjx.step, m_dyn, d_dyn)
+
+    def forward(m_dyn, d_dyn):
+        return jax.vjp(lambda a, b: run(_step_scan, a, b), m_dyn, d_dyn)
+
+    def backward(vjp, cotangent):
+        return vjp(cotangent)
+
+    stepped.defvjp(forward, backward)
+    return stepped([m_leaves[i] for i in m_idx], [d_leaves[i] for i in d_idx])
+
+
+def mjx_step(m: mjx.Model, d: mjx.Data, solver_loop: str = "auto") -> mjx.Data:
     """``mjx.step``, with the constraint solver loop chosen by ``solver_loop``.
 
     ``"while"`` is ``mjx.step`` itself (values and forward-mode derivatives only through
     contacts). ``"scan"`` (:func:`_solve_scan`) gives the same values (to the last bits of XLA's
     fusion choices) and supports reverse mode; it composes MJX's own stage functions (Euler,
-    implicitfast and RK4 integrators) around that solver. Without constraint rows both are
-    ``mjx.step``.
+    implicitfast and RK4 integrators) around that solver. ``"auto"`` (:func:`_step_auto`) is
+    ``"while"`` when evaluated and ``"scan"`` when reverse-differentiated. Without constraint rows
+    all three are ``mjx.step``.
     """
     if solver_loop not in SOLVER_LOOPS:
         raise ValueError(f"unknown solver_loop {solver_loop!r}; choose one of {SOLVER_LOOPS}")
     if solver_loop == "while" or d._impl.efc_J.size == 0:  # no constraint rows: no solver loop
         return mjx.step(m, d)
+    if solver_loop == "auto":
+        return _step_auto(m, d)
     return _step_scan(m, d)
 
 
@@ -285,19 +328,21 @@ class MjxEngine:
     collide with each other. ``build`` takes one vehicle or a list of them (one MJX model with a
     free body each).
 
-    ``solver_loop``: ``"scan"`` (default) runs MJX's constraint solver in a fixed-length scan so
-    that ``jax.grad`` works through contacts (same values as MJX's while loop); ``"while"`` is
-    plain ``mjx.step``, for forward-only runs (see the module docstring for the cost).
+    ``solver_loop``: ``"auto"`` (default) evaluates with MJX's own while loop and differentiates in
+    reverse mode through the fixed-length scan solver (same values), so forward runs pay nothing
+    for gradients being possible; ``"scan"`` always runs the scan solver (reverse and forward
+    mode); ``"while"`` is plain ``mjx.step`` (forward-mode ``jvp`` only through contacts). See the
+    module docstring.
     """
 
     scene: Scene = Scene()
-    solver_loop: str = "scan"
+    solver_loop: str = "auto"
 
     def __post_init__(self):
         if self.solver_loop not in SOLVER_LOOPS:
             raise ValueError(
                 f"unknown solver_loop {self.solver_loop!r}; choose one of {SOLVER_LOOPS} "
-                "(\"scan\" supports reverse-mode gradients through contacts)"
+                "(\"auto\" and \"scan\" support reverse-mode gradients through contacts)"
             )
 
     # ------------------------------------------------------------------------------ build

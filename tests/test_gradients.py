@@ -172,9 +172,35 @@ def test_while_loop_refuses_reverse_mode_and_scan_does_not():
 
     with pytest.raises(ValueError, match="[Rr]everse-mode"):
         jax.jit(jax.grad(lambda s: z_after(engine, s))).lower(1.0)
-    scan = qj.MjxEngine(qj.Scene())
-    assert scan.solver_loop == "scan"
-    jax.jit(jax.grad(lambda s: z_after(scan, s))).lower(1.0)  # traces: no error
+    assert qj.MjxEngine(qj.Scene()).solver_loop == "auto"
+    for loop in ("auto", "scan"):
+        eng = qj.MjxEngine(qj.Scene(), solver_loop=loop)
+        jax.jit(jax.grad(lambda s: z_after(eng, s))).lower(1.0)  # traces: no error
+
+
+def test_auto_solver_loop_has_while_values_and_scan_gradients_under_vmap():
+    """``auto`` = MJX's while loop for values, the scan solver's VJP for gradients, batched too."""
+    cmd = 0.7 * jnp.asarray(qj.hover_rotor_speeds(qj.IRIS))
+    scales = jnp.array([0.9, 1.0, 1.5])  # resting, resting, taking off
+
+    def make(loop):
+        engine = qj.MjxEngine(qj.Scene(), solver_loop=loop)
+        model = engine.build(qj.IRIS, DT)
+
+        def f(scale):
+            ps = engine.init(model, qj.State.create((0.0, 0.0, LANDING - REST_DEPTH)))
+            for _ in range(3):
+                ps = engine.step(model, ps, scale * cmd)
+            return 100.0 * ps.data.qpos[2] + ps.data.qvel[0]
+        return f
+
+    auto, scan, plain = make("auto"), make("scan"), make("while")
+    np.testing.assert_allclose(jax.jit(jax.vmap(auto))(scales), jax.jit(jax.vmap(plain))(scales), rtol=1e-6)
+    g_auto = jax.jit(jax.vmap(jax.grad(auto)))(scales)
+    np.testing.assert_allclose(g_auto, jax.jit(jax.vmap(jax.grad(scan)))(scales), rtol=1e-5, atol=1e-9)
+    g_sum = jax.jit(jax.grad(lambda s: jnp.sum(jax.vmap(auto)(s))))(scales)  # grad of a vmapped loss
+    np.testing.assert_allclose(g_sum, g_auto, rtol=1e-5, atol=1e-9)
+    assert np.all(np.isfinite(g_auto)) and float(g_auto[2]) > 0
 
 
 def test_mjx_gradient_of_steps_resting_on_the_ground_matches_finite_differences():
