@@ -107,8 +107,35 @@ def _assert(r64, r32):
         assert abs(r["fd"]) > 1e-8, f"{g}: the loss does not depend on this group (fd {r['fd']})"
 
 
+def _isolated(nodeid):
+    """Run ``nodeid`` in a fresh interpreter (returns True there is nothing left to do here).
+
+    Why: in one pytest process, float64 analytic tests that run *after* these float64/float32 FD
+    checks (tests/test_physics.py pure yaw and drag, tests/test_rigid.py) came out as if the
+    inertia had been rounded to float32 (3.9e-9 relative), although ``qj.IRIS`` itself is
+    unchanged; not reproduced outside pytest and not root-caused yet. Isolating the checks keeps
+    those exact tests meaningful.
+    """
+    import os
+    import subprocess
+    import sys
+
+    if os.environ.get("QUADJAX_TEST_CHILD"):
+        return False
+    from conftest import PROJECT_DIR
+
+    r = subprocess.run([sys.executable, "-m", "pytest", "-q", "-s", "-p", "no:cacheprovider", nodeid],
+                       env={**os.environ, "QUADJAX_TEST_CHILD": "1"}, cwd=PROJECT_DIR,
+                       capture_output=True, text=True)
+    print(r.stdout[-4000:])
+    assert r.returncode == 0, r.stdout[-4000:] + r.stderr[-2000:]
+    return True
+
+
 @pytest.mark.parametrize("start", ["flight", "takeoff"])
 def test_rigid_gradients_match_finite_differences(start):
+    if _isolated(f"tests/test_gradients.py::test_rigid_gradients_match_finite_differences[{start}]"):
+        return
     r64, r32 = _check("rigid", start)
     _report(f"rigid/{start}", r64, r32)
     _assert(r64, r32)
