@@ -98,12 +98,7 @@ def _fly(args: argparse.Namespace) -> int:
         from quadjax.plotting import plot_statistics
 
         summary["plot"] = plot_statistics(stats, args.plot, title=summary["trajectory"])
-    if args.json:
-        print(json.dumps(summary, indent=2))
-    else:
-        width = max(len(k) for k in summary)
-        for k, v in summary.items():
-            print(f"{k:<{width}}  {v:.4f}" if isinstance(v, float) else f"{k:<{width}}  {v}")
+    _print_summary(summary, args.json)
     return 1 if summary["diverged"] else 0
 
 
@@ -171,12 +166,7 @@ def _tune(args: argparse.Namespace) -> int:
         info=[{k: v for k, v in e.items() if k != "gains"} for e in result.info],
         wall_time_s=result.wall_time_s,
     )
-    if args.json:
-        print(json.dumps(summary, indent=2))
-    else:
-        width = max(len(k) for k in summary)
-        for k, v in summary.items():
-            print(f"{k:<{width}}  {v:.4f}" if isinstance(v, float) else f"{k:<{width}}  {v}")
+    _print_summary(summary, args.json)
     return 0
 
 
@@ -237,6 +227,16 @@ def build_parser() -> argparse.ArgumentParser:
     tune.add_argument("--json", action="store_true", help="print the summary as JSON")
     tune.set_defaults(func=_tune)
     return parser
+
+
+def _print_summary(summary: dict, as_json: bool) -> None:
+    """Print a command's summary as JSON or as an aligned ``key  value`` table."""
+    if as_json:
+        print(json.dumps(summary, indent=2))
+        return
+    width = max(len(k) for k in summary)
+    for k, v in summary.items():
+        print(f"{k:<{width}}  {v:.4f}" if isinstance(v, float) else f"{k:<{width}}  {v}")
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -466,20 +466,6 @@ def invalid_worlds(worlds: Worlds, landing_height: float | None = None) -> dict[
 
 
 # ---------------------------------------------------------------------------------- flying
-def _statistics(ctrl: tuple) -> StepStatistics | None:
-    for cs in ctrl:
-        stats = getattr(cs, "statistics", None)
-        if isinstance(stats, StepStatistics):
-            return stats
-    return None
-
-
-def _finite(tree: Any) -> Array:
-    leaves = [jnp.all(jnp.isfinite(x)) for x in jax.tree_util.tree_leaves(tree)
-              if jnp.issubdtype(jnp.asarray(x).dtype, jnp.floating)]
-    return jnp.all(jnp.stack(leaves)) if leaves else jnp.asarray(True)
-
-
 def fly(engine: Engine, model: Any, backends: Sequence[Backend], world: Worlds, num_steps: int, *,
         record_every: int = 0, ground_height: float = 0.0, ground_margin: float = 0.02,
         airborne_clearance: float = 0.1, unroll: int = 1) -> tuple[dict, Array | None]:
@@ -499,7 +485,7 @@ def fly(engine: Engine, model: Any, backends: Sequence[Backend], world: Worlds, 
     def one_step(carry, _):
         s, acc = carry
         new, (state, rotor_ref) = sim.step(engine, m, backends, s)
-        stats = _statistics(new.ctrl)
+        stats = sim._first_statistics(new.ctrl)
         if stats is not None:
             err = jnp.linalg.norm(stats.ep)
             ref_z = stats.desired_p[2]
@@ -515,13 +501,13 @@ def fly(engine: Engine, model: Any, backends: Sequence[Backend], world: Worlds, 
             airborne=acc["airborne"] | (z > z_air),
             hit=acc["hit"] | hit,
             sat=acc["sat"] + jnp.any(rotor_ref >= limit).astype(dtype),
-            bad=acc["bad"] | ~_finite(state) | ~_finite(rotor_ref),
+            bad=acc["bad"] | ~sim._finite(state) | ~sim._finite(rotor_ref),
         )
         return (new, acc), None
 
     acc0 = dict(sq=jnp.zeros((), dtype), max=jnp.zeros((), dtype), last=jnp.zeros((), dtype),
                 zmin=jnp.asarray(state0.position[2], dtype), airborne=state0.position[2] > z_air,
-                hit=jnp.asarray(False), sat=jnp.zeros((), dtype), bad=~_finite(state0))
+                hit=jnp.asarray(False), sat=jnp.zeros((), dtype), bad=~sim._finite(state0))
     carry = (s0, acc0)
     positions = None
     if record_every:
@@ -536,7 +522,7 @@ def fly(engine: Engine, model: Any, backends: Sequence[Backend], world: Worlds, 
     if tail:
         carry, _ = jax.lax.scan(one_step, carry, None, length=tail, unroll=unroll)
     final, acc = carry
-    bad = acc["bad"] | ~_finite(engine.read_state(m, final.physics))
+    bad = acc["bad"] | ~sim._finite(engine.read_state(m, final.physics))
     outcome = dict(
         rms_position_error=jnp.sqrt(acc["sq"] / num_steps),
         max_position_error=acc["max"],
