@@ -257,8 +257,10 @@ def main(argv: list[str] | None = None) -> int:
                    help="rigid-fused: the rigid engine through quadjax.fused (sim.rollout(fused=True)); "
                         "rigid-kernel: through quadjax.kernels (one Pallas kernel; GPU only)")
     p.add_argument("--shard", action="store_true",
-                   help="split the worlds over every local device (on a CPU: run with XLA_FLAGS="
-                        "--xla_force_host_platform_device_count=<cores>)")
+                   help="split the worlds over every local device, as batch.rollout does (on a CPU "
+                        "with --cpu-devices, one device per core by default)")
+    p.add_argument("--cpu-devices", type=int, default=None,
+                   help="CPU devices to create (quadjax.use_cpu_cores; default with --shard: one per core)")
     p.add_argument("--scene", nargs="*", default=[], metavar="KEY=VALUE",
                    help="qj.Scene options for every quadjax case, e.g. contact=pairs solver=CG "
                         "solver_iterations=1")
@@ -281,6 +283,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--json", default=None)
     p.add_argument("--plot", default=None)
     args = p.parse_args(argv)
+    if args.cpu_devices is not None or args.shard:  # before JAX's first computation
+        qj.use_cpu_cores(args.cpu_devices)
 
     scene_options = {}
     for item in args.scene:

@@ -16,6 +16,7 @@ Modules, in pipeline order:
 * :mod:`quadjax.montecarlo`: sampled sweeps, per-world outcomes and summaries.
 * :mod:`quadjax.tune`: gradient-based gain tuning with optax (:func:`quadjax.tune.tune`).
 * :mod:`quadjax.compile_options`: :func:`fast_cpu_compile`, quicker XLA compiles for short CPU runs.
+* :mod:`quadjax.devices`: :func:`use_cpu_cores`, every CPU core as a JAX device (batches shard over them).
 
 ``import quadjax`` loads the simulation core only (jax, mujoco, MJX); :mod:`~quadjax.batch`,
 :mod:`~quadjax.montecarlo`, :mod:`~quadjax.minsnap` and :mod:`~quadjax.tune` (optax) load on
@@ -28,6 +29,7 @@ import importlib
 from quadjax import controllers, physics, rigid, rotations, scene, sim, state, trajectories, vehicle, wind
 from quadjax._pytree import astype
 from quadjax.compile_options import fast_cpu_compile
+from quadjax.devices import use_cpu_cores
 from quadjax.controllers import (
     Backend,
     ConstantRotorSpeeds,
@@ -76,6 +78,7 @@ __all__ = [
     "geometric_control", "get_engine", "hover_rotor_speeds", "load_csv", "load_statistics",
     "physics", "rollout", "rotations", "save_csv", "save_statistics", "scene", "sim", "state",
     "trajectories", "vehicle", "tune", "LossWeights", "TuneResult", "fast_cpu_compile",
+    "use_cpu_cores",
 ]
 
 # Loaded on first access (module __getattr__), so that ``import quadjax`` stays the core only.

@@ -148,3 +148,52 @@ def test_sharded_over_4_cpu_devices_equals_unsharded(tmp_path):
     assert proc.returncode == 0, proc.stderr[-3000:]
     result = json.loads(proc.stdout.strip().splitlines()[-1])
     np.testing.assert_allclose(result["sharded"], result["single"], rtol=1e-5)
+
+
+CORES_SCRIPT = textwrap.dedent("""
+    import json, sys
+    import quadjax as qj
+    count = qj.use_cpu_cores(2)          # before the first computation: JAX makes 2 CPU devices
+    import jax, numpy as np
+    from quadjax import batch, montecarlo as mc
+    engine = qj.RigidEngine(qj.Scene(ground=True))
+    model = engine.build(qj.IRIS)
+    traj = qj.load_csv(sys.argv[1])
+    backends = (qj.NonlinearController(trajectory=traj, model=qj.IRIS),)
+    worlds = mc.sample(jax.random.PRNGKey(1), 7, qj.IRIS, qj.State.create(np.asarray(traj.p[0])),
+                       mc.Sweep(mass=mc.Uniform(0.8, 1.2), position=mc.Normal(0.0, 0.2)))
+    kw = dict(record_states=False, record_statistics=False, fused=True)
+    _, sharded = batch.rollout(engine, model, backends, worlds, 200, **kw)
+    _, single = batch.rollout(engine, model, backends, worlds, 200, shard=False, **kw)
+    errors = {}
+    for bad in (3, 0):
+        try:
+            qj.use_cpu_cores(bad)
+        except (RuntimeError, ValueError) as exc:
+            errors[bad] = f"{type(exc).__name__}: {exc}"
+    print(json.dumps({"count": count, "devices": len(jax.devices()), "again": qj.use_cpu_cores(),
+                      "placed": len(sharded.outcome.rms_position_error.sharding.device_set),
+                      "sharded": np.asarray(sharded.outcome.rms_position_error).tolist(),
+                      "single": np.asarray(single.outcome.rms_position_error).tolist(), "errors": errors}))
+""")
+
+
+def test_use_cpu_cores_makes_devices_that_batches_shard_over(tmp_path):
+    script = tmp_path / "cores.py"
+    script.write_text(CORES_SCRIPT)
+    env = {k: v for k, v in os.environ.items() if k != "XLA_FLAGS"}
+    env["JAX_PLATFORMS"] = "cpu"
+    args = [sys.executable, str(script), str(PROJECT_DIR / "trajectories" / "ellipse.csv")]
+    proc = subprocess.run(args, capture_output=True, text=True, env=env, timeout=600)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    r = json.loads(proc.stdout.strip().splitlines()[-1])
+    assert r["count"] == r["devices"] == r["again"] == r["placed"] == 2
+    np.testing.assert_allclose(r["sharded"], r["single"], rtol=1e-5)  # 7 worlds: one padded
+    assert r["errors"]["3"].startswith("RuntimeError") and "before the first JAX computation" in r["errors"]["3"]
+    assert r["errors"]["0"].startswith("ValueError") and "positive" in r["errors"]["0"]
+    # the user's XLA_FLAGS device count wins over the call's
+    env["XLA_FLAGS"] = "--xla_force_host_platform_device_count=3"
+    proc = subprocess.run([sys.executable, "-c", "import quadjax as qj, jax; print(qj.use_cpu_cores(2), "
+                           "len(jax.devices()))"], capture_output=True, text=True, env=env, timeout=300)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    assert proc.stdout.split()[-2:] == ["3", "3"]

@@ -1,0 +1,68 @@
+"""Every CPU core as a JAX device, so that batched rollouts use the whole processor.
+
+XLA's CPU backend gives a process one device. A vmapped closed loop over a few thousand worlds
+is a long chain of small elementwise kernels, and one device runs them on about one core: on the
+project's 2-core CPU the fused rigid loop flew 4,096 worlds at 1.2e7 steps/s on one device and at
+3.0e7 on two (``benchmarks/throughput.py --shard``; the split also keeps each device's working
+set in its core's cache, hence more than 2x). :func:`quadjax.batch.rollout` already splits a
+batch over every device in ``jax.devices()`` (``shard=True``, the default), so making each core a
+device is all it takes, with no change to the rollout call.
+
+JAX fixes its device count when it creates its backends, at the first computation (not at
+``import jax`` or ``import quadjax``). :func:`use_cpu_cores` is therefore an explicit,
+process-wide opt-in that a script calls first thing; it never runs on import. It sets JAX's own
+``jax_num_cpu_devices`` option (the same as ``XLA_FLAGS=--xla_force_host_platform_device_count=N``).
+Plain JAX code keeps running on the first device; only code that shards over ``jax.devices()``
+(quadjax's batches) spreads.
+"""
+
+from __future__ import annotations
+
+import os
+import re
+
+_FLAG = "--xla_force_host_platform_device_count"
+
+
+def available_cores() -> int:
+    """The CPU cores this process may run on (its affinity mask, else ``os.cpu_count()``)."""
+    try:
+        return len(os.sched_getaffinity(0))
+    except (AttributeError, OSError):  # pragma: no cover - not Linux
+        return os.cpu_count() or 1
+
+
+def _flag_count() -> int | None:
+    m = re.search(_FLAG + r"=(\d+)", os.environ.get("XLA_FLAGS", ""))
+    return int(m.group(1)) if m else None
+
+
+def use_cpu_cores(n: int | None = None) -> int:
+    """Give JAX ``n`` CPU devices (default: one per available core); returns the count in effect.
+
+    Call it before JAX's first computation. If ``XLA_FLAGS`` already sets
+    ``--xla_force_host_platform_device_count``, that setting wins and its count is returned. Called
+    again after the backends exist it returns the current count when it equals ``n`` (or ``n`` is
+    None), and raises ``RuntimeError`` otherwise (JAX cannot change it any more).
+    """
+    if n is not None:
+        if isinstance(n, bool) or not isinstance(n, int) or n < 1:
+            raise ValueError(f"use_cpu_cores needs a positive whole number of devices, got {n!r}")
+    import jax
+    from jax._src import xla_bridge
+
+    flagged = _flag_count()
+    if flagged is not None:
+        return flagged
+    want = n if n is not None else available_cores()
+    if getattr(xla_bridge, "_backends", {}):  # the count is fixed now
+        have = len(jax.devices("cpu"))
+        if n is None or have == want:
+            return have
+        raise RuntimeError(
+            f"use_cpu_cores({n}): JAX's backends already exist with {have} CPU device(s), and the count "
+            "can only be set before the first JAX computation; call quadjax.use_cpu_cores() first thing "
+            f"in the script, or start Python with XLA_FLAGS={_FLAG}={n}"
+        )
+    jax.config.update("jax_num_cpu_devices", want)
+    return want
