@@ -60,6 +60,8 @@ def main(argv=None) -> dict:
     parser.add_argument("--out", default="results/monte_carlo.npz")
     parser.add_argument("--plot", default="results/monte_carlo.png")
     parser.add_argument("--no-progress", action="store_true")
+    parser.add_argument("--cpu-devices", type=int, default=None,
+                        help="CPU devices to split the worlds over (default: one per core; 1: JAX's default)")
     args = parser.parse_args(argv)
     if args.worlds < 1:
         parser.error(f"--worlds must be positive; got {args.worlds}")
@@ -71,6 +73,7 @@ def main(argv=None) -> dict:
     import quadjax as qj
     from quadjax import montecarlo as mc
 
+    qj.use_cpu_cores(args.cpu_devices)  # before the first computation: each core a device to shard over
     t0 = time.perf_counter()
     trajectory = qj.load_csv(args.trajectory)
     duration = float(trajectory.duration) if args.duration is None else args.duration
@@ -93,7 +96,8 @@ def main(argv=None) -> dict:
     steps = args.worlds * num_steps
 
     print(f"\n{args.worlds} worlds x {num_steps} steps ({duration:.2f} s at {1 / args.dt:.0f} Hz), "
-          f"engine {args.engine}, ground {scene.ground}, chunk {chunk}, {jax.devices()[0].platform}")
+          f"engine {args.engine}, ground {scene.ground}, chunk {chunk}, "
+          f"{len(jax.devices())} {jax.devices()[0].platform} device(s)")
     print(mc.format_summary(result.summary))
     print(f"\nwall time {wall:.1f} s (sampling + compile + flight; imports {t0 - t_import:.1f} s more), "
           f"{steps / wall:.3g} steps/s")
