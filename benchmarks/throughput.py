@@ -9,8 +9,8 @@ Every step of every world runs physics + the geometric controller (NonlinearCont
 project's relay trajectory) + the allocation, exactly what ``quadjax.batch.rollout`` does; a
 "step" is one physics step of one world, so steps/s = worlds * steps / wall time of a warm call
 (best of ``--repeats``; compile time is reported apart). ``grad`` times ``value_and_grad`` of the
-mean RMS position error with respect to every world's gains (``jax.checkpoint`` on the step) and
-counts the forward steps.
+mean RMS position error with respect to every world's gains (the step rematerialised:
+``--checkpoint``, default ``auto`` as in ``quadjax.gradients``) and counts the forward steps.
 
 crazyflow (``pip install .[bench]``) runs in the same process, at the same batch: its default
 ``Sim`` (Mellinger state control at 100 Hz, physics at 500 Hz, no contacts) stepping a hover
@@ -123,7 +123,7 @@ def _worlds(n: int, dtype) -> batch.Worlds:
 
 def quadjax_case(engine_name: str, ground: bool, mode: str, n: int, steps: int, repeats: int,
                  dt: float, unroll: int = 1, block: int = 32, num_warps: int = 1,
-                 shard: bool = False, scene_options: dict | None = None) -> dict:
+                 shard: bool = False, scene_options: dict | None = None, checkpoint="auto") -> dict:
     scene = qj.Scene(ground=ground, **(scene_options or {}))
     fused = engine_name.endswith("-fused")  # quadjax.fused: the closed loop as one scalar step
     kernel = engine_name.endswith("-kernel")  # quadjax.kernels: all steps in one Pallas kernel
@@ -144,7 +144,7 @@ def quadjax_case(engine_name: str, ground: bool, mode: str, n: int, steps: int, 
         def one(world, g):
             m, s0 = batch.init_world(engine, model, backends, world.replace(gains=g))
             _, r = sim.rollout(engine, m, backends, s0, steps, record_states=False,
-                               record_statistics=False, checkpoint=(mode == "grad"),
+                               record_statistics=False, checkpoint=checkpoint if mode == "grad" else False,
                                unroll=unroll, fused=fused)
             return r.outcome
         return jax.vmap(one)(worlds, gains)
@@ -173,6 +173,7 @@ def quadjax_case(engine_name: str, ground: bool, mode: str, n: int, steps: int, 
     return dict(peer="quadjax", engine=engine_name, ground=ground, mode=mode, batch=n, steps=steps,
                 compile_s=round(compile_s, 3), best_s=best, steps_per_s=n * steps / best,
                 kernels_per_step=kernels, finite=finite, unroll=unroll,
+                **(dict(checkpoint=checkpoint) if mode == "grad" else {}),
                 devices=len(jax.devices()) if shard else 1,
                 **(dict(block=block, num_warps=num_warps) if kernel else {}),
                 memory_mb=None if memory_mb is None else round(memory_mb, 1))
@@ -277,6 +278,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--crazyflow-steps", type=int, default=500)
     p.add_argument("--no-crazyflow", action="store_true")
     p.add_argument("--repeats", type=int, default=3)
+    p.add_argument("--checkpoint", default="auto", choices=["auto", "pinned", "True"],
+                   help="rematerialisation of the step for grad (sim.rollout's checkpoint; auto: pinned "
+                        "for the rigid engine on a CPU, jax.checkpoint elsewhere)")
     p.add_argument("--unroll", type=int, default=1, help="scan unroll of the rigid engine's loop")
     p.add_argument("--dt", type=float, default=1.0 / 250.0)
     p.add_argument("--device-label", default=None)
@@ -320,12 +324,18 @@ def main(argv: list[str] | None = None) -> int:
                 for mode in args.modes:
                     if mode == "grad" and n > args.grad_max_batch:
                         continue
+                    if (mode == "grad" and engine == "mjx" and args.shard and len(jax.devices()) > 1
+                            and jax.devices()[0].platform == "cpu"):
+                        print("mjx grad skipped with --shard on CPU devices: it hangs in jaxlib's LAPACK "
+                              "kernels (quadjax.devices docstring)", flush=True)
+                        continue
                     steps = _steps_for(engine, mode, n, args)
                     try:
                         rec = quadjax_case(engine, ground == "on", mode, n, steps, args.repeats, args.dt,
                                            unroll=args.unroll if engine.startswith("rigid") else 1,
                                            block=args.block, num_warps=args.num_warps,
-                                           shard=args.shard, scene_options=scene_options)
+                                           shard=args.shard, scene_options=scene_options,
+                                           checkpoint=True if args.checkpoint == "True" else args.checkpoint)
                     except Exception as exc:
                         print(f"{engine} ground={ground} {mode} batch {n} failed: "
                               f"{type(exc).__name__}: {str(exc)[:300]}", flush=True)

@@ -14,6 +14,15 @@ process-wide opt-in that a script calls first thing; it never runs on import. It
 ``jax_num_cpu_devices`` option (the same as ``XLA_FLAGS=--xla_force_host_platform_device_count=N``).
 Plain JAX code keeps running on the first device; only code that shards over ``jax.devices()``
 (quadjax's batches) spreads.
+
+Known limitation (jaxlib 0.10, 2026-12-13): a *gradient* of the MJX engine sharded over several CPU
+devices hung at 4,096 worlds (256 worked): every XLA worker thread sat in jaxlib's LAPACK
+triangular-solve kernel (MJX's mass-matrix solves), each waiting for batch work queued on the
+same exhausted thread pool (``--xla_cpu_multi_thread_eigen=false`` did not help). Forward
+rollouts (what :func:`quadjax.batch.rollout` and the Monte Carlo runner do), the rigid engine's
+gradients and everything on one device were not affected. ``quadjax.tune`` and
+``quadjax.gradients`` differentiate on one device and are safe; do not shard an MJX gradient over
+CPU devices yourself.
 """
 
 from __future__ import annotations
