@@ -17,7 +17,10 @@ own PRNG key). :func:`rollout` vmaps :func:`quadjax.sim.rollout` over it.
   ``jax.devices()`` along the batch axis (a 1-D ``Mesh`` named ``"batch"``); worlds never talk to
   each other, so XLA partitions the computation without communication. With
   ``jax.distributed.initialize()`` called first, ``jax.devices()`` spans every host and the same
-  code shards over all of them; results are gathered to every process.
+  code shards over all of them; results are gathered to every process (tested with two local
+  CPU processes over gloo: ``jax.config.update("jax_cpu_collectives_implementation", "gloo")``
+  before ``jax.distributed.initialize``). On one CPU, :func:`quadjax.use_cpu_cores` makes each
+  core a device.
 """
 
 from __future__ import annotations

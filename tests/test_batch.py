@@ -197,3 +197,53 @@ def test_use_cpu_cores_makes_devices_that_batches_shard_over(tmp_path):
                            "len(jax.devices()))"], capture_output=True, text=True, env=env, timeout=300)
     assert proc.returncode == 0, proc.stderr[-3000:]
     assert proc.stdout.split()[-2:] == ["3", "3"]
+
+
+HOSTS_SCRIPT = textwrap.dedent("""
+    import json, sys
+    import jax
+    process, port = int(sys.argv[1]), sys.argv[2]
+    jax.config.update("jax_cpu_collectives_implementation", "gloo")
+    jax.distributed.initialize(f"localhost:{port}", num_processes=2, process_id=process)
+    import numpy as np
+    import quadjax as qj
+    from quadjax import batch, montecarlo as mc
+    engine = qj.RigidEngine(qj.Scene(ground=True))
+    model = engine.build(qj.IRIS)
+    traj = qj.load_csv(sys.argv[3])
+    backends = (qj.NonlinearController(trajectory=traj, model=qj.IRIS),)
+    worlds = mc.sample(jax.random.PRNGKey(1), 7, qj.IRIS, qj.State.create(np.asarray(traj.p[0])),
+                       mc.Sweep(mass=mc.Uniform(0.8, 1.2), position=mc.Normal(0.0, 0.2)))
+    _, r = batch.rollout(engine, model, backends, worlds, 200, record_states=False, record_statistics=False)
+    print(json.dumps({"processes": jax.process_count(), "devices": len(jax.devices()),
+                      "rms": np.asarray(r.outcome.rms_position_error).tolist()}))
+""")
+
+
+def test_two_processes_under_jax_distributed_equal_one(tmp_path):
+    """The same rollout call over two hosts (two local processes, one CPU device each, gloo)."""
+    import socket
+
+    script = tmp_path / "hosts.py"
+    script.write_text(HOSTS_SCRIPT)
+    with socket.socket() as s:
+        s.bind(("localhost", 0))
+        port = str(s.getsockname()[1])
+    env = {k: v for k, v in os.environ.items() if k != "XLA_FLAGS"}
+    env["JAX_PLATFORMS"] = "cpu"
+    traj_path = str(PROJECT_DIR / "trajectories" / "ellipse.csv")
+    procs = [subprocess.Popen([sys.executable, str(script), str(i), port, traj_path], stdout=subprocess.PIPE,
+                              stderr=subprocess.PIPE, text=True, env=env) for i in range(2)]
+    outs = [p.communicate(timeout=600) for p in procs]
+    for p, (out, err) in zip(procs, outs):
+        assert p.returncode == 0, err[-3000:]
+    results = [json.loads(out.strip().splitlines()[-1]) for out, _ in outs]
+    traj = qj.load_csv(traj_path)
+    engine = qj.RigidEngine(qj.Scene(ground=True))
+    worlds = mc.sample(jax.random.PRNGKey(1), 7, qj.IRIS, qj.State.create(np.asarray(traj.p[0])),
+                       mc.Sweep(mass=mc.Uniform(0.8, 1.2), position=mc.Normal(0.0, 0.2)))
+    _, ref = batch.rollout(engine, engine.build(qj.IRIS), (qj.NonlinearController(trajectory=traj, model=qj.IRIS),),
+                           worlds, 200, shard=False, record_states=False, record_statistics=False)
+    for r in results:
+        assert r["processes"] == 2 and r["devices"] == 2
+        np.testing.assert_allclose(r["rms"], np.asarray(ref.outcome.rms_position_error), rtol=1e-5)
