@@ -206,10 +206,8 @@ def test_while_loop_refuses_reverse_mode_and_scan_does_not():
         jax.jit(jax.grad(lambda s: z_after(eng, s))).lower(1.0)  # traces: no error
 
 
-def test_auto_solver_loop_has_while_values_and_scan_gradients_under_vmap():
-    """``auto`` = MJX's while loop for values, the scan solver's VJP for gradients, batched too."""
+def _solver_loop_losses(steps):
     cmd = 0.7 * jnp.asarray(qj.hover_rotor_speeds(qj.IRIS))
-    scales = jnp.array([0.9, 1.0, 1.5])  # resting, resting, taking off
 
     def make(loop):
         engine = qj.MjxEngine(qj.Scene(), solver_loop=loop)
@@ -217,12 +215,31 @@ def test_auto_solver_loop_has_while_values_and_scan_gradients_under_vmap():
 
         def f(scale):
             ps = engine.init(model, qj.State.create((0.0, 0.0, LANDING - REST_DEPTH)))
-            for _ in range(2):  # two contact steps: the second starts from a solved contact (CI time)
+            for _ in range(steps):
                 ps = engine.step(model, ps, scale * cmd)
             return 100.0 * ps.data.qpos[2] + ps.data.qvel[0]
         return f
 
-    auto, scan, plain = make("auto"), make("scan"), make("while")
+    return make("auto"), make("scan"), make("while")
+
+
+def test_auto_solver_loop_differentiates_like_the_scan_under_vmap():
+    """CI-sized: one contact step of three worlds; ``auto``'s values are MJX's while loop's and
+    its gradients the scan solver's."""
+    auto, scan, plain = _solver_loop_losses(1)
+    scales = jnp.array([0.9, 1.0, 1.5])  # resting, resting, taking off
+    np.testing.assert_allclose(jax.jit(jax.vmap(auto))(scales), jax.jit(jax.vmap(plain))(scales), rtol=1e-6)
+    g_auto = jax.jit(jax.vmap(jax.grad(auto)))(scales)
+    np.testing.assert_allclose(g_auto, jax.jit(jax.vmap(jax.grad(scan)))(scales), rtol=1e-5, atol=1e-9)
+    assert np.all(np.isfinite(g_auto)) and float(g_auto[2]) > 0
+
+
+@pytest.mark.slow
+def test_auto_solver_loop_has_while_values_and_scan_gradients_under_vmap():
+    """``auto`` = MJX's while loop for values, the scan solver's VJP for gradients, batched too
+    (two contact steps: the second starts from a solved contact)."""
+    scales = jnp.array([0.9, 1.0, 1.5])  # resting, resting, taking off
+    auto, scan, plain = _solver_loop_losses(2)
     np.testing.assert_allclose(jax.jit(jax.vmap(auto))(scales), jax.jit(jax.vmap(plain))(scales), rtol=1e-6)
     g_auto = jax.jit(jax.vmap(jax.grad(auto)))(scales)
     np.testing.assert_allclose(g_auto, jax.jit(jax.vmap(jax.grad(scan)))(scales), rtol=1e-5, atol=1e-9)

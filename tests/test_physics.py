@@ -106,8 +106,9 @@ def test_rotor_lag_first_order():
     ps = engine.init(model, qj.State.create((0, 0, 5.0)))
     cmd = jnp.full(4, 800.0)
     speeds = []
+    step = jax.jit(engine.step)  # one compilation, not an op-by-op MJX step 25 times
     for _ in range(25):
-        ps = engine.step(model, ps, cmd)
+        ps = step(model, ps, cmd)
         speeds.append(np.asarray(ps.rotor_speed))
     k = np.arange(1, 26)
     np.testing.assert_allclose(np.array(speeds)[:, 0], 800.0 * (1 - np.exp(-k * DT / 0.05)), rtol=1e-5)

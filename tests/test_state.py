@@ -83,8 +83,9 @@ def test_angular_velocity_is_body_frame():
         q0 = Rotation.from_euler("y", 90, degrees=True)  # body z points along world +x
         s = qj.State.create((0, 0, 5.0), q0.as_quat(), angular_velocity=(0.0, 0.0, 1.0), dtype=jnp.float64)
         ps = engine.init(model, s)
+        step = jax.jit(engine.step)  # one compilation, not an op-by-op MJX step 25 times
         for _ in range(25):
-            ps = engine.step(model, ps, jnp.zeros(4))
+            ps = step(model, ps, jnp.zeros(4))
         got = Rotation.from_quat(np.asarray(engine.read_state(model, ps).attitude))
         expect = Rotation.from_rotvec([25 * (1 / 250.0), 0, 0]) * q0  # rotation about world x
         assert (got.inv() * expect).magnitude() < 1e-9
