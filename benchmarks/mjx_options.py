@@ -141,6 +141,8 @@ def main() -> None:
         cfg("iter_2_2", "solver iterations 2, ls 2", solver_iterations=2, ls_iterations=2),
         cfg("iter_100_50", "solver iterations 100, ls 50 (MuJoCo's)", solver_iterations=100, ls_iterations=50),
         cfg("cg", "CG solver (4/4)", solver="CG"),
+        cfg("cg_1_1", "CG solver, iterations 1, ls 1, engine default solver loop", solver="CG",
+            solver_iterations=1, ls_iterations=1, solver_loop="auto"),
         cfg("implicitfast", "integrator implicitfast", integrator="implicitfast"),
         cfg("rk4", "integrator RK4", integrator="RK4"),
         cfg("while_loop", "MJX's own while-loop solver (forward only, no grad through contacts)",
