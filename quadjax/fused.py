@@ -31,6 +31,7 @@ from typing import Any, Sequence
 import jax
 import jax.numpy as jnp
 
+from quadjax import remat
 from quadjax.vehicle import clip
 
 Array = jax.Array
@@ -380,11 +381,7 @@ def rollout(engine: Any, model: Any, backends: Sequence[Any], sim_state: Any, nu
     def body(c, _):
         return _step(c, consts, lookup, ground), None
 
-    from quadjax import remat
-
-    if checkpoint == "auto":
-        checkpoint = "pinned" if jax.default_backend() == "cpu" else True
-    body = remat.wrap(body, checkpoint)
+    body = remat.wrap(body, remat.resolve(checkpoint, engine))
     if unroll < 1:
         raise ValueError(f"unroll must be a positive number of steps; got {unroll}")
     c, _ = jax.lax.scan(body, carry, None, length=int(num_steps), unroll=int(unroll))

@@ -41,14 +41,27 @@ except ImportError:  # pragma: no cover - older jax
 MODES = (False, True, "pinned")
 
 #: Default operation count of a chain below which a shared intermediate is left to XLA to
-#: recompute (measured on the fused loop, 1,024 worlds: 10 is near the best; 1 and 4 make too many
-#: small kernels, 24 leaves too much duplication).
+#: recompute (measured best on the fused loop at 64 and 1,024 worlds on the CPU).
 THRESHOLD = 4
 
 # primitives that cost nothing after compilation (layout, dtype, shape) or inline (calls)
 _FREE = frozenset({"broadcast_in_dim", "convert_element_type", "reshape", "squeeze", "expand_dims",
                    "copy", "copy_p"})
 _CALLS = frozenset({"jit", "pjit", "closed_call", "core_call"})
+
+
+def resolve(checkpoint: Any, engine: Any, otherwise: bool = True) -> bool | str:
+    """``checkpoint`` with ``"auto"`` resolved: ``"pinned"`` for the rigid engine when JAX's
+    default backend is the CPU (measured 2.5-3x less gradient time there, ``docs/gradients.md``),
+    ``otherwise`` elsewhere (MJX: pinning measured no gain; GPUs: not measured). Any other value
+    must be one of :data:`MODES`."""
+    if checkpoint == "auto":
+        from quadjax.rigid import RigidEngine  # lazy: quadjax.rigid imports modules that import this one
+
+        return "pinned" if isinstance(engine, RigidEngine) and jax.default_backend() == "cpu" else otherwise
+    if checkpoint not in MODES:
+        raise ValueError(f"checkpoint must be False, True, 'pinned' or 'auto'; got {checkpoint!r}")
+    return checkpoint
 
 
 def wrap(body: Callable, checkpoint: Any, threshold: int = THRESHOLD) -> Callable:

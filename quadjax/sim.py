@@ -157,16 +157,9 @@ def _first_statistics(ctrl: tuple) -> StepStatistics | None:
 
 
 def _checkpoint_mode(engine: Engine, checkpoint: bool | str) -> bool | str:
-    """``checkpoint`` of :func:`rollout` with ``"auto"`` resolved: ``"pinned"`` for the rigid
-    engine on the CPU (measured 2.5-3x less gradient time, ``docs/gradients.md``),
-    ``jax.checkpoint`` elsewhere (MJX: measured no gain; GPUs: not measured yet)."""
-    if checkpoint == "auto":
-        from quadjax.rigid import RigidEngine
-
-        return "pinned" if isinstance(engine, RigidEngine) and jax.default_backend() == "cpu" else True
-    if checkpoint not in remat.MODES:
-        raise ValueError(f"checkpoint must be False, True, 'pinned' or 'auto'; got {checkpoint!r}")
-    return checkpoint
+    """``checkpoint`` of :func:`rollout` with ``"auto"`` resolved (:func:`quadjax.remat.resolve`:
+    ``"pinned"`` for the rigid engine on the CPU, ``jax.checkpoint`` elsewhere)."""
+    return remat.resolve(checkpoint, engine)
 
 
 def rollout(

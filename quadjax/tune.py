@@ -67,7 +67,7 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
-from quadjax import batch, sim, trajectories as traj_mod
+from quadjax import batch, remat, sim, trajectories as traj_mod
 from quadjax._pytree import pytree_dataclass, static_field
 from quadjax.batch import Worlds
 from quadjax.controllers import DEFAULT_GAINS, Gains, NonlinearController
@@ -538,13 +538,7 @@ class TuneResult:
 def _checkpoint(engine: Any, checkpoint: bool | str) -> bool | str:
     """``tune``'s ``checkpoint`` resolved: ``"auto"`` is ``"pinned"`` for the rigid engine on the
     CPU (measured 2.9x faster than none there, module docstring), ``False`` otherwise."""
-    from quadjax.rigid import RigidEngine
-
-    if checkpoint == "auto":
-        return "pinned" if isinstance(engine, RigidEngine) and jax.default_backend() == "cpu" else False
-    if checkpoint not in (False, True, "pinned"):
-        raise ValueError(f"checkpoint must be 'auto', False, True or 'pinned'; got {checkpoint!r}")
-    return checkpoint
+    return remat.resolve(checkpoint, engine, otherwise=False)
 
 
 def _setup(engine, scene, vehicle, dt):

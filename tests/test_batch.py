@@ -150,18 +150,26 @@ def test_sharded_over_4_cpu_devices_equals_unsharded(tmp_path):
     np.testing.assert_allclose(result["sharded"], result["single"], rtol=1e-5)
 
 
+# The rigid-engine batch that the two device tests below fly (7 worlds: a split over two devices
+# pads one); their subprocess scripts run it, and the second test's reference runs it here.
+SEVEN_WORLDS = textwrap.dedent("""
+    import jax, numpy as np
+    import quadjax as qj
+    from quadjax import batch, montecarlo as mc
+    engine = qj.RigidEngine(qj.Scene(ground=True))
+    model = engine.build(qj.IRIS)
+    traj = qj.load_csv(TRAJECTORY)
+    backends = (qj.NonlinearController(trajectory=traj, model=qj.IRIS),)
+    worlds = mc.sample(jax.random.PRNGKey(1), 7, qj.IRIS, qj.State.create(np.asarray(traj.p[0])),
+                       mc.Sweep(mass=mc.Uniform(0.8, 1.2), position=mc.Normal(0.0, 0.2)))
+""")
+
 CORES_SCRIPT = textwrap.dedent("""
     import json, sys
     import quadjax as qj
     count = qj.use_cpu_cores(2)          # before the first computation: JAX makes 2 CPU devices
-    import jax, numpy as np
-    from quadjax import batch, montecarlo as mc
-    engine = qj.RigidEngine(qj.Scene(ground=True))
-    model = engine.build(qj.IRIS)
-    traj = qj.load_csv(sys.argv[1])
-    backends = (qj.NonlinearController(trajectory=traj, model=qj.IRIS),)
-    worlds = mc.sample(jax.random.PRNGKey(1), 7, qj.IRIS, qj.State.create(np.asarray(traj.p[0])),
-                       mc.Sweep(mass=mc.Uniform(0.8, 1.2), position=mc.Normal(0.0, 0.2)))
+    TRAJECTORY = sys.argv[1]
+""") + SEVEN_WORLDS + textwrap.dedent("""
     kw = dict(record_states=False, record_statistics=False, fused=True)
     _, sharded = batch.rollout(engine, model, backends, worlds, 200, **kw)
     _, single = batch.rollout(engine, model, backends, worlds, 200, shard=False, **kw)
@@ -205,15 +213,8 @@ HOSTS_SCRIPT = textwrap.dedent("""
     process, port = int(sys.argv[1]), sys.argv[2]
     jax.config.update("jax_cpu_collectives_implementation", "gloo")
     jax.distributed.initialize(f"localhost:{port}", num_processes=2, process_id=process)
-    import numpy as np
-    import quadjax as qj
-    from quadjax import batch, montecarlo as mc
-    engine = qj.RigidEngine(qj.Scene(ground=True))
-    model = engine.build(qj.IRIS)
-    traj = qj.load_csv(sys.argv[3])
-    backends = (qj.NonlinearController(trajectory=traj, model=qj.IRIS),)
-    worlds = mc.sample(jax.random.PRNGKey(1), 7, qj.IRIS, qj.State.create(np.asarray(traj.p[0])),
-                       mc.Sweep(mass=mc.Uniform(0.8, 1.2), position=mc.Normal(0.0, 0.2)))
+    TRAJECTORY = sys.argv[3]
+""") + SEVEN_WORLDS + textwrap.dedent("""
     _, r = batch.rollout(engine, model, backends, worlds, 200, record_states=False, record_statistics=False)
     print(json.dumps({"processes": jax.process_count(), "devices": len(jax.devices()),
                       "rms": np.asarray(r.outcome.rms_position_error).tolist()}))
@@ -238,12 +239,10 @@ def test_two_processes_under_jax_distributed_equal_one(tmp_path):
     for p, (out, err) in zip(procs, outs):
         assert p.returncode == 0, err[-3000:]
     results = [json.loads(out.strip().splitlines()[-1]) for out, _ in outs]
-    traj = qj.load_csv(traj_path)
-    engine = qj.RigidEngine(qj.Scene(ground=True))
-    worlds = mc.sample(jax.random.PRNGKey(1), 7, qj.IRIS, qj.State.create(np.asarray(traj.p[0])),
-                       mc.Sweep(mass=mc.Uniform(0.8, 1.2), position=mc.Normal(0.0, 0.2)))
-    _, ref = batch.rollout(engine, engine.build(qj.IRIS), (qj.NonlinearController(trajectory=traj, model=qj.IRIS),),
-                           worlds, 200, shard=False, record_states=False, record_statistics=False)
+    here = {"TRAJECTORY": traj_path}
+    exec(SEVEN_WORLDS, here)  # the same worlds, flown in this process on one device
+    _, ref = batch.rollout(here["engine"], here["model"], here["backends"], here["worlds"], 200, shard=False,
+                           record_states=False, record_statistics=False)
     for r in results:
         assert r["processes"] == 2 and r["devices"] == 2
         np.testing.assert_allclose(r["rms"], np.asarray(ref.outcome.rms_position_error), rtol=1e-5)
