@@ -127,7 +127,10 @@ def quadjax_case(engine_name: str, ground: bool, mode: str, n: int, steps: int, 
     scene = qj.Scene(ground=ground, **(scene_options or {}))
     fused = engine_name.endswith("-fused")  # quadjax.fused: the closed loop as one scalar step
     kernel = engine_name.endswith("-kernel")  # quadjax.kernels: all steps in one Pallas kernel
-    engine = qj.get_engine(engine_name.removesuffix("-fused").removesuffix("-kernel"), scene=scene)
+    if engine_name == "mjx-warp":  # MuJoCo Warp's kernels (forward only), contacts sized for n worlds
+        engine = qj.MjxEngine(scene=scene, impl="warp", max_worlds=n)
+    else:
+        engine = qj.get_engine(engine_name.removesuffix("-fused").removesuffix("-kernel"), scene=scene)
     model = engine.build(qj.IRIS, dt)
     backends = (qj.NonlinearController(trajectory=str(TRAJECTORY), Ki=0.5, Kr=2.0),)
     worlds = _worlds(n, jnp.float32)
@@ -210,7 +213,7 @@ def crazyflow_case(n: int, steps: int, repeats: int) -> dict:
 
 # ------------------------------------------------------------------------------------ main
 def _steps_for(engine: str, mode: str, n: int, args) -> int:
-    steps = args.steps if engine != "mjx" else args.mjx_steps
+    steps = args.steps if not engine.startswith("mjx") else args.mjx_steps
     if mode == "grad":
         steps = min(steps, args.grad_steps)
     return steps
@@ -254,9 +257,10 @@ def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--batches", type=int, nargs="+", default=[1, 16, 256, 4096, 16384])
     p.add_argument("--engines", nargs="+", default=["rigid-fused", "rigid", "mjx"],
-                   choices=["rigid-kernel", "rigid-fused", "rigid", "mjx"],
+                   choices=["rigid-kernel", "rigid-fused", "rigid", "mjx", "mjx-warp"],
                    help="rigid-fused: the rigid engine through quadjax.fused (sim.rollout(fused=True)); "
-                        "rigid-kernel: through quadjax.kernels (one Pallas kernel; GPU only)")
+                        "rigid-kernel: through quadjax.kernels (one Pallas kernel; GPU only); "
+                        "mjx-warp: MjxEngine(impl='warp'), MuJoCo Warp (forward only; needs warp-lang)")
     p.add_argument("--shard", action="store_true",
                    help="split the worlds over every local device, as batch.rollout does (on a CPU "
                         "with --cpu-devices, one device per core by default)")
@@ -318,12 +322,12 @@ def main(argv: list[str] | None = None) -> int:
                 print(f"crazyflow batch {n} failed: {type(exc).__name__}: {exc}", flush=True)
             print(table(records[-1:]).splitlines()[-1], flush=True)
         for engine in args.engines:
-            if engine == "mjx" and args.mjx_max_batch and n > args.mjx_max_batch:
+            if engine.startswith("mjx") and args.mjx_max_batch and n > args.mjx_max_batch:
                 continue
             for ground in args.grounds:
                 for mode in args.modes:
-                    if mode == "grad" and n > args.grad_max_batch:
-                        continue
+                    if mode == "grad" and (n > args.grad_max_batch or engine == "mjx-warp"):
+                        continue  # MuJoCo Warp has no reverse mode
                     if (mode == "grad" and engine == "mjx" and args.shard and len(jax.devices()) > 1
                             and jax.devices()[0].platform == "cpu"):
                         print("mjx grad skipped with --shard on CPU devices: it hangs in jaxlib's LAPACK "

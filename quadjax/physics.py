@@ -49,12 +49,25 @@ works, ``grad`` through contacts does not). ``solver_loop="auto"`` (the default)
 when the batch has converged and compiles faster), differentiating it in reverse mode runs the
 scan solver and its VJP; only ``jvp`` is unavailable there. Without constraint rows (no ground, no
 walls) all are ``mjx.step``. See ``docs/gradients.md``.
+
+MuJoCo Warp (``MjxEngine(impl="warp")``)
+----------------------------------------
+MJX 3.x bundles MuJoCo Warp, the same physics written as NVIDIA Warp kernels and called from JAX
+through XLA's FFI: one launch per pipeline stage for the whole batch, instead of the JAX pipeline's
+dozens of small fused kernels per step. It needs ``pip install quadjax[warp]`` (``warp-lang``) and
+is the fast forward path on a GPU (it runs on the CPU too, slowly). It has no JAX reverse mode:
+``jax.grad`` through it raises a :class:`TypeError` that says so; use ``impl="jax"`` for
+gradients. Warp allocates contacts for all worlds of a call at once (``naconmax``): with contacts,
+set ``max_worlds`` to at least the batch size of one call, or contacts beyond that are dropped
+(MuJoCo Warp prints an overflow warning). ``solver_loop`` must stay ``"auto"`` (it only chooses how
+the JAX solver is differentiated).
 """
 
 from __future__ import annotations
 
 import contextlib
 import dataclasses
+import functools
 import io
 from typing import Any, Protocol, Sequence
 
@@ -93,6 +106,9 @@ class Engine(Protocol):
 # ------------------------------------------------------------------ differentiable MJX step
 #: How :class:`MjxEngine` runs MJX's constraint solver loop (see the module docstring).
 SOLVER_LOOPS = ("auto", "scan", "while")
+
+#: MJX implementations :class:`MjxEngine` can run: MJX's JAX pipeline, or MuJoCo Warp.
+IMPLS = ("jax", "warp")
 
 
 def _mjx_internals():
@@ -263,6 +279,79 @@ def mjx_step(m: mjx.Model, d: mjx.Data, solver_loop: str = "auto") -> mjx.Data:
     return _step_scan(m, d)
 
 
+@jax.custom_vjp
+def warp_step(m: mjx.Model, d: mjx.Data) -> mjx.Data:
+    """``mjx.step`` on MuJoCo Warp (``impl="warp"``), whose reverse mode raises a clear error.
+
+    Warp's kernels have no JAX differentiation rules: without this wrapper ``jax.grad`` would fail
+    deep inside the FFI call's transpose.
+    """
+    return mjx.step(m, d)
+
+
+def _warp_step_fwd(m, d):
+    return mjx.step(m, d), None
+
+
+def _warp_step_bwd(_, cotangent):
+    raise TypeError(
+        "MjxEngine(impl='warp') cannot be differentiated: MuJoCo Warp's kernels have no JAX reverse "
+        "mode. Use MjxEngine(impl='jax') (the default) or engine='rigid' for gradients."
+    )
+
+
+warp_step.defvjp(_warp_step_fwd, _warp_step_bwd)
+
+
+def _warp_installed() -> bool:
+    from mujoco.mjx import warp as mjx_warp  # noqa: PLC0415  (imported by mujoco.mjx already)
+
+    return bool(mjx_warp.WARP_INSTALLED)
+
+
+@functools.lru_cache(maxsize=16)
+def _warp_data_template(xml: str, num_vehicles: int, max_worlds: int) -> tuple:
+    """MuJoCo Warp's initial ``mjx.Data`` for one world, as numpy leaves plus the tree structure.
+
+    Buffers: contacts for all ``max_worlds`` worlds at once (8 a vehicle where anything collides:
+    a box on a plane makes 4, two boxes up to 8), constraint rows per world (4 a contact, pyramidal
+    cone). Kept on the host: :meth:`MjxEngine.init` rebuilds each leaf in the traced program (large
+    constant buffers such as the contact arrays as ``jnp.full``), so the all-worlds contact buffer
+    is not baked into the compiled program as a literal.
+    """
+    mj_model = mujoco.MjModel.from_xml_string(xml)
+    collides = bool(np.any(mj_model.geom_contype) and np.any(mj_model.geom_conaffinity))
+    per_world = 8 * num_vehicles if collides else 0
+    naconmax, njmax = per_world * max_worlds, max(64, 4 * per_world)
+    # make_data may be reached inside a trace (init under jit / vmap): its values are constants
+    with contextlib.redirect_stdout(io.StringIO()), jax.ensure_compile_time_eval():
+        data = mjx.make_data(mj_model, impl="warp", naconmax=naconmax, njmax=njmax)
+    leaves, treedef = jax.tree_util.tree_flatten(data)
+    return tuple(np.asarray(x) for x in leaves), treedef
+
+
+def _quiet_line_search(m: mjx.Model) -> mjx.Model:
+    """Turn off MuJoCo Warp's per-step "line search iterations limit reached" print.
+
+    The scene's few line-search iterations are deliberate (MJX's JAX solver stops there silently);
+    Warp's other overflow warnings (contact and constraint buffers full) stay on.
+    """
+    from mujoco.mjx.third_party.mujoco_warp._src.types import OverflowType  # noqa: PLC0415
+
+    opt = m.opt._impl
+    quiet = int(opt.warn_overflow) & ~int(OverflowType.LS_ITERATIONS)
+    return m.replace(opt=m.opt.replace(_impl=opt.replace(warn_overflow=quiet)))
+
+
+def _materialise(leaf: np.ndarray, traced: bool) -> Array:
+    """One leaf of a host-side template as a device array (``jnp.full`` when it is constant)."""
+    if traced and leaf.size > 64:
+        first = leaf.reshape(-1)[0]
+        if np.all(leaf == first):
+            return jnp.full(leaf.shape, first, leaf.dtype)
+    return jnp.asarray(leaf) if traced else jax.device_put(leaf)
+
+
 def rotor_lag(vehicle: Vehicle, omega: Array, omega_ref: Array, dt: Array) -> Array:
     """Rotor speeds after ``dt`` of first-order lag towards the clipped command."""
     target = clip_rotor_speeds(vehicle, omega_ref)
@@ -333,10 +422,17 @@ class MjxEngine:
     for gradients being possible; ``"scan"`` always runs the scan solver (reverse and forward
     mode); ``"while"`` is plain ``mjx.step`` (forward-mode ``jvp`` only through contacts). See the
     module docstring.
+
+    ``impl``: ``"jax"`` (default) is MJX's JAX pipeline (differentiable); ``"warp"`` runs MuJoCo
+    Warp's kernels (``pip install quadjax[warp]``; forward only, the fast path on a GPU).
+    ``max_worlds`` (Warp only) is the largest number of worlds one call flies: Warp allocates the
+    contact buffer for all of them at once.
     """
 
     scene: Scene = Scene()
     solver_loop: str = "auto"
+    impl: str = "jax"
+    max_worlds: int = 65536
 
     def __post_init__(self):
         if self.solver_loop not in SOLVER_LOOPS:
@@ -344,6 +440,21 @@ class MjxEngine:
                 f"unknown solver_loop {self.solver_loop!r}; choose one of {SOLVER_LOOPS} "
                 "(\"auto\" and \"scan\" support reverse-mode gradients through contacts)"
             )
+        if self.impl not in IMPLS:
+            raise ValueError(f"unknown MJX impl {self.impl!r}; choose one of {IMPLS}")
+        if self.impl == "warp":
+            if self.solver_loop != "auto":
+                raise ValueError(
+                    f"solver_loop={self.solver_loop!r} applies to impl='jax' only: MuJoCo Warp runs its "
+                    "own solver and has no reverse mode"
+                )
+            if int(self.max_worlds) < 1:
+                raise ValueError(f"max_worlds must be a positive number of worlds, got {self.max_worlds}")
+            if not _warp_installed():
+                raise ImportError(
+                    "MjxEngine(impl='warp') needs NVIDIA Warp: pip install 'quadjax[warp]' "
+                    "(warp-lang, the version mujoco-mjx names)"
+                )
 
     # ------------------------------------------------------------------------------ build
     def build(self, vehicle: Vehicle | Sequence[Vehicle], dt: float = 1.0 / 250.0) -> MjxModel:
@@ -359,7 +470,13 @@ class MjxEngine:
         mj_model = mujoco.MjModel.from_xml_string(xml)
         names = vehicle_names(len(vehicles) if multi else None)
         ids = tuple(mujoco.mj_name2id(mj_model, mujoco.mjtObj.mjOBJ_BODY, n) for n in names)
-        return MjxModel(mjx_model=mjx.put_model(mj_model), vehicle=stacked, body_ids=ids, multi=multi, xml=xml)
+        if self.impl == "warp":
+            with contextlib.redirect_stdout(io.StringIO()):
+                mjx_model = _quiet_line_search(mjx.put_model(mj_model, impl="warp"))
+        else:
+            mjx_model = mjx.put_model(mj_model)
+        return MjxModel(mjx_model=mjx_model, vehicle=stacked, body_ids=ids, multi=multi, xml=xml)
+
 
     def with_vehicle(self, model: MjxModel, vehicle: Vehicle) -> MjxModel:
         """The same scene with other vehicle parameters of the same rotor count (traceable: vmap it).
@@ -396,9 +513,13 @@ class MjxEngine:
         in numpy (same float operations in the same dtype) instead of one small XLA compilation
         per ``jax.numpy`` call (11 of the compilations before the tutorial's first flight).
         """
-        data = mjx.make_data(model.mjx_model)
-        dtype = data.qpos.dtype
         traced = any(isinstance(x, jax.core.Tracer) for x in jax.tree_util.tree_leaves(state))
+        if self.impl == "warp":
+            leaves, treedef = _warp_data_template(model.xml, model.num_vehicles, int(self.max_worlds))
+            data = jax.tree_util.tree_unflatten(treedef, [_materialise(x, traced) for x in leaves])
+        else:
+            data = mjx.make_data(model.mjx_model)
+        dtype = data.qpos.dtype
         xp = jnp if traced else np
         states = state if model.multi else jax.tree_util.tree_map(lambda x: xp.asarray(x)[None], state)
         n = model.num_vehicles
@@ -442,7 +563,10 @@ class MjxEngine:
             [jnp.einsum("nij,nj->ni", R, force_b), jnp.einsum("nij,nj->ni", R, torque_b)], axis=-1)
         ids = np.asarray(model.body_ids)
         data = data.replace(xfrc_applied=data.xfrc_applied.at[ids].set(wrench.astype(data.xfrc_applied.dtype)))
-        data = mjx_step(model.mjx_model, data, self.solver_loop)
+        if self.impl == "warp":
+            data = warp_step(model.mjx_model, data)
+        else:
+            data = mjx_step(model.mjx_model, data, self.solver_loop)
         acc = (data.qvel.reshape(n, 6)[:, 0:3] - v_world) / dt
         squeeze = (lambda x: x) if model.multi else (lambda x: x[0])
         return MjxState(
