@@ -28,6 +28,10 @@ def main() -> None:
     import quadjax as qj
     from quadjax.plotting import plot_vehicles
 
+    # A short run on the CPU is mostly compile time: quick XLA CPU compiles for this process
+    # (before the first JAX computation; a no-op on accelerators, see docs/cold_start.md)
+    qj.fast_cpu_compile()
+
     out = Path(args.results_dir)
     trajectories = [HERE.parent / "trajectories" / "relay_90deg.csv",
                     HERE.parent / "trajectories" / "relay_90deg_mirrored.csv"]

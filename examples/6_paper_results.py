@@ -27,6 +27,10 @@ def main() -> None:
     import quadjax as qj
     from quadjax.plotting import plot_vehicles
 
+    # A short run on the CPU is mostly compile time: quick XLA CPU compiles for this process
+    # (before the first JAX computation; a no-op on accelerators, see docs/cold_start.md)
+    qj.fast_cpu_compile()
+
     out = Path(args.results_dir)
     dt = 1.0 / 500.0
     no_drag = qj.IRIS.replace(drag=np.zeros(3))

@@ -133,13 +133,14 @@ def _isolated(nodeid, slow=False):
     return True
 
 
-@pytest.mark.parametrize("start", ["flight", "takeoff"])
-def test_rigid_gradients_match_finite_differences(start):
-    if _isolated(f"tests/test_gradients.py::test_rigid_gradients_match_finite_differences[{start}]"):
+def test_rigid_gradients_match_finite_differences():
+    """In flight and through take-off, in one fresh interpreter: the two share the compilations."""
+    if _isolated("tests/test_gradients.py::test_rigid_gradients_match_finite_differences"):
         return
-    r64, r32 = _check("rigid", start)
-    _report(f"rigid/{start}", r64, r32)
-    _assert(r64, r32)
+    for start in ("flight", "takeoff"):
+        r64, r32 = _check("rigid", start)
+        _report(f"rigid/{start}", r64, r32)
+        _assert(r64, r32)
 
 
 @pytest.mark.slow
@@ -262,8 +263,8 @@ def test_mjx_gradient_of_steps_resting_on_the_ground_matches_finite_differences(
             q = jnp.stack([jnp.sin(roll / 2), 0.0, 0.0, jnp.cos(roll / 2)])
             ps = engine.init(model, qj.State.create((0.0, 0.0, LANDING - REST_DEPTH), dtype=jnp.float64)
                              .replace(attitude=q))
-            for _ in range(3):
-                ps = engine.step(model, ps, scale * cmd)
+            # a scan, not a Python loop: one step to compile instead of three
+            ps = jax.lax.fori_loop(0, 3, lambda _, p: engine.step(model, p, scale * cmd), ps)
             return 100.0 * ps.data.qpos[2] + ps.data.qvel[1] + ps.data.qvel[3]
 
         value_and_grad = jax.jit(jax.value_and_grad(f))

@@ -114,8 +114,9 @@ def _gradient_setup():
 def test_gradient_through_the_kernel_is_the_fused_loops():
     # gains, vehicle parameters and the trajectory table, through the custom_vjp
     loss, x0 = _gradient_setup()
-    g_kernel = jax.grad(lambda x: loss(x, True))(x0)
-    g_ref = jax.grad(lambda x: loss(x, False))(x0)
+    # jitted: op by op, the interpreter's eager dispatch doubled the test's time
+    g_kernel = jax.jit(jax.grad(lambda x: loss(x, True)))(x0)
+    g_ref = jax.jit(jax.grad(lambda x: loss(x, False)))(x0)
     np.testing.assert_allclose(np.array(g_kernel), np.array(g_ref), rtol=1e-6)
     assert np.all(np.abs(np.array(g_kernel)) > 1e-5)  # every gradient is there
 
