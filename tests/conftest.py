@@ -7,6 +7,14 @@ from pathlib import Path
 
 import pytest
 
+from quadjax import compile_options
+
+# The suite is compile-bound (hundreds of small XLA programs, each run for a moment): quick XLA CPU
+# compiles, the option short CPU scripts use (docs/cold_start.md), halve its time on the 2-core CI
+# machine (990 -> 515 s). Set before JAX's first computation; child interpreters inherit it
+# through XLA_FLAGS. QUADJAX_FAST_CPU_COMPILE=0 runs the suite on XLA's default CPU pipeline.
+compile_options.fast_cpu_compile()
+
 REFERENCE_DIR = Path(
     os.environ.get(
         "QUADJAX_REFERENCE_DIR",

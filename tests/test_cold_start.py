@@ -89,7 +89,7 @@ def test_fast_cpu_compile_is_explicit_and_guarded():
     assert proc.stdout.strip().splitlines()[-1] == "False"
     # an accelerator platform: not applied (the flags would also lower GPU code generation)
     proc = _python("import os, quadjax as qj\nprint(qj.compile_options.fast_cpu_compile_status())",
-                   env={"JAX_PLATFORMS": "cuda,cpu"})
+                   env={"JAX_PLATFORMS": "cuda,cpu", "XLA_FLAGS": ""})
     assert "accelerator" in proc.stdout
 
 
