@@ -52,15 +52,16 @@ walls) all are ``mjx.step``. See ``docs/gradients.md``.
 
 MuJoCo Warp (``MjxEngine(impl="warp")``)
 ----------------------------------------
-MJX 3.x bundles MuJoCo Warp, the same physics written as NVIDIA Warp kernels and called from JAX
-through XLA's FFI: one launch per pipeline stage for the whole batch, instead of the JAX pipeline's
-dozens of small fused kernels per step. It needs ``pip install quadjax[warp]`` (``warp-lang``) and
-is the fast forward path on a GPU (it runs on the CPU too, slowly). It has no JAX reverse mode:
-``jax.grad`` through it raises a :class:`TypeError` that says so; use ``impl="jax"`` for
-gradients. Warp allocates contacts for all worlds of a call at once (``naconmax``): with contacts,
-set ``max_worlds`` to at least the batch size of one call, or contacts beyond that are dropped
-(MuJoCo Warp prints an overflow warning). ``solver_loop`` must stay ``"auto"`` (it only chooses how
-the JAX solver is differentiated).
+MJX 3.x bundles MuJoCo Warp, the same physics written as NVIDIA Warp kernels (a thread per world,
+contact or constraint row) and called from JAX through XLA's FFI. It needs
+``pip install quadjax[warp]`` (``warp-lang``) and runs on a GPU (on the CPU too, slowly). It has
+no JAX reverse mode: ``jax.grad`` through it raises a :class:`TypeError` that says so; use
+``impl="jax"`` for gradients. Measured on an H100 (``docs/mjx_options.md``) it agrees with
+``impl="jax"`` to 2e-6 m but is not faster for this one-body model (8.1e7 against 1.2e8
+closed-loop steps/s at 1M worlds, 108 kernels per step against 75). Warp allocates contacts for
+all worlds of a call at once (``naconmax``): with contacts, set ``max_worlds`` to at least the
+batch size of one call, or contacts beyond that are dropped (MuJoCo Warp prints an overflow
+warning). ``solver_loop`` must stay ``"auto"`` (it only chooses how the JAX solver is differentiated).
 """
 
 from __future__ import annotations
@@ -330,16 +331,17 @@ def _warp_data_template(xml: str, num_vehicles: int, max_worlds: int) -> tuple:
     return tuple(np.asarray(x) for x in leaves), treedef
 
 
-def _quiet_line_search(m: mjx.Model) -> mjx.Model:
-    """Turn off MuJoCo Warp's per-step "line search iterations limit reached" print.
+def _quiet_iteration_limits(m: mjx.Model) -> mjx.Model:
+    """Turn off MuJoCo Warp's per-step "(line search) iterations limit reached" prints.
 
-    The scene's few line-search iterations are deliberate (MJX's JAX solver stops there silently);
-    Warp's other overflow warnings (contact and constraint buffers full) stay on.
+    The scene's few solver and line-search iterations are deliberate (MJX's JAX solver stops there
+    silently; ``docs/mjx_options.md`` has the rest checks): on an H100 run at 1M worlds these two
+    lines filled 16 MB of output. Warp's buffer overflow warnings (contacts, constraint rows) stay on.
     """
     from mujoco.mjx.third_party.mujoco_warp._src.types import OverflowType  # noqa: PLC0415
 
     opt = m.opt._impl
-    quiet = int(opt.warn_overflow) & ~int(OverflowType.LS_ITERATIONS)
+    quiet = int(opt.warn_overflow) & ~int(OverflowType.LS_ITERATIONS | OverflowType.ITERATIONS)
     return m.replace(opt=m.opt.replace(_impl=opt.replace(warn_overflow=quiet)))
 
 
@@ -472,7 +474,7 @@ class MjxEngine:
         ids = tuple(mujoco.mj_name2id(mj_model, mujoco.mjtObj.mjOBJ_BODY, n) for n in names)
         if self.impl == "warp":
             with contextlib.redirect_stdout(io.StringIO()):
-                mjx_model = _quiet_line_search(mjx.put_model(mj_model, impl="warp"))
+                mjx_model = _quiet_iteration_limits(mjx.put_model(mj_model, impl="warp"))
         else:
             mjx_model = mjx.put_model(mj_model)
         return MjxModel(mjx_model=mjx_model, vehicle=stacked, body_ids=ids, multi=multi, xml=xml)

@@ -42,7 +42,7 @@ def test_warp_closed_loop_matches_jax_pipeline(ground):
 
 
 @needs_warp
-def test_warp_vehicle_rests_on_and_drops_to_the_ground():
+def test_warp_vehicle_rests_on_and_drops_to_the_ground(capfd):
     engine = qj.MjxEngine(scene=qj.Scene(ground=True), impl="warp", max_worlds=3)
     model = engine.build(qj.IRIS, 1 / 250)
 
@@ -57,6 +57,9 @@ def test_warp_vehicle_rests_on_and_drops_to_the_ground():
         return st.position[2], st.linear_velocity[2]
 
     z, vz = jax.jit(jax.vmap(one))(jnp.array([0.0, 0.5, 1.0]))
+    jax.block_until_ready(z)
+    # Warp's per-step "(line search) iterations limit reached" prints are off (physics.py)
+    assert "limit reached" not in capfd.readouterr().out
     rest = _rest_height()
     np.testing.assert_allclose(np.asarray(z), rest, atol=1e-4)
     assert np.abs(np.asarray(vz)).max() < 1e-4
