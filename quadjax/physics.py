@@ -316,9 +316,10 @@ def _warp_data_template(xml: str, num_vehicles: int, max_worlds: int) -> tuple:
 
     Buffers: contacts for all ``max_worlds`` worlds at once (8 a vehicle where anything collides:
     a box on a plane makes 4, two boxes up to 8), constraint rows per world (4 a contact, pyramidal
-    cone). Kept on the host: :meth:`MjxEngine.init` rebuilds each leaf in the traced program (large
-    constant buffers such as the contact arrays as ``jnp.full``), so the all-worlds contact buffer
-    is not baked into the compiled program as a literal.
+    cone). Kept on the host, a leaf whose values are all equal (the contact buffer's arrays: 1.5 GB
+    at 1M worlds with a ground) as its shape, dtype and value only: :meth:`MjxEngine.init` rebuilds
+    those with ``jnp.full`` in the traced program, so they are neither held here nor baked into
+    the compiled program as literals.
     """
     mj_model = mujoco.MjModel.from_xml_string(xml)
     collides = bool(np.any(mj_model.geom_contype) and np.any(mj_model.geom_conaffinity))
@@ -328,7 +329,22 @@ def _warp_data_template(xml: str, num_vehicles: int, max_worlds: int) -> tuple:
     with contextlib.redirect_stdout(io.StringIO()), jax.ensure_compile_time_eval():
         data = mjx.make_data(mj_model, impl="warp", naconmax=naconmax, njmax=njmax)
     leaves, treedef = jax.tree_util.tree_flatten(data)
-    return tuple(np.asarray(x) for x in leaves), treedef
+    return tuple(_compact(np.asarray(x)) for x in leaves), treedef
+
+
+@dataclasses.dataclass(frozen=True)
+class _Constant:
+    """A template leaf whose values are all ``value``."""
+
+    shape: tuple
+    dtype: np.dtype
+    value: Any
+
+
+def _compact(leaf: np.ndarray) -> np.ndarray | _Constant:
+    if leaf.size > 64 and np.all(leaf == leaf.reshape(-1)[0]):
+        return _Constant(leaf.shape, leaf.dtype, leaf.reshape(-1)[0].item())
+    return leaf
 
 
 def _quiet_iteration_limits(m: mjx.Model) -> mjx.Model:
@@ -345,12 +361,10 @@ def _quiet_iteration_limits(m: mjx.Model) -> mjx.Model:
     return m.replace(opt=m.opt.replace(_impl=opt.replace(warn_overflow=quiet)))
 
 
-def _materialise(leaf: np.ndarray, traced: bool) -> Array:
-    """One leaf of a host-side template as a device array (``jnp.full`` when it is constant)."""
-    if traced and leaf.size > 64:
-        first = leaf.reshape(-1)[0]
-        if np.all(leaf == first):
-            return jnp.full(leaf.shape, first, leaf.dtype)
+def _materialise(leaf: np.ndarray | _Constant, traced: bool) -> Array:
+    """One leaf of a host-side template as a device array."""
+    if isinstance(leaf, _Constant):
+        return jnp.full(leaf.shape, leaf.value, leaf.dtype)
     return jnp.asarray(leaf) if traced else jax.device_put(leaf)
 
 
