@@ -99,3 +99,19 @@ def test_impl_errors(monkeypatch):
     monkeypatch.setattr(physics, "_warp_installed", lambda: False)
     with pytest.raises(ImportError, match=r"pip install 'quadjax\[warp\]'"):
         qj.MjxEngine(impl="warp")
+
+
+@needs_warp
+def test_warp_two_vehicle_scene_matches_jax_pipeline():
+    # one MJX model with two free bodies, different masses, in the air: 250 steps at fixed rotor speeds
+    out = {}
+    for impl in ("jax", "warp"):
+        engine = qj.MjxEngine(scene=qj.Scene(ground=False), impl=impl, max_worlds=1)
+        model = engine.build([qj.IRIS, qj.IRIS.replace(mass=1.7)])
+        states = jax.tree_util.tree_map(lambda *x: jnp.stack(x), qj.State.create((0.0, 0.0, 1.0)),
+                                        qj.State.create((2.0, 0.0, 1.0), qj.rotations.from_rpy(0.1, 0.0, 0.0)))
+        cmd = jnp.array([[560.0, 560.0, 570.0, 570.0], [600.0, 600.0, 600.0, 600.0]])
+        run = jax.jit(lambda ps: jax.lax.fori_loop(0, 250, lambda _, p: engine.step(model, p, cmd), ps))
+        out[impl] = np.asarray(engine.read_state(model, run(engine.init(model, states))).position)
+    assert np.ptp(out["jax"][:, 2]) > 0.03  # the two vehicles moved differently
+    np.testing.assert_allclose(out["warp"], out["jax"], atol=1e-5)
