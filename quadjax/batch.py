@@ -37,7 +37,7 @@ from jax.sharding import Mesh, NamedSharding, PartitionSpec
 from quadjax import sim
 from quadjax._pytree import pytree_dataclass
 from quadjax.controllers import Backend
-from quadjax.physics import Engine
+from quadjax.physics import WORLD_AXIS, Engine
 from quadjax.state import State
 from quadjax.trajectories import Trajectory, pad
 from quadjax.vehicle import Vehicle
@@ -177,7 +177,7 @@ def _compiled(engine: Engine, backends: tuple, num_steps: int, options: tuple, s
         m, s0 = init_world(engine, model, backends, world)
         return sim.rollout(engine, m, backends, s0, num_steps, **kwargs)
 
-    return jax.jit(jax.vmap(one, in_axes=(None, 0)))
+    return jax.jit(jax.vmap(one, in_axes=(None, 0), axis_name=WORLD_AXIS))
 
 
 def _kernel_applies(engine: Engine, model: Any, backends: tuple, worlds: Worlds, options: dict) -> bool:

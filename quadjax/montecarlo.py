@@ -72,7 +72,7 @@ import numpy as np
 from quadjax import batch, rotations, sim
 from quadjax.batch import Worlds
 from quadjax.controllers import Backend, StepStatistics
-from quadjax.physics import Engine
+from quadjax.physics import WORLD_AXIS, Engine
 from quadjax.state import State
 from quadjax.vehicle import Vehicle
 from quadjax.wind import Wind
@@ -539,7 +539,7 @@ def fly(engine: Engine, model: Any, backends: Sequence[Backend], world: Worlds, 
 def _compiled(engine: Engine, backends: tuple, num_steps: int, options: tuple):
     kwargs = dict(options)
     return jax.jit(jax.vmap(lambda model, world: fly(engine, model, backends, world, num_steps, **kwargs),
-                            in_axes=(None, 0)))
+                            in_axes=(None, 0), axis_name=WORLD_AXIS))
 
 
 # ---------------------------------------------------------------------------------- results

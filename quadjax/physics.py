@@ -50,6 +50,19 @@ when the batch has converged and compiles faster), differentiating it in reverse
 scan solver and its VJP; only ``jvp`` is unavailable there. Without constraint rows (no ground, no
 walls) all are ``mjx.step``. See ``docs/gradients.md``.
 
+Contacts only where they matter (``MjxEngine(gate_contacts=True)``)
+-----------------------------------------------------------------
+With a ground plane MJX runs collision, constraint assembly and its solver every step, also when
+the vehicle is metres up: in free flight with inactive contacts the ground costs 2.7x on the CPU.
+``gate_contacts=True`` skips the constraint stage (``DisableBit.CONSTRAINT``) for a step when
+every vehicle's bounding sphere is more than :data:`GATE_CLEARANCE` above the ground, where
+MuJoCo's contact rows would all be inactive, so the values are the same. Under ``vmap`` the
+decision is one ``lax.cond`` for the whole batch when the vmapped axis is named
+:data:`WORLD_AXIS` (``quadjax.batch.rollout`` and ``quadjax.montecarlo.run`` name it): the batch
+takes the full step while any of its worlds is near the ground. Under a ``vmap`` without that name
+the per-world ``cond`` becomes a ``select`` that runs both steps, which is slower than not gating.
+Scenes with walls or colliding vehicles are not gated (``build`` says so).
+
 MuJoCo Warp (``MjxEngine(impl="warp")``)
 ----------------------------------------
 MJX 3.x bundles MuJoCo Warp, the same physics written as NVIDIA Warp kernels (a thread per world,
@@ -110,6 +123,37 @@ SOLVER_LOOPS = ("auto", "scan", "while")
 
 #: MJX implementations :class:`MjxEngine` can run: MJX's JAX pipeline, or MuJoCo Warp.
 IMPLS = ("jax", "warp")
+
+#: Name of the world axis that quadjax's batched runners vmap over; ``gate_contacts`` takes one
+#: decision for all worlds along it.
+WORLD_AXIS = "worlds"
+
+#: ``gate_contacts``: the constraint stage is skipped while every vehicle's bounding sphere is at
+#: least this far (m) above the ground plane.
+GATE_CLEARANCE = 0.02
+
+
+def _any_world(flag: Array) -> Array:
+    """``flag`` or-ed over the :data:`WORLD_AXIS` batch when that vmap axis is bound, else itself."""
+    try:
+        return jax.lax.pmax(flag.astype(jnp.int32), WORLD_AXIS) > 0
+    except NameError:  # not inside quadjax's named batch: the decision stays per world
+        return flag
+
+
+def _step_without_constraints(m: mjx.Model, d: mjx.Data, solver_loop: str) -> mjx.Data:
+    """``mjx.step`` with MuJoCo's constraint stage off, in the shapes of ``d``.
+
+    With ``DisableBit.CONSTRAINT`` MJX leaves the constraint rows empty; those fields keep their
+    previous (stale) values so both branches of the gate have one shape. quadjax reads only
+    ``qpos`` / ``qvel``; the next full step recomputes the rows.
+    """
+    from mujoco.mjx._src.types import DisableBit  # noqa: PLC0415
+
+    free = m.replace(opt=m.opt.replace(disableflags=m.opt.disableflags | DisableBit.CONSTRAINT))
+    out = mjx.step(free, d)
+    return jax.tree_util.tree_map(
+        lambda new, old: new.astype(old.dtype) if jnp.shape(new) == jnp.shape(old) else old, out, d)
 
 
 def _mjx_internals():
@@ -391,6 +435,9 @@ class MjxModel:
     body_ids: tuple = static_field()
     multi: bool = static_field(default=False)
     xml: str = static_field(default="", repr=False)
+    #: farthest point of any vehicle geom from its body origin (m): the bounding sphere for
+    #: ``gate_contacts``; None when the scene is not gated
+    reach: float | None = static_field(default=None)
 
     @property
     def dt(self) -> Array:
@@ -443,12 +490,16 @@ class MjxEngine:
     Warp's kernels (``pip install quadjax[warp]``; forward only, the fast path on a GPU).
     ``max_worlds`` (Warp only) is the largest number of worlds one call flies: Warp allocates the
     contact buffer for all of them at once.
+
+    ``gate_contacts``: skip MuJoCo's constraint stage while every vehicle is clear of the ground
+    (same values; one decision per batch under :data:`WORLD_AXIS`; module docstring).
     """
 
     scene: Scene = Scene()
     solver_loop: str = "auto"
     impl: str = "jax"
     max_worlds: int = 65536
+    gate_contacts: bool = False
 
     def __post_init__(self):
         if self.solver_loop not in SOLVER_LOOPS:
@@ -458,6 +509,8 @@ class MjxEngine:
             )
         if self.impl not in IMPLS:
             raise ValueError(f"unknown MJX impl {self.impl!r}; choose one of {IMPLS}")
+        if self.gate_contacts and self.impl != "jax":
+            raise ValueError("gate_contacts applies to impl='jax' (MJX's JAX pipeline) only")
         if self.impl == "warp":
             if self.solver_loop != "auto":
                 raise ValueError(
@@ -491,7 +544,16 @@ class MjxEngine:
                 mjx_model = _quiet_iteration_limits(mjx.put_model(mj_model, impl="warp"))
         else:
             mjx_model = mjx.put_model(mj_model)
-        return MjxModel(mjx_model=mjx_model, vehicle=stacked, body_ids=ids, multi=multi, xml=xml)
+        reach = None
+        if self.gate_contacts:
+            if self.scene.room is not None or (multi and len(vehicles) > 1 and self.scene.vehicle_contacts):
+                raise ValueError(
+                    "gate_contacts needs a scene whose only contacts are vehicles on the ground plane: "
+                    "no room walls, and vehicle_contacts=False for several vehicles"
+                )
+            mine = np.isin(mj_model.geom_bodyid, ids)
+            reach = float(np.max(np.linalg.norm(mj_model.geom_pos[mine], axis=1) + mj_model.geom_rbound[mine]))
+        return MjxModel(mjx_model=mjx_model, vehicle=stacked, body_ids=ids, multi=multi, xml=xml, reach=reach)
 
 
     def with_vehicle(self, model: MjxModel, vehicle: Vehicle) -> MjxModel:
@@ -581,6 +643,12 @@ class MjxEngine:
         data = data.replace(xfrc_applied=data.xfrc_applied.at[ids].set(wrench.astype(data.xfrc_applied.dtype)))
         if self.impl == "warp":
             data = warp_step(model.mjx_model, data)
+        elif model.reach is not None and self.scene.ground:
+            # one decision for the batch (WORLD_AXIS): the full step while any vehicle is near the ground
+            near = _any_world(jnp.min(qpos[:, 2]) - model.reach < GATE_CLEARANCE)
+            data = jax.lax.cond(near, lambda d: mjx_step(model.mjx_model, d, self.solver_loop),
+                                lambda d: _step_without_constraints(model.mjx_model, d, self.solver_loop),
+                                data)
         else:
             data = mjx_step(model.mjx_model, data, self.solver_loop)
         acc = (data.qvel.reshape(n, 6)[:, 0:3] - v_world) / dt
