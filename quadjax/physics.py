@@ -58,7 +58,8 @@ the vehicle is metres up: in free flight with inactive contacts the ground costs
 every vehicle's bounding sphere is more than :data:`GATE_CLEARANCE` above the ground, where
 MuJoCo's contact rows would all be inactive, so the values are the same. Under ``vmap`` the
 decision is one ``lax.cond`` for the whole batch when the vmapped axis is named
-:data:`WORLD_AXIS` (``quadjax.batch.rollout`` and ``quadjax.montecarlo.run`` name it): the batch
+:data:`WORLD_AXIS` (``quadjax.batch.rollout``, ``quadjax.montecarlo.run`` and ``quadjax.tune``
+name it): the batch
 takes the full step while any of its worlds is near the ground. Under a ``vmap`` without that name
 the per-world ``cond`` becomes a ``select`` that runs both steps, which is slower than not gating.
 Scenes with walls or colliding vehicles are not gated (``build`` says so).

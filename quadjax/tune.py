@@ -72,7 +72,7 @@ from quadjax._pytree import pytree_dataclass, static_field
 from quadjax.batch import Worlds
 from quadjax.controllers import DEFAULT_GAINS, Gains, NonlinearController
 from quadjax.montecarlo import Normal, Sweep, Uniform, sample as mc_sample
-from quadjax.physics import get_engine
+from quadjax.physics import WORLD_AXIS, get_engine
 from quadjax.scene import Scene
 from quadjax.trajectories import Trajectory
 from quadjax.vehicle import GRAVITY, IRIS, Vehicle, safe_sqrt
@@ -384,7 +384,7 @@ def make_loss(
 
     def loss(log_gains, problem):
         one = functools.partial(per_world, num_steps=problem.num_steps)
-        value, m = jax.vmap(one, in_axes=(None, 0, 0))(log_gains, problem.worlds, problem.steps)
+        value, m = jax.vmap(one, in_axes=(None, 0, 0), axis_name=WORLD_AXIS)(log_gains, problem.worlds, problem.steps)
         bad = m["diverged"] | ~jnp.isfinite(value)
         value = jnp.where(bad, jnp.asarray(weights.diverged, value.dtype), value)
         return jnp.mean(value), {**m, "loss": value, "diverged": bad}
@@ -398,7 +398,8 @@ def _value_and_grad_impl(engine, model, backends, weights, checkpoint):
 
     def value_and_grad(log_gains, problem):
         vg = jax.value_and_grad(functools.partial(per_world, num_steps=problem.num_steps), has_aux=True)
-        (value, m), g = jax.vmap(vg, in_axes=(None, 0, 0))(log_gains, problem.worlds, problem.steps)
+        (value, m), g = jax.vmap(vg, in_axes=(None, 0, 0), axis_name=WORLD_AXIS)(
+            log_gains, problem.worlds, problem.steps)
         g_ok = jnp.all(jnp.stack([jnp.all(jnp.isfinite(x), axis=-1) for x in jax.tree_util.tree_leaves(g)]), axis=0)
         bad = m["diverged"] | ~jnp.isfinite(value) | ~g_ok
         value = jnp.where(bad, jnp.asarray(weights.diverged, value.dtype), value)
@@ -455,7 +456,8 @@ def _compiled(kind: str, engine: Any, vehicle: _ByValue, weights: LossWeights, c
             engine, model, backends, weights, checkpoint)(lg, problem))
 
     def metrics(gains, problem, model):
-        return jax.vmap(lambda w, s: world_metrics(engine, model, backends, gains, w, s, problem.num_steps))(
+        return jax.vmap(lambda w, s: world_metrics(engine, model, backends, gains, w, s, problem.num_steps),
+                        axis_name=WORLD_AXIS)(
             problem.worlds, problem.steps)
 
     return jax.jit(metrics)
