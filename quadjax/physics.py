@@ -142,7 +142,7 @@ def _any_world(flag: Array) -> Array:
         return flag
 
 
-def _step_without_constraints(m: mjx.Model, d: mjx.Data, solver_loop: str) -> mjx.Data:
+def _step_without_constraints(m: mjx.Model, d: mjx.Data) -> mjx.Data:
     """``mjx.step`` with MuJoCo's constraint stage off, in the shapes of ``d``.
 
     With ``DisableBit.CONSTRAINT`` MJX leaves the constraint rows empty; those fields keep their
@@ -488,7 +488,8 @@ class MjxEngine:
     module docstring.
 
     ``impl``: ``"jax"`` (default) is MJX's JAX pipeline (differentiable); ``"warp"`` runs MuJoCo
-    Warp's kernels (``pip install quadjax[warp]``; forward only, the fast path on a GPU).
+    Warp's kernels (``pip install quadjax[warp]``; forward only; on an H100 not faster than
+    ``"jax"`` for this one-body model, ``docs/mjx_options.md``).
     ``max_worlds`` (Warp only) is the largest number of worlds one call flies: Warp allocates the
     contact buffer for all of them at once.
 
@@ -648,7 +649,7 @@ class MjxEngine:
             # one decision for the batch (WORLD_AXIS): the full step while any vehicle is near the ground
             near = _any_world(jnp.min(qpos[:, 2]) - model.reach < GATE_CLEARANCE)
             data = jax.lax.cond(near, lambda d: mjx_step(model.mjx_model, d, self.solver_loop),
-                                lambda d: _step_without_constraints(model.mjx_model, d, self.solver_loop),
+                                lambda d: _step_without_constraints(model.mjx_model, d),
                                 data)
         else:
             data = mjx_step(model.mjx_model, data, self.solver_loop)
