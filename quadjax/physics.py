@@ -149,9 +149,7 @@ def _step_without_constraints(m: mjx.Model, d: mjx.Data) -> mjx.Data:
     previous (stale) values so both branches of the gate have one shape. quadjax reads only
     ``qpos`` / ``qvel``; the next full step recomputes the rows.
     """
-    from mujoco.mjx._src.types import DisableBit  # noqa: PLC0415
-
-    free = m.replace(opt=m.opt.replace(disableflags=m.opt.disableflags | DisableBit.CONSTRAINT))
+    free = m.replace(opt=m.opt.replace(disableflags=m.opt.disableflags | mjx.DisableBit.CONSTRAINT))
     out = mjx.step(free, d)
     return jax.tree_util.tree_map(
         lambda new, old: new.astype(old.dtype) if jnp.shape(new) == jnp.shape(old) else old, out, d)
@@ -437,7 +435,7 @@ class MjxModel:
     multi: bool = static_field(default=False)
     xml: str = static_field(default="", repr=False)
     #: farthest point of any vehicle geom from its body origin (m): the bounding sphere for
-    #: ``gate_contacts``; None when the scene is not gated
+    #: ``gate_contacts``; None when the scene is not gated (no gate, or no ground)
     reach: float | None = static_field(default=None)
 
     @property
@@ -547,7 +545,7 @@ class MjxEngine:
         else:
             mjx_model = mjx.put_model(mj_model)
         reach = None
-        if self.gate_contacts:
+        if self.gate_contacts and self.scene.ground:
             if self.scene.room is not None or (multi and len(vehicles) > 1 and self.scene.vehicle_contacts):
                 raise ValueError(
                     "gate_contacts needs a scene whose only contacts are vehicles on the ground plane: "
@@ -645,7 +643,7 @@ class MjxEngine:
         data = data.replace(xfrc_applied=data.xfrc_applied.at[ids].set(wrench.astype(data.xfrc_applied.dtype)))
         if self.impl == "warp":
             data = warp_step(model.mjx_model, data)
-        elif model.reach is not None and self.scene.ground:
+        elif model.reach is not None:  # gate_contacts with a ground (build)
             # one decision for the batch (WORLD_AXIS): the full step while any vehicle is near the ground
             near = _any_world(jnp.min(qpos[:, 2]) - model.reach < GATE_CLEARANCE)
             data = jax.lax.cond(near, lambda d: mjx_step(model.mjx_model, d, self.solver_loop),

@@ -53,7 +53,8 @@ _CALLS = frozenset({"jit", "pjit", "closed_call", "core_call"})
 def resolve(checkpoint: Any, engine: Any, otherwise: bool = True) -> bool | str:
     """``checkpoint`` with ``"auto"`` resolved: ``"pinned"`` for the rigid engine when JAX's
     default backend is the CPU (measured 2.5-3x less gradient time there, ``docs/gradients.md``),
-    ``otherwise`` elsewhere (MJX: pinning measured no gain; GPUs: not measured). Any other value
+    ``otherwise`` elsewhere (MJX: pinning measured no gain; GPUs: one H100 run favoured pinned for
+    the fused loop, not yet enough to switch, ``docs/gradients.md``). Any other value
     must be one of :data:`MODES`."""
     if checkpoint == "auto":
         from quadjax.rigid import RigidEngine  # lazy: quadjax.rigid imports modules that import this one
