@@ -26,7 +26,7 @@ only when a plot is made. Importing runs no JAX computation.
 
 import importlib
 
-from quadjax import controllers, physics, rigid, rotations, scene, sim, state, trajectories, vehicle, wind
+from quadjax import constants, controllers, physics, rigid, rotations, scene, sim, state, trajectories, vehicle, wind
 from quadjax._pytree import astype
 from quadjax.compile_options import fast_cpu_compile
 from quadjax.devices import use_cpu_cores
@@ -57,8 +57,8 @@ from quadjax.sim import (
 )
 from quadjax.state import State
 from quadjax.trajectories import Reference, Trajectory, TrajectoryError, load_csv, save_csv
+from quadjax.constants import DT, GRAVITY
 from quadjax.vehicle import (
-    GRAVITY,
     HEXACOPTER,
     IRIS,
     Allocation,
@@ -71,7 +71,7 @@ from quadjax.vehicle import (
 __version__ = "0.1.0"
 
 __all__ = [
-    "Allocation", "Backend", "ConstantRotorSpeeds", "ControllerModel", "GRAVITY", "Gains", "HEXACOPTER", "IRIS",
+    "Allocation", "Backend", "DT", "constants", "ConstantRotorSpeeds", "ControllerModel", "GRAVITY", "Gains", "HEXACOPTER", "IRIS",
     "MjxEngine", "RigidEngine", "RigidModel", "RigidState", "batch", "minsnap", "montecarlo", "rigid", "wind", "Multirotor", "MultirotorConfig", "NonlinearController", "Outcome", "ROBOTS", "Reference",
     "Rollout", "Scene", "SimState", "World", "PerVehicle", "State", "StepStatistics", "Trajectory", "TrajectoryError",
     "Vehicle", "allocate", "astype", "controllers", "force_and_torques_to_velocities",

@@ -16,6 +16,7 @@ import dataclasses
 from typing import Any, TypeVar
 
 import jax
+import numpy as np
 
 T = TypeVar("T")
 
@@ -45,17 +46,52 @@ def pytree_dataclass(cls: type[T]) -> type[T]:
     return cls
 
 
-def astype(tree: T, dtype: Any) -> T:
-    """Cast every floating-point leaf of ``tree`` to ``dtype`` (e.g. ``jnp.float64``).
+def dtype_of(x: Any) -> Any:
+    """The dtype JAX gives ``x``: a JAX array's own, else JAX's default for its kind.
 
-    Presets such as :data:`quadjax.IRIS` are built in the default precision when quadjax is
-    imported; after ``jax.config.update("jax_enable_x64", True)`` use
-    ``astype(IRIS, jnp.float64)`` to get a float64 copy.
+    Never converts a host (numpy) value, see :func:`to_jax`.
     """
     import jax.numpy as jnp
 
-    def cast(x: Any) -> Any:
-        x = jnp.asarray(x)
-        return x.astype(dtype) if jnp.issubdtype(x.dtype, jnp.floating) else x
+    if isinstance(x, (jax.Array, jax.core.Tracer)):
+        return x.dtype
+    kind = np.asarray(x).dtype
+    if np.issubdtype(kind, np.floating):
+        return jnp.result_type(float)
+    return jax.dtypes.canonicalize_dtype(kind)
 
-    return jax.tree_util.tree_map(cast, tree)
+
+def to_jax(tree: T, dtype: Any = None) -> T:
+    """Every leaf of ``tree`` as a JAX array; floating leaves cast to ``dtype`` if given.
+
+    This is quadjax's one JAX boundary for host values (presets such as :data:`quadjax.IRIS`
+    hold exact float64 numpy arrays). A host leaf is first copied into a new numpy array of the
+    target dtype: JAX caches the conversion of a numpy array per array object, whatever the
+    ``jax_enable_x64`` setting, so converting a long-lived array directly after a float32 trace
+    had closed over it would hand a float64 run float32-rounded values. Floating host leaves
+    without ``dtype`` take JAX's default float (float32, or float64 under x64).
+    """
+    import jax.numpy as jnp
+
+    def convert(x: Any) -> Any:
+        if isinstance(x, (jax.Array, jax.core.Tracer)):
+            if dtype is not None and jnp.issubdtype(x.dtype, jnp.floating):
+                return x.astype(dtype)
+            return x
+        kind = np.asarray(x).dtype
+        floating = np.issubdtype(kind, np.floating)
+        target = (dtype if dtype is not None else jnp.result_type(float)) if floating else (
+            jax.dtypes.canonicalize_dtype(kind))
+        return jnp.asarray(np.array(x, dtype=target))
+
+    return jax.tree_util.tree_map(convert, tree)
+
+
+def astype(tree: T, dtype: Any) -> T:
+    """Cast every floating-point leaf of ``tree`` to ``dtype`` (e.g. ``jnp.float64``).
+
+    Presets such as :data:`quadjax.IRIS` hold exact float64 values; after
+    ``jax.config.update("jax_enable_x64", True)``, ``astype(IRIS, jnp.float64)`` is an exact
+    float64 copy (host values cross into JAX through :func:`to_jax`).
+    """
+    return to_jax(tree, dtype)

@@ -16,6 +16,7 @@ import json
 import sys
 import time
 
+from quadjax.constants import DT
 from quadjax.controllers import DEFAULT_GAINS
 
 
@@ -188,7 +189,7 @@ def build_parser() -> argparse.ArgumentParser:
     fly.add_argument("--results", help="write the statistics npz here")
     fly.add_argument("--plot", help="write a PNG plot here")
     fly.add_argument("--vehicle", default="Iris", choices=["Iris", "Hexacopter"])
-    fly.add_argument("--dt", type=float, default=1.0 / 250.0, help="physics step, s (default 1/250)")
+    fly.add_argument("--dt", type=float, default=DT, help="physics step, s (default 1/250)")
     fly.add_argument("--sampling", default="row", choices=["row", "linear"],
                      help="trajectory sampling: the seed's row rule or linear interpolation")
     fly.add_argument("--no-ground", action="store_true", help="no ground plane (free flight only)")
@@ -228,7 +229,7 @@ def build_parser() -> argparse.ArgumentParser:
     tune.add_argument("--attitude-weight", type=float, default=0.1, help="loss weight of the RMS attitude error")
     tune.add_argument("--effort-weight", type=float, default=0.1, help="loss weight of the RMS control effort")
     tune.add_argument("--vehicle", default="Iris", choices=["Iris", "Hexacopter"])
-    tune.add_argument("--dt", type=float, default=1.0 / 250.0, help="physics step, s (default 1/250)")
+    tune.add_argument("--dt", type=float, default=DT, help="physics step, s (default 1/250)")
     tune.add_argument("--no-ground", action="store_true", help="no ground plane (free flight only)")
     tune.add_argument("--float64", action="store_true", help="run in double precision")
     tune.add_argument("--no-progress", action="store_true", help="no progress bar")

@@ -25,10 +25,11 @@ import jax
 import jax.numpy as jnp
 
 from quadjax import linalg, rotations, trajectories
-from quadjax._pytree import pytree_dataclass
+from quadjax._pytree import dtype_of, pytree_dataclass, to_jax
 from quadjax.state import State
 from quadjax.trajectories import Reference, Trajectory
-from quadjax.vehicle import GRAVITY, Allocation, Vehicle, allocate
+from quadjax.constants import GRAVITY
+from quadjax.vehicle import Allocation, Vehicle, allocate
 
 Array = jax.Array
 
@@ -96,9 +97,10 @@ class ControllerModel:
                      saturation: str = "exact", sharpness: float = 100.0):
         """The controller's model of ``vehicle``; ``saturation`` / ``sharpness`` choose the
         allocation's saturation rule (:class:`quadjax.Allocation`: ``"exact"`` or ``"smooth"``)."""
-        m = vehicle.mass if mass is None else jnp.asarray(mass, jnp.asarray(vehicle.mass).dtype)
+        dtype = dtype_of(vehicle.mass)
+        m = to_jax(vehicle.mass if mass is None else mass, dtype)
         return cls(
-            mass=m, gravity=jnp.asarray(gravity, jnp.asarray(m).dtype),
+            mass=m, gravity=to_jax(gravity, dtype),
             allocation=Allocation.from_vehicle(vehicle, saturation, sharpness),
         )
 
@@ -162,37 +164,58 @@ def geometric_control(
     ``|u1| < 1e-6`` N (both branches of the ``where`` stay finite), and the attitude quaternion is
     normalised by ``quadjax.rotations`` (a unit quaternion is never near zero).
     """
-    R = rotations.quat_xyzw_to_matrix(state.attitude)
-    p, v, w = state.position, state.linear_velocity, state.angular_velocity
+    out = control(state, ref, integral, gains, model, dt)
+    j = linalg.join
+    s = out.statistics
+    stats = StepStatistics(time=s.time, p=j(s.p), desired_p=j(s.desired_p), ep=j(s.ep), ev=j(s.ev),
+                           er=j(s.er), ew=j(s.ew))
+    return ControlOutput(thrust=out.thrust, torque=j(out.torque), integral=j(out.integral), statistics=stats)
+
+
+def control(state: State, ref: Reference, integral, gains: Gains, model: ControllerModel, dt: Array
+            ) -> ControlOutput:
+    """:func:`geometric_control` on components (quadjax.linalg): the stage every loop runs.
+
+    Inputs may hold arrays or component tuples (``ref.yaw`` may come as ``(cos, sin)`` of the
+    heading, as tabulated trajectories provide it); outputs are component tuples.
+    """
+    L = linalg
+    q = L.split(state.attitude)
+    inv = jax.lax.rsqrt(L.vdot(q, q))
+    R = L.rotation(tuple(x * inv for x in q))
+    p, v, w = L.split(state.position), L.split(state.linear_velocity), L.split(state.angular_velocity)
+    ref_p, ref_v, ref_a, ref_j = L.split(ref.p), L.split(ref.v), L.split(ref.a), L.split(ref.j)
+    Kp, Kd, Ki, Kr, Kw = (L.split(k) for k in (gains.Kp, gains.Kd, gains.Ki, gains.Kr, gains.Kw))
     m, g = model.mass, model.gravity
 
-    ep = p - ref.p
-    ev = v - ref.v
-    integral = integral + ep * dt
-    e3 = jnp.array([0.0, 0.0, 1.0], dtype=p.dtype)
-    F_des = -gains.Kp * ep - gains.Kd * ev - gains.Ki * integral + m * g * e3 + m * ref.a
+    ep = L.vsub(p, ref_p)
+    ev = L.vsub(v, ref_v)
+    integral = tuple(i + e * dt for i, e in zip(L.split(integral), ep))
+    F = tuple(-Kp[i] * ep[i] - Kd[i] * ev[i] - Ki[i] * integral[i] + m * ref_a[i] for i in range(3))
+    F = (F[0], F[1], F[2] + m * g)
+    u1 = L.vdot(F, L.column(R, 2))  # thrust along the current body z axis
 
-    Z_B = R[:, 2]
-    u1 = linalg.dot(F_des, Z_B)
+    zb = L.vnormalize(F)
+    if isinstance(ref.yaw, tuple):
+        cos_yaw, sin_yaw = ref.yaw
+    else:
+        cos_yaw, sin_yaw = jnp.cos(ref.yaw), jnp.sin(ref.yaw)
+    yb = L.vnormalize(L.vcross(zb, (cos_yaw, sin_yaw, jnp.zeros_like(cos_yaw))))
+    xb = L.vcross(yb, zb)
+    Rd = (xb, yb, zb)  # columns of R_des
 
-    Z_b_des = _normalize(F_des)
-    X_c_des = jnp.stack([jnp.cos(ref.yaw), jnp.sin(ref.yaw), jnp.zeros_like(ref.yaw)])
-    Y_b_des = _normalize(jnp.cross(Z_b_des, X_c_des))
-    X_b_des = jnp.cross(Y_b_des, Z_b_des)
-    R_des = jnp.stack([X_b_des, Y_b_des, Z_b_des], axis=1)
+    def M(i, j):  # (R_des^T R)[i, j]
+        return L.vdot(Rd[i], L.column(R, j))
 
-    # e_R = 1/2 vee(M - M^T) with M = R_des^T R, M[i, j] = R_des[:, i] . R[:, j]
-    M = [[linalg.dot(R_des[:, i], R[:, j]) for j in range(3)] for i in range(3)]
-    e_R = 0.5 * jnp.stack([M[2][1] - M[1][2], M[0][2] - M[2][0], M[1][0] - M[0][1]])
-
-    thrust_ok = jnp.abs(u1) > 1e-6
-    m_over_u1 = jnp.where(thrust_ok, m / jnp.where(thrust_ok, u1, 1.0), 0.0)
-    hw = m_over_u1 * (ref.j - linalg.dot(Z_b_des, ref.j) * Z_b_des)
-    w_des = jnp.stack([-linalg.dot(hw, Y_b_des), linalg.dot(hw, X_b_des), ref.yaw_rate * Z_b_des[2]])
-    e_w = w - w_des
-
-    tau = -gains.Kr * e_R - gains.Kw * e_w
-    stats = StepStatistics(time=jnp.zeros_like(m), p=p, desired_p=ref.p, ep=ep, ev=ev, er=e_R, ew=e_w)
+    e_R = (0.5 * (M(2, 1) - M(1, 2)), 0.5 * (M(0, 2) - M(2, 0)), 0.5 * (M(1, 0) - M(0, 1)))
+    ok = jnp.abs(u1) > 1e-6
+    m_over_u1 = jnp.where(ok, m / jnp.where(ok, u1, 1.0), 0.0)
+    jz = L.vdot(zb, ref_j)
+    hw = tuple(m_over_u1 * (ref_j[i] - jz * zb[i]) for i in range(3))
+    w_des = (-L.vdot(hw, yb), L.vdot(hw, xb), ref.yaw_rate * zb[2])
+    e_w = L.vsub(w, w_des)
+    tau = tuple(-Kr[i] * e_R[i] - Kw[i] * e_w[i] for i in range(3))
+    stats = StepStatistics(time=jnp.zeros_like(m), p=p, desired_p=ref_p, ep=ep, ev=ev, er=e_R, ew=e_w)
     return ControlOutput(thrust=u1, torque=tau, integral=integral, statistics=stats)
 
 
@@ -251,7 +274,7 @@ def NonlinearController(
     builtin = trajectory is None
 
     def init(vehicle: Vehicle) -> NonlinearControllerState:
-        dtype = jnp.asarray(vehicle.mass).dtype
+        dtype = dtype_of(vehicle.mass)
         ctrl_model = ControllerModel.from_vehicle(model if model is not None else vehicle, gravity, mass,
                                                   saturation, saturation_sharpness)
         z3 = jnp.zeros(3, dtype)
@@ -310,7 +333,7 @@ def ConstantRotorSpeeds(rotor_speeds: Sequence[float] | Array) -> Backend:
                 f"rotor count mismatch: the vehicle has {vehicle.num_rotors} rotors but "
                 f"{speeds0.shape[0]} rotor speeds were given"
             )
-        return speeds0.astype(jnp.asarray(vehicle.mass).dtype)
+        return speeds0.astype(dtype_of(vehicle.mass))
 
     def update(state: State, sensors: Any, speeds: Array, dt: Array):
         del state, sensors, dt

@@ -108,3 +108,135 @@ def all_finite(tree) -> Array:
     for p in parts[1:]:
         s = s + p.astype(s.dtype)
     return jnp.isfinite(s)
+
+
+# ------------------------------------------------------------------------- component form
+# The stages of the closed loop (controller, allocation, rotor lag, wrench, rigid step, metrics)
+# are written on *components*: a 3-vector is a tuple of three scalars, a quaternion a tuple of
+# four, a rotor array a tuple of n. Written so, a stage is nothing but elementwise arithmetic on
+# its scalars, and the same function runs
+#
+# * on one world's ``(3,)`` arrays (its inputs are split with :func:`split`, its outputs joined
+#   with :func:`join`), vmapped over a batch: the generic loop;
+# * on a carry whose leaves are already split, vmapped, each scalar a ``(B,)`` array: the fused
+#   loop, which XLA compiles into a few loop fusions per step;
+# * inside a Pallas kernel, each scalar a block of worlds in registers.
+#
+# Same function, same operations in the same order: the three give the same values.
+
+
+def split(x):
+    """A small array as nested tuples of scalars along its axes (a tuple is returned as it is).
+
+    ``(3,)`` -> 3-tuple; ``(n, 3)`` -> n 3-tuples; a scalar stays a scalar.
+    """
+    if isinstance(x, (tuple, list)):
+        return tuple(x)
+    x = jnp.asarray(x)
+    if x.ndim == 0:
+        return x
+    return tuple(split(x[i]) for i in range(x.shape[0]))
+
+
+def join(t):
+    """The array of nested component tuples (the inverse of :func:`split`)."""
+    if isinstance(t, (tuple, list)):
+        return jnp.stack([join(x) for x in t])
+    return jnp.asarray(t)
+
+
+def vadd(a, b):
+    return tuple(x + y for x, y in zip(a, b))
+
+
+def vsub(a, b):
+    return tuple(x - y for x, y in zip(a, b))
+
+
+def vscale(s, a):
+    return tuple(s * x for x in a)
+
+
+def vdot(a, b):
+    """``a . b``, summed left to right."""
+    out = a[0] * b[0]
+    for x, y in zip(a[1:], b[1:]):
+        out = out + x * y
+    return out
+
+
+def vcross(a, b):
+    return (a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0])
+
+
+def vnormalize(v, eps: float = 1e-12):
+    """``v / max(|v|, eps)``: finite, with a finite gradient, at ``v = 0`` (as :func:`normalize`)."""
+    inv = 1.0 / jnp.sqrt(jnp.maximum(vdot(v, v), eps * eps))
+    return tuple(x * inv for x in v)
+
+
+def vsum(a):
+    out = a[0]
+    for x in a[1:]:
+        out = out + x
+    return out
+
+
+def vmax(a):
+    out = a[0]
+    for x in a[1:]:
+        out = jnp.maximum(out, x)
+    return out
+
+
+def vany(a):
+    out = a[0]
+    for x in a[1:]:
+        out = out | x
+    return out
+
+
+def rotation(q):
+    """Rows of ``R`` (body FLU -> world ENU) of a unit quaternion ``q = (x, y, z, w)``."""
+    x, y, z, w = q
+    return (
+        (1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)),
+        (2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)),
+        (2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)),
+    )
+
+
+def column(R, j):
+    """Column ``j`` of a matrix given by its rows."""
+    return (R[0][j], R[1][j], R[2][j])
+
+
+def rotate(R, v):
+    """``R @ v``."""
+    return tuple(vdot(R[i], v) for i in range(3))
+
+
+def rotate_back(R, v):
+    """``R.T @ v``."""
+    return tuple(vdot(column(R, i), v) for i in range(3))
+
+
+def quat_multiply(a, b):
+    """Hamilton product of ``(x, y, z, w)`` quaternions."""
+    x1, y1, z1, r1 = a
+    x2, y2, z2, r2 = b
+    return (r1 * x2 + x1 * r2 + y1 * z2 - z1 * y2,
+            r1 * y2 - x1 * z2 + y1 * r2 + z1 * x2,
+            r1 * z2 + x1 * y2 - y1 * x2 + z1 * r2,
+            r1 * r2 - x1 * x2 - y1 * y2 - z1 * z2)
+
+
+def safe_sqrt(x):
+    """``sqrt(max(x, 0))`` with gradient 0 (not inf or NaN) at and below zero."""
+    positive = x > 0
+    return jnp.where(positive, jnp.sqrt(jnp.where(positive, x, 1.0)), 0.0)
+
+
+def clip(x, lo, hi):
+    """``clip(x, lo, hi)`` whose gradient w.r.t. ``x`` is 1 on the closed range ``[lo, hi]``."""
+    return jnp.where(x > hi, hi, jnp.where(x < lo, lo, x))

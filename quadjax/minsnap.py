@@ -85,14 +85,8 @@ __all__ = [
     "write_pegasus_csv",
 ]
 
-GRAVITY = 9.81
-"""Gravitational acceleration used by the designs, m/s^2 (the seed's value)."""
-
-IRIS_MASS = 1.5
-"""Pegasus Iris mass, kg."""
-
-IRIS_MAX_THRUST = 4 * 8.54858e-6 * 1100.0**2
-"""Pegasus Iris maximum total thrust, N: four rotors at the 1100 rad/s clip (about 41.4 N)."""
+# gravity and the Iris' mass and maximum thrust (every rotor at its 1100 rad/s clip, about 41.4 N)
+from quadjax.constants import GRAVITY, IRIS_MASS, IRIS_MAX_THRUST  # noqa: E402  (numpy-only module)
 
 _DEGREE = 7
 _NCOEF = _DEGREE + 1

@@ -71,6 +71,7 @@ import numpy as np
 
 from quadjax import batch, rotations, sim
 from quadjax.batch import Worlds
+from quadjax._pytree import to_jax
 from quadjax.controllers import Backend, StepStatistics
 from quadjax.physics import WORLD_AXIS, Engine
 from quadjax.state import State
@@ -353,8 +354,8 @@ def sample(key: Array, n: int, vehicle: Vehicle, start: State, sweep: Sweep) -> 
         raise ValueError(f"n must be a positive integer; got {n!r}")
     if not isinstance(sweep, Sweep):
         raise TypeError(f"sweep must be a quadjax.montecarlo.Sweep; got {type(sweep).__name__}")
-    vehicle = jax.tree_util.tree_map(jnp.asarray, vehicle)
-    start = jax.tree_util.tree_map(jnp.asarray, start)
+    vehicle = to_jax(vehicle)
+    start = to_jax(start)
     return _sample_jit(key, int(n), vehicle, start, sweep)
 
 

@@ -96,7 +96,8 @@ with contextlib.redirect_stdout(io.StringIO()):
     from mujoco import mjx
 
 from quadjax import rotations
-from quadjax._pytree import pytree_dataclass, static_field
+from quadjax._pytree import pytree_dataclass, static_field, to_jax
+from quadjax.constants import DT
 from quadjax.scene import Scene, build_mjcf, vehicle_names
 from quadjax.state import State
 from quadjax.vehicle import Vehicle, body_wrench, clip_rotor_speeds
@@ -526,7 +527,7 @@ class MjxEngine:
                 )
 
     # ------------------------------------------------------------------------------ build
-    def build(self, vehicle: Vehicle | Sequence[Vehicle], dt: float = 1.0 / 250.0) -> MjxModel:
+    def build(self, vehicle: Vehicle | Sequence[Vehicle], dt: float = DT) -> MjxModel:
         multi = not isinstance(vehicle, Vehicle)
         if multi:
             vehicles = list(vehicle)
@@ -553,7 +554,7 @@ class MjxEngine:
                 )
             mine = np.isin(mj_model.geom_bodyid, ids)
             reach = float(np.max(np.linalg.norm(mj_model.geom_pos[mine], axis=1) + mj_model.geom_rbound[mine]))
-        return MjxModel(mjx_model=mjx_model, vehicle=stacked, body_ids=ids, multi=multi, xml=xml, reach=reach)
+        return MjxModel(mjx_model=mjx_model, vehicle=to_jax(stacked), body_ids=ids, multi=multi, xml=xml, reach=reach)
 
 
     def with_vehicle(self, model: MjxModel, vehicle: Vehicle) -> MjxModel:

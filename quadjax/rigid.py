@@ -82,8 +82,9 @@ import jax.numpy as jnp
 import numpy as np
 
 from quadjax import rotations
-from quadjax._pytree import astype, pytree_dataclass, static_field
+from quadjax._pytree import astype, dtype_of, pytree_dataclass, static_field
 from quadjax.physics import rotor_lag
+from quadjax.constants import DT
 from quadjax.scene import Scene
 from quadjax.state import State
 from quadjax.vehicle import Vehicle, body_wrench
@@ -180,7 +181,7 @@ class RigidEngine:
             raise ValueError(f"friction must be a finite non-negative number; got {self.friction}")
 
     # ------------------------------------------------------------------------------ build
-    def build(self, vehicle: Vehicle, dt: float = 1.0 / 250.0) -> RigidModel:
+    def build(self, vehicle: Vehicle, dt: float = DT) -> RigidModel:
         """The model of ``vehicle`` with step ``dt``, in the vehicle's precision.
 
         The dtype is that of ``vehicle.mass`` as JAX sees it: float32 by default, float64 for a
@@ -190,7 +191,7 @@ class RigidEngine:
             dt_value = float(np.asarray(dt))
             if not (np.isfinite(dt_value) and dt_value > 0):
                 raise ValueError(f"dt must be a positive number of seconds; got {dt}")
-        dtype = jnp.asarray(vehicle.mass).dtype
+        dtype = dtype_of(vehicle.mass)
         vehicle = astype(vehicle, dtype)
         scene = self.scene
         return RigidModel(
@@ -376,7 +377,7 @@ def _rk4(model: RigidModel, omega: Array, wind: Array | None, p: Array, q: Array
 def _contact_radius(vehicle: Vehicle) -> Array:
     """Half-width of the landing box that :mod:`quadjax.scene` gives the vehicle."""
     span = jnp.maximum(jnp.max(jnp.abs(vehicle.rotor_positions[:, :2])), 0.05)
-    return (0.6 * span).astype(jnp.asarray(vehicle.mass).dtype)
+    return (0.6 * span).astype(dtype_of(vehicle.mass))
 
 
 def _ground_impulse(model: RigidModel, z_next: Array, v: Array, w: Array):

@@ -17,7 +17,8 @@ from typing import Sequence
 
 import numpy as np
 
-from quadjax.vehicle import GRAVITY, Vehicle
+from quadjax.constants import DT, GRAVITY, LANDING_HEIGHT
+from quadjax.vehicle import Vehicle
 
 INTEGRATORS = ("Euler", "implicitfast", "RK4")
 SOLVERS = ("Newton", "CG")
@@ -61,7 +62,7 @@ class Scene:
     integrator: str = "Euler"
     solver_iterations: int = 2
     ls_iterations: int = 2
-    landing_height: float = 0.07
+    landing_height: float = LANDING_HEIGHT
     gravity: float = GRAVITY
     vehicle_contacts: bool = True
     solver: str = "Newton"
@@ -92,7 +93,7 @@ def _fmt(values) -> str:
 
 
 def vehicle_body_xml(vehicle: Vehicle, name: str = "vehicle", pos=(0.0, 0.0, 1.0),
-                     landing_height: float = 0.07, collide_with_vehicles: bool = True,
+                     landing_height: float = LANDING_HEIGHT, collide_with_vehicles: bool = True,
                      explicit_pairs: bool = False) -> str:
     """The ``<body>`` element of one vehicle (free joint, exact inertia, massless geoms).
 
@@ -128,7 +129,7 @@ def vehicle_names(count: int | None) -> list[str]:
     return ["vehicle"] if count is None else [f"vehicle{i}" for i in range(count)]
 
 
-def build_mjcf(vehicle: Vehicle | Sequence[Vehicle], scene: Scene = Scene(), dt: float = 1.0 / 250.0) -> str:
+def build_mjcf(vehicle: Vehicle | Sequence[Vehicle], scene: Scene = Scene(), dt: float = DT) -> str:
     """The MJCF text of a scene with one vehicle, or with each vehicle of a list."""
     if not dt > 0:
         raise ValueError(f"dt must be positive; got {dt}")

@@ -26,7 +26,8 @@ import numpy as np
 
 from quadjax import linalg, remat, rotations
 from quadjax import wind as wind_process
-from quadjax._pytree import pytree_dataclass
+from quadjax._pytree import dtype_of, pytree_dataclass
+from quadjax.constants import DT, LANDING_HEIGHT
 from quadjax.controllers import Backend, StepStatistics
 from quadjax.physics import Engine, get_engine
 from quadjax.scene import Scene
@@ -333,7 +334,7 @@ class MultirotorConfig:
     backends: Sequence[Backend] = ()
     engine: str | Engine = "mjx"
     scene: Scene = Scene()
-    dt: float = 1.0 / 250.0
+    dt: float = DT
 
 
 class Multirotor:
@@ -352,7 +353,7 @@ class Multirotor:
         stage_prefix: str = "/World/quadrotor",
         vehicle: Vehicle = IRIS,
         vehicle_id: int = 0,
-        init_pos: Sequence[float] = (0.0, 0.0, 0.07),
+        init_pos: Sequence[float] = (0.0, 0.0, LANDING_HEIGHT),
         init_orientation: Sequence[float] = (0.0, 0.0, 0.0, 1.0),
         config: MultirotorConfig = MultirotorConfig(),
     ):
@@ -378,7 +379,7 @@ class Multirotor:
         self.backends = tuple(config.backends)
         self.engine = get_engine(config.engine, scene=config.scene) if isinstance(config.engine, str) else config.engine
         self.model = self.engine.build(vehicle, config.dt)
-        self.initial_state = State.create(init_pos, init_orientation, dtype=jnp.asarray(vehicle.mass).dtype)
+        self.initial_state = State.create(init_pos, init_orientation, dtype=dtype_of(vehicle.mass))
         self._rollout = jax.jit(
             lambda model, s, n: rollout(self.engine, model, self.backends, s, n),
             static_argnums=2,

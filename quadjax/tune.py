@@ -68,14 +68,15 @@ import numpy as np
 import optax
 
 from quadjax import batch, remat, sim, trajectories as traj_mod
-from quadjax._pytree import pytree_dataclass, static_field
+from quadjax._pytree import dtype_of, pytree_dataclass, static_field
 from quadjax.batch import Worlds
 from quadjax.controllers import DEFAULT_GAINS, Gains, NonlinearController
 from quadjax.montecarlo import Normal, Sweep, Uniform, sample as mc_sample
 from quadjax.physics import WORLD_AXIS, get_engine
 from quadjax.scene import Scene
 from quadjax.trajectories import Trajectory
-from quadjax.vehicle import GRAVITY, IRIS, Vehicle, safe_sqrt
+from quadjax.constants import DT
+from quadjax.vehicle import IRIS, Vehicle, hover_rotor_speeds, safe_sqrt
 
 Array = jax.Array
 
@@ -285,7 +286,7 @@ def make_problem(
     *,
     sweep: Sweep = DEFAULT_SWEEP,
     vehicle: Vehicle = IRIS,
-    dt: float = 1.0 / 250.0,
+    dt: float = DT,
     settle: float = 1.0,
     landing_height: float = Scene().landing_height,
 ) -> Problem:
@@ -303,7 +304,7 @@ def make_problem(
     samples = int(samples)
     from quadjax.state import State
 
-    dtype = jnp.asarray(vehicle.mass).dtype
+    dtype = dtype_of(vehicle.mass)
     parts, steps = [], []
     for i, t in enumerate(trajs):
         start = State.create(np.asarray(t.p[0]), dtype=dtype)
@@ -577,7 +578,7 @@ def tune(
     engine: str | Any = "rigid",
     scene: Scene | None = None,
     vehicle: Vehicle = IRIS,
-    dt: float = 1.0 / 250.0,
+    dt: float = DT,
     settle: float = 1.0,
     sampling: str = "row",
     weights: LossWeights = LossWeights(),
@@ -639,7 +640,7 @@ def tune(
     opt = make_optimizer(optimizer, learning_rate)
     idx = _share_index(share)
     _percentile(validation_statistic)
-    dtype = jnp.asarray(vehicle.mass).dtype
+    dtype = dtype_of(vehicle.mass)
     gains0 = as_gains(gains, dtype)
     key = jax.random.PRNGKey(0) if key is None else key
     problem = make_problem(trajectories, key, samples, sweep=sweep, vehicle=vehicle, dt=dt, settle=settle)
@@ -765,7 +766,7 @@ def evaluate(
     engine: str | Any = "rigid",
     scene: Scene | None = None,
     vehicle: Vehicle = IRIS,
-    dt: float = 1.0 / 250.0,
+    dt: float = DT,
     settle: float = 1.0,
     sampling: str = "row",
     weights: LossWeights = LossWeights(),
@@ -773,7 +774,7 @@ def evaluate(
     """Fly ``gains`` on every (trajectory, sample) world with the tuning's own machinery
     (:func:`world_metrics`, forward only). Give ``trajectories`` (and ``key``, ``samples``,
     ``sweep``) or a ready ``problem``; use another ``key`` than the tuning's for held-out samples."""
-    dtype = jnp.asarray(vehicle.mass).dtype
+    dtype = dtype_of(vehicle.mass)
     gains = as_gains(gains, dtype)
     if problem is None:
         if trajectories is None:

@@ -35,11 +35,12 @@ import jax.numpy as jnp
 import numpy as np
 
 from quadjax import linalg
-from quadjax._pytree import pytree_dataclass, static_field
+from quadjax._pytree import dtype_of, pytree_dataclass, static_field, to_jax
+from quadjax import constants as C
+from quadjax.constants import GRAVITY
 
 Array = jax.Array
 
-GRAVITY = 9.81
 
 
 def _is_concrete(x: Any) -> bool:
@@ -217,20 +218,15 @@ def validate(vehicle: Vehicle) -> Vehicle:
 # --------------------------------------------------------------------------------- presets
 #: The Pegasus Iris (3DR Iris), with exactly the values of Pegasus' model files.
 IRIS = Vehicle.create(
-    mass=1.5,
-    inertia=(0.029125, 0.029125, 0.055225),
-    rotor_positions=(
-        (0.13799, -0.20672, 0.023),
-        (-0.12511, 0.21875, 0.023),
-        (0.13800, 0.20258, 0.023),
-        (-0.12415, -0.22235, 0.023),
-    ),
-    rotor_directions=(-1.0, -1.0, 1.0, 1.0),
-    thrust_coefficient=8.54858e-6,
-    moment_coefficient=1e-6,
+    mass=C.IRIS_MASS,
+    inertia=C.IRIS_INERTIA,
+    rotor_positions=C.IRIS_ROTOR_POSITIONS,
+    rotor_directions=C.IRIS_ROTOR_DIRECTIONS,
+    thrust_coefficient=C.IRIS_THRUST_COEFFICIENT,
+    moment_coefficient=C.IRIS_MOMENT_COEFFICIENT,
     min_rotor_speed=0.0,
-    max_rotor_speed=1100.0,
-    drag=(0.50, 0.30, 0.0),
+    max_rotor_speed=C.IRIS_MAX_ROTOR_SPEED,
+    drag=C.IRIS_DRAG,
     rotor_time_constant=0.0,
 )
 
@@ -247,9 +243,9 @@ def _hexacopter() -> Vehicle:
         inertia=(0.06, 0.06, 0.11),
         rotor_positions=positions,
         rotor_directions=(1.0, -1.0, 1.0, -1.0, 1.0, -1.0),
-        thrust_coefficient=8.54858e-6,
-        moment_coefficient=1e-6,
-        max_rotor_speed=1100.0,
+        thrust_coefficient=C.IRIS_THRUST_COEFFICIENT,
+        moment_coefficient=C.IRIS_MOMENT_COEFFICIENT,
+        max_rotor_speed=C.IRIS_MAX_ROTOR_SPEED,
         drag=(0.4, 0.4, 0.0),
     )
 
@@ -267,7 +263,52 @@ def clip(x: Array, lo: Array, hi: Array) -> Array:
     maximum speed (which the saturating allocation produces) passes its gradient, and the
     gradients w.r.t. ``lo`` / ``hi`` are 1 only strictly outside. Values equal ``jnp.clip``'s.
     """
-    return jnp.where(x > hi, hi, jnp.where(x < lo, lo, x))
+    return linalg.clip(x, lo, hi)
+
+
+# ------------------------------------------------------------- the stages, in component form
+# Written on components (quadjax.linalg): each rotor array a tuple of n scalars, each vector a
+# tuple of 3. These are the functions every loop runs (generic, fused and kernel); the array
+# functions below wrap them.
+def lag(vehicle: Vehicle, omega, omega_ref, dt):
+    """Rotor speeds after ``dt`` of first-order lag towards the clipped command (components).
+
+    With time constant ``tau > 0`` the exact discretisation of ``d omega/dt = (ref - omega)/tau``;
+    ``tau = 0`` is instantaneous (Pegasus' rotors).
+    """
+    lo, hi = linalg.split(vehicle.min_rotor_speed), linalg.split(vehicle.max_rotor_speed)
+    tau = vehicle.rotor_time_constant
+    lagged = tau > 0
+    alpha = jnp.where(lagged, jnp.exp(-dt / jnp.where(lagged, tau, 1.0)), 0.0)
+    out = []
+    for i in range(len(omega)):
+        target = linalg.clip(omega_ref[i], lo[i], hi[i])
+        out.append(target + alpha * (omega[i] - target))
+    return tuple(out)
+
+
+def wrench(vehicle: Vehicle, omega, v_body):
+    """``(force, torque)`` on the body in FLU from rotor speeds and body velocity (components).
+
+    Rotor thrusts ``k_T omega^2`` along body +z at the rotor positions (their moment gives roll
+    and pitch torque), the rotors' drag moments ``k_M omega^2 dir`` the yaw torque, and linear drag
+    ``-diag(d) v_body`` at the COM. Speeds are clipped to each rotor's range first.
+    """
+    lo, hi = linalg.split(vehicle.min_rotor_speed), linalg.split(vehicle.max_rotor_speed)
+    k_t, k_m = linalg.split(vehicle.thrust_coefficient), linalg.split(vehicle.moment_coefficient)
+    spin, r = linalg.split(vehicle.rotor_directions), linalg.split(vehicle.rotor_positions)
+    d = linalg.split(vehicle.drag)
+    n = len(omega)
+    om2 = [linalg.clip(omega[i], lo[i], hi[i]) ** 2 for i in range(n)]
+    thrust = [k_t[i] * om2[i] for i in range(n)]
+    total, tx, ty, tz = thrust[0], r[0][1] * thrust[0], -r[0][0] * thrust[0], k_m[0] * om2[0] * spin[0]
+    for i in range(1, n):
+        total = total + thrust[i]
+        tx = tx + r[i][1] * thrust[i]
+        ty = ty - r[i][0] * thrust[i]
+        tz = tz + k_m[i] * om2[i] * spin[i]
+    force = (-d[0] * v_body[0], -d[1] * v_body[1], total - d[2] * v_body[2])
+    return force, (tx, ty, tz)
 
 
 def clip_rotor_speeds(vehicle: Vehicle, omega: Array) -> Array:
@@ -281,28 +322,16 @@ def rotor_thrusts(vehicle: Vehicle, omega: Array) -> Array:
     return vehicle.thrust_coefficient * omega**2
 
 
-def body_wrench(vehicle: Vehicle, omega: Array, linear_body_velocity: Array) -> tuple[Array, Array]:
-    """Total force and torque on the body, both in FLU, from rotor speeds and body velocity.
+def rotor_lag(vehicle: Vehicle, omega: Array, omega_ref: Array, dt: Array) -> Array:
+    """Rotor speeds after ``dt`` of first-order lag towards the clipped command (:func:`lag`)."""
+    return linalg.join(lag(vehicle, linalg.split(omega), linalg.split(omega_ref), dt))
 
-    Rotor thrusts act along body +z at the rotor positions (their moment gives roll and pitch
-    torque), the rotors' drag moments give the yaw torque, and linear drag acts at the COM.
-    """
-    omega = clip_rotor_speeds(vehicle, omega)
-    thrust = vehicle.thrust_coefficient * omega**2
-    r = vehicle.rotor_positions
-    # sums over the rotors written per component (quadjax.linalg): they fuse under vmap
-    total = linalg.total(thrust)
-    # r x (0, 0, F) = (y F, -x F, 0)
-    torque = jnp.stack(
-        [
-            linalg.total(r[:, 1] * thrust),
-            -linalg.total(r[:, 0] * thrust),
-            linalg.total(vehicle.moment_coefficient * omega**2 * vehicle.rotor_directions),
-        ]
-    )
-    drag = -vehicle.drag * linear_body_velocity
-    force = drag + jnp.stack([jnp.zeros_like(total), jnp.zeros_like(total), total])
-    return force, torque
+
+def body_wrench(vehicle: Vehicle, omega: Array, linear_body_velocity: Array) -> tuple[Array, Array]:
+    """Total force and torque on the body, both in FLU, from rotor speeds and body velocity
+    (:func:`wrench` on arrays)."""
+    force, torque = wrench(vehicle, linalg.split(omega), linalg.split(linear_body_velocity))
+    return linalg.join(force), linalg.join(torque)
 
 
 # ------------------------------------------------------------------------------ allocation
@@ -361,18 +390,20 @@ class Allocation:
         if all(_is_concrete(x) for x in leaves):
             rotors = vehicle.replace(**{f: _as_float64(getattr(vehicle, f)) for f in (
                 "thrust_coefficient", "rotor_positions", "moment_coefficient", "rotor_directions")})
-            A = np.asarray(allocation_matrix(rotors))
-            pinv = np.linalg.pinv(A)
-            if not isinstance(vehicle.thrust_coefficient, np.ndarray):
-                pinv = jnp.asarray(pinv, jnp.asarray(vehicle.thrust_coefficient).dtype)
+            pinv = to_jax(_pinv64(rotors), dtype_of(vehicle.thrust_coefficient))
         else:
             pinv = jnp.linalg.pinv(allocation_matrix(vehicle))
-        return cls(pinv=pinv, max_rotor_speed=vehicle.max_rotor_speed, saturation=saturation,
-                   sharpness=float(sharpness))
+        return cls(pinv=pinv, max_rotor_speed=to_jax(vehicle.max_rotor_speed, pinv.dtype),
+                   saturation=saturation, sharpness=float(sharpness))
 
 
 def _as_float64(x: Any) -> np.ndarray:
     return np.asarray(x, dtype=np.float64)
+
+
+def _pinv64(vehicle: Vehicle) -> np.ndarray:
+    """``pinv(A)`` of concrete rotor parameters, in float64 numpy."""
+    return np.linalg.pinv(np.asarray(allocation_matrix(vehicle), np.float64))
 
 
 def safe_sqrt(x: Array) -> Array:
@@ -381,8 +412,7 @@ def safe_sqrt(x: Array) -> Array:
     The inner ``where`` keeps ``sqrt`` away from 0 so that its derivative, which reverse mode
     evaluates on both branches, is never ``inf * 0 = NaN``.
     """
-    positive = x > 0
-    return jnp.where(positive, jnp.sqrt(jnp.where(positive, x, 1.0)), 0.0)
+    return linalg.safe_sqrt(x)
 
 
 def safe_norm(v: Array, axis: int = -1) -> Array:
@@ -412,19 +442,29 @@ def allocate(allocation: Allocation, force: Array, torque: Array) -> Array:
     Gradients of the exact rule: see the module docstring; the ``where`` guards keep both
     branches finite so that reverse mode never multiplies ``0 * inf``.
     """
-    wrench = jnp.concatenate([jnp.reshape(force, (1,)), jnp.reshape(torque, (3,))])
-    raw = linalg.matvec(allocation.pinv, wrench)  # pinv(A) @ wrench, fused under vmap
+    return linalg.join(allocate_components(allocation, force, linalg.split(jnp.reshape(torque, (3,)))))
+
+
+def allocate_components(allocation: Allocation, force, torque):
+    """:func:`allocate` on components: ``force`` a scalar, ``torque`` 3 scalars; n rotor speeds."""
+    wrench = (force,) + tuple(torque)
+    pinv = linalg.split(allocation.pinv)
+    limit = linalg.split(allocation.max_rotor_speed)
+    n = len(pinv)
+    raw = [linalg.vdot(pinv[i], wrench) for i in range(n)]
     if allocation.saturation == "smooth":
         k = allocation.sharpness
-        limit_sq = allocation.max_rotor_speed**2
-        u = softplus(raw / limit_sq, k)
-        ratio = jax.nn.logsumexp(k * u) / k
-        u = u / (1.0 + softplus(ratio - 1.0, k))
-        return safe_sqrt(u * limit_sq)
-    omega_sq = jnp.maximum(raw, 0.0)
-    ratio = linalg.amax(omega_sq / allocation.max_rotor_speed**2)
-    omega_sq = jnp.where(ratio >= 1.0, omega_sq / jnp.where(ratio >= 1.0, ratio, 1.0), omega_sq)
-    return safe_sqrt(omega_sq)
+        limit_sq = [limit[i] ** 2 for i in range(n)]
+        u = [softplus(raw[i] / limit_sq[i], k) for i in range(n)]
+        top = jax.lax.stop_gradient(linalg.vmax(tuple(k * x for x in u)))
+        ratio = (top + jnp.log(linalg.vsum(tuple(jnp.exp(k * x - top) for x in u)))) / k
+        shrink = 1.0 + softplus(ratio - 1.0, k)
+        return tuple(linalg.safe_sqrt(u[i] / shrink * limit_sq[i]) for i in range(n))
+    sq = [jnp.maximum(x, 0.0) for x in raw]
+    ratio = linalg.vmax(tuple(sq[i] / limit[i] ** 2 for i in range(n)))
+    saturated = ratio >= 1.0
+    div = jnp.where(saturated, ratio, 1.0)
+    return tuple(linalg.safe_sqrt(jnp.where(saturated, s / div, s)) for s in sq)
 
 
 def force_and_torques_to_velocities(vehicle: Vehicle, force: Array, torque: Array) -> Array:
@@ -442,8 +482,9 @@ def hover_rotor_speeds(vehicle: Vehicle, gravity: float = GRAVITY) -> Array:
     For concrete parameters the result is computed in float64 numpy (exact to the last bit of
     the working precision); traced parameters go through :func:`allocate`.
     """
-    allocation = Allocation.from_vehicle(vehicle)
-    if isinstance(allocation.pinv, np.ndarray) and _is_concrete(vehicle.mass):
+    leaves = (vehicle.mass, vehicle.thrust_coefficient, vehicle.rotor_positions,
+              vehicle.moment_coefficient, vehicle.rotor_directions)
+    if all(isinstance(x, np.ndarray) for x in leaves):
         wrench = np.array([float(vehicle.mass) * gravity, 0.0, 0.0, 0.0])
-        return np.sqrt(np.maximum(allocation.pinv @ wrench, 0.0))
-    return allocate(allocation, vehicle.mass * gravity, jnp.zeros(3))
+        return np.sqrt(np.maximum(_pinv64(vehicle) @ wrench, 0.0))
+    return allocate(Allocation.from_vehicle(vehicle), vehicle.mass * gravity, jnp.zeros(3))

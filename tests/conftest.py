@@ -23,26 +23,6 @@ REFERENCE_DIR = Path(
 )
 PROJECT_DIR = Path(__file__).resolve().parents[1]
 
-#: Set in the child interpreter that runs the tests marked ``isolated`` (tests/test_isolated.py).
-ISOLATED_CHILD = "QUADJAX_ISOLATED_CHILD"
-
-
-def pytest_collection_modifyitems(config, items):
-    """Tests marked ``isolated`` run in one fresh interpreter (tests/test_isolated.py), not here.
-
-    They are float64 checks against analytic solutions at 1e-9 that, in one long pytest process,
-    came out as if the inertia had been rounded to float32 (3.9e-9 relative) once earlier tests
-    had run; a plain script does not reproduce it and the cause is not found yet. Run apart they
-    keep their full precision.
-    """
-    if os.environ.get(ISOLATED_CHILD):
-        return
-    skip = pytest.mark.skip(reason="runs in a fresh interpreter: tests/test_isolated.py")
-    for item in items:
-        if item.get_closest_marker("isolated"):
-            item.add_marker(skip)
-
-
 def pegasus_csv(name: str) -> Path:
     """Path of a Pegasus reference CSV, or skip the test when the shared data is absent."""
     path = REFERENCE_DIR / name

@@ -107,36 +107,8 @@ def _assert(r64, r32):
         assert abs(r["fd"]) > 1e-8, f"{g}: the loss does not depend on this group (fd {r['fd']})"
 
 
-def _isolated(nodeid, slow=False):
-    """Run ``nodeid`` in a fresh interpreter (returns True there is nothing left to do here).
-
-    Why: in one pytest process, float64 analytic tests that run *after* these float64/float32 FD
-    checks (tests/test_physics.py pure yaw and drag, tests/test_rigid.py) came out as if the
-    inertia had been rounded to float32 (3.9e-9 relative), although ``qj.IRIS`` itself is
-    unchanged; not reproduced outside pytest and not root-caused yet. Isolating the checks keeps
-    those exact tests meaningful.
-    """
-    import os
-    import subprocess
-    import sys
-
-    if os.environ.get("QUADJAX_TEST_CHILD"):
-        return False
-    from conftest import PROJECT_DIR
-
-    marks = ["-m", "slow"] if slow else []
-    r = subprocess.run([sys.executable, "-m", "pytest", "-q", "-s", "-p", "no:cacheprovider", *marks, nodeid],
-                       env={**os.environ, "QUADJAX_TEST_CHILD": "1"}, cwd=PROJECT_DIR,
-                       capture_output=True, text=True)
-    print(r.stdout[-4000:])
-    assert r.returncode == 0, r.stdout[-4000:] + r.stderr[-2000:]
-    return True
-
-
 def test_rigid_gradients_match_finite_differences():
-    """In flight and through take-off, in one fresh interpreter: the two share the compilations."""
-    if _isolated("tests/test_gradients.py::test_rigid_gradients_match_finite_differences"):
-        return
+    """In flight and through take-off (the two share the compilations)."""
     for start in ("flight", "takeoff"):
         r64, r32 = _check("rigid", start)
         _report(f"rigid/{start}", r64, r32)
@@ -384,12 +356,7 @@ def _worlds_loss(engine, fused, checkpoint, num_steps=150):
 def test_pinned_checkpoint_has_the_values_and_gradients_of_jax_checkpoint(fused):
     """checkpoint="pinned" (quadjax.remat): evaluated, it is the plain loop, bit for bit; under
     value_and_grad its value and gradient are jax.checkpoint's to rounding (float64: 1e-12 and
-    1e-9), on the generic and the fused loop, batched, with per-world trajectory tables. In a
-    fresh interpreter, as the finite-difference checks (after the float32 MJX tests of this file
-    the two float64 gradients differed by 2e-7: the contamination ``_isolated`` describes)."""
-    if _isolated(f"tests/test_gradients.py::test_pinned_checkpoint_has_the_values_and_gradients_of_jax_checkpoint"
-                 f"[{fused}]", slow=not fused):
-        return
+    1e-9), on the generic and the fused loop, batched, with per-world trajectory tables."""
     with jax.enable_x64(True):
         qj64 = qj.astype(qj.IRIS, jnp.float64)
         assert jnp.asarray(qj64.mass).dtype == jnp.float64

@@ -64,7 +64,6 @@ def test_free_fall_rk4_matches_continuous_solution():
 
 
 @pytest.mark.parametrize("tau_z", [0.05, -0.02])
-@pytest.mark.isolated
 def test_pure_yaw_spins_up_at_tau_over_izz(tau_z):
     with jax.enable_x64(True):
         iris = qj.astype(qj.IRIS, jnp.float64)
@@ -82,7 +81,6 @@ def test_pure_yaw_spins_up_at_tau_over_izz(tau_z):
         np.testing.assert_allclose(final.position, [0.0, 0.0, 5.0], atol=1e-9)
 
 
-@pytest.mark.isolated
 def test_linear_drag_decelerates_exponentially():
     with jax.enable_x64(True):
         iris = qj.astype(qj.IRIS, jnp.float64)

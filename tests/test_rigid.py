@@ -101,7 +101,6 @@ def test_rk4_converges_at_fourth_order_while_tumbling():
 
 
 @pytest.mark.parametrize("tau_z", [0.05, -0.02])
-@pytest.mark.isolated
 def test_pure_yaw_spins_up_at_tau_over_izz(tau_z):
     with jax.enable_x64(True):
         iris = qj.astype(qj.IRIS, jnp.float64)
@@ -118,7 +117,6 @@ def test_pure_yaw_spins_up_at_tau_over_izz(tau_z):
         np.testing.assert_allclose(final.position, [0.0, 0.0, 5.0], atol=1e-9)
 
 
-@pytest.mark.isolated
 def test_linear_drag_decelerates_exponentially():
     with jax.enable_x64(True):
         iris = qj.astype(qj.IRIS, jnp.float64)
@@ -186,7 +184,6 @@ def test_closed_loop_matches_mjx_float64(closed_loop_f64):
     np.testing.assert_allclose(q_rigid, q_mjx, rtol=0, atol=1e-10)
 
 
-@pytest.mark.isolated
 def test_tumbling_in_wind_matches_mjx_float64():
     """Open loop, unequal rotor speeds, body rates about every axis (the gyroscopic term), in a
     steady wind (drag on the air-relative velocity)."""
@@ -373,7 +370,6 @@ def test_clear_errors():
         RigidEngine(friction=-1.0)
 
 
-@pytest.mark.isolated
 def test_wind_drags_a_hovering_vehicle_along():
     with jax.enable_x64(True):
         iris = qj.astype(qj.IRIS, jnp.float64)
