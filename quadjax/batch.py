@@ -129,39 +129,19 @@ KERNEL_MIN_WORLDS = 4096
 
 
 def _kernel_rollout(engine: Engine, backends: tuple, num_steps: int, options: dict, mesh: Mesh | None):
-    """The batched rollout through :func:`quadjax.kernels.loop` (state in registers)."""
-    from quadjax import fused as fused_loop
+    """The batched rollout through :func:`quadjax.kernels.rollout_worlds` (state in registers)."""
     from quadjax import kernels
 
     tuning = {k: options.pop(k) for k in ("block", "num_warps", "interpret") if k in options}
     options.pop("checkpoint", None)  # the kernel's backward pass is checkpointed per step anyway
     options.pop("unroll", None)
+    if options.get("record_states") or options.get("record_statistics") or options.get("record_every", 1) != 1:
+        raise ValueError("fused='kernel', but the kernel does not cover this: recording states or statistics "
+                         "is not done in the kernel (it keeps no per-step rows)")
+    loop = sim.Loop(engine, backends, tuple(sorted((options.pop("metrics", None) or {}).items())))
 
     def many(model, worlds):
-        def prep(world):
-            m, s0 = init_world(engine, model, backends, world)
-            reason = kernels.supports(engine, m, backends, s0, **options)
-            if reason is not None:
-                raise ValueError(f"fused='kernel', but the kernel does not cover this: {reason}")
-            consts, rows, carry = fused_loop.prepare(engine, m, backends, s0)
-            return consts, rows, carry, s0, bool(m.ground)
-
-        first = jax.tree_util.tree_map(lambda x: x[0], worlds)
-        _, shared_rows, _, _, ground = prep(first)
-        consts, rows, carry, s0 = jax.vmap(lambda w: prep(w)[:4])(worlds)
-        rows = shared_rows if worlds.trajectory is None else rows
-        run = functools.partial(kernels.loop, num_steps=num_steps, ground=ground, **tuning)
-        if mesh is None:
-            c = run(consts, rows, carry)
-        else:
-            world_axis = PartitionSpec("batch")
-            c = jax.shard_map(
-                lambda k, r, c: run(k, r, c), mesh=mesh,
-                in_specs=(world_axis, PartitionSpec() if worlds.trajectory is None else world_axis,
-                          world_axis),
-                out_specs=world_axis, check_vma=False,
-            )(consts, rows, carry)
-        return jax.vmap(lambda s, c: fused_loop.finish(s, c, num_steps))(s0, c)
+        return kernels.rollout_worlds(loop, engine, model, backends, worlds, init_world, num_steps, mesh, **tuning)
 
     return many
 

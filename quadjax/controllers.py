@@ -29,7 +29,7 @@ from quadjax._pytree import dtype_of, pytree_dataclass, to_jax
 from quadjax.state import State
 from quadjax.trajectories import Reference, Trajectory
 from quadjax.constants import GRAVITY
-from quadjax.vehicle import Allocation, Vehicle, allocate
+from quadjax.vehicle import Allocation, Vehicle, allocate, allocate_components
 
 Array = jax.Array
 
@@ -43,16 +43,17 @@ class Backend:
     ``update(state, sensors, ctrl_state, dt) -> (rotor_ref, ctrl_state)``, both pure.
 
     ``results_file`` (optional) is where :meth:`quadjax.Multirotor.stop` saves the statistics this
-    backend records, as Pegasus' ``stop()`` does. ``meta`` is a tuple of ``(key, value)`` pairs
-    describing the backend's static configuration (how :mod:`quadjax.fused` recognises a
-    :func:`NonlinearController` it can fuse); it never changes what ``update`` computes.
+    backend records, as Pegasus' ``stop()`` does. ``components``: ``update`` also takes a state
+    whose vectors are component tuples (:mod:`quadjax.linalg`) and then returns its rotor
+    references and state in that form (the fused loops run such backends as they are; others get
+    array states there). Arrays in, arrays out, either way.
     """
 
     init: Callable[[Vehicle], Any]
     update: Callable[[State, Any, Any, Array], tuple[Array, Any]]
     name: str = "backend"
     results_file: str | None = None
-    meta: tuple = ()
+    components: bool = False
 
 
 # ------------------------------------------------------------------------------- pytrees
@@ -141,6 +142,10 @@ class ControlOutput(NamedTuple):
 
 
 # ------------------------------------------------------------------------------ the law
+def _is_vec(x: Any) -> bool:
+    return isinstance(x, tuple)
+
+
 def _normalize(v: Array, eps: float = 1e-12) -> Array:
     """``v / max(|v|, eps)``: exactly ``v / |v|`` for ``|v| >= eps``, finite value and gradient at
     ``v = 0`` (the ``maximum`` picks the constant there, so ``sqrt`` never sees 0 and the result
@@ -305,15 +310,15 @@ def NonlinearController(
         else:
             index = cs.index
             ref = trajectories.interpolate(cs.trajectory, time)
-        out = geometric_control(state, ref, cs.integral, cs.gains, cs.model, dt)
-        rotor_ref = allocate(cs.model.allocation, out.thrust, out.torque)
+        out = control(state, ref, cs.integral, cs.gains, cs.model, dt)
+        rotor_ref = allocate_components(cs.model.allocation, out.thrust, out.torque)
         stats = out.statistics.replace(time=time)
-        return rotor_ref, cs.replace(time=time, index=index, integral=out.integral, statistics=stats)
+        form = linalg.form_of(state.position)  # arrays in, arrays out; components in, components out
+        return form(rotor_ref), cs.replace(time=time, index=index, integral=form(out.integral),
+                                           statistics=jax.tree_util.tree_map(form, stats, is_leaf=_is_vec))
 
-    meta = (("kind", "NonlinearController"), ("sampling", sampling), ("builtin", builtin),
-            ("reverse", bool(reverse)), ("saturation", saturation))
     return Backend(init=init, update=update, name="NonlinearController", results_file=results_file,
-                   meta=meta)
+                   components=True)
 
 
 def ConstantRotorSpeeds(rotor_speeds: Sequence[float] | Array) -> Backend:

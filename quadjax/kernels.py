@@ -1,29 +1,28 @@
-"""The fused closed loop as one GPU kernel: many steps per launch, each world's state in registers.
+"""The closed loop as one GPU kernel: many steps per launch, each world's state in registers.
 
-:mod:`quadjax.fused` writes the closed loop (the rigid engine, one :func:`NonlinearController`,
-the allocation) as elementwise scalar code, so XLA compiles a step into one loop fusion. Each
-step is still one kernel launch that reads and writes the whole batch's state from GPU memory:
-about 250 bytes per world per step, which at a million worlds puts the loop at the memory
-roofline (benchmarks/throughput.py). This module runs the same step function inside a Pallas
-(Triton) kernel: each program takes a block of worlds, loads their state and constants once,
-runs ``lax.fori_loop`` over all the steps with the state in registers, and writes the final
-state once. Memory traffic is then only the trajectory rows each step reads (shared by every
-world, so they stay in cache), and the loop is bound by arithmetic.
+The fused loop (:mod:`quadjax.fused`) is the one step of :func:`quadjax.sim.rollout` on scalar
+components, which XLA compiles into a few loop fusions per step; each step is still a kernel
+launch that reads and writes the whole batch's state from GPU memory. This module runs that same
+step (:class:`quadjax.sim.Loop`'s ``body``: the stages and every metric's update) inside a Pallas
+(Triton) kernel: each program takes a block of worlds, loads their carry and model once, runs
+``lax.fori_loop`` over all the steps with the state in registers, and writes the final carry
+once. Memory traffic is then only the trajectory rows each step reads (shared by every world, so
+they stay in cache).
 
     final, out = batch.rollout(engine, model, backends, worlds, 2500, fused="kernel")
 
 :func:`quadjax.batch.rollout` picks it with ``fused="auto"`` on a GPU from
-:data:`quadjax.batch.KERNEL_MIN_WORLDS` worlds per device. It covers what :func:`quadjax.fused.supports`
-covers, and the values are those of :func:`quadjax.fused.rollout` to rounding (the same step
-function; tests/test_kernels.py compares them in Pallas' interpreter on the CPU).
+:data:`quadjax.batch.KERNEL_MIN_WORLDS` worlds per device. It covers what the fused loop covers
+with at most one tabulated trajectory (row sampling), no PRNG-driven stage (gusts: the PRNG does
+not lower to Triton), nothing recorded: :func:`supports` says why not. Values are those of the
+fused loop to rounding (the same step; tests/test_kernels.py compares them in Pallas' interpreter).
 
 Gradients: a Pallas kernel has no derivative, so :func:`loop` is a ``jax.custom_vjp`` whose
-forward pass is the kernel and whose backward pass differentiates the same step written as a
-``lax.scan`` over the batch (:func:`reference`, checkpointed per step). ``jax.grad`` therefore
-works and gives the fused loop's gradients; forward-mode (``jax.jvp``) does not.
+forward pass is the kernel and whose backward pass differentiates the same body written as a
+``lax.scan`` over the batch (:func:`reference`, checkpointed per step).
 
 On the CPU the kernel runs only in Pallas' interpreter (``interpret=True``, chosen automatically
-there): correct but slow, for tests. Use ``fused=True`` (:mod:`quadjax.fused`) for speed there.
+there): correct but slow, for tests.
 """
 
 from __future__ import annotations
@@ -35,7 +34,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from quadjax import fused
+from quadjax import linalg
+from quadjax.trajectories import Reference
 
 Array = jax.Array
 
@@ -82,25 +82,50 @@ def _unpack(spec: _Spec, f_row, i_row) -> Any:
     return jax.tree_util.tree_unflatten(spec.treedef, leaves)
 
 
-def _lookup(tab, world, width):
-    """``rows(index, column)`` on a ``(W, T * width)`` table; ``world`` picks each world's row."""
-
-    def rows(index, column):
-        return tab[world, index * width + column]
-
-    return rows
+#: Columns of the trajectory table the kernel reads (:func:`table`), in order.
+COLUMNS = ("t", "px", "py", "pz", "vx", "vy", "vz", "ax", "ay", "az", "jx", "jy", "jz",
+           "cos_yaw", "sin_yaw", "yaw_rate")
+WIDTH = len(COLUMNS)
 
 
-def _kernel(kf_ref, ki_ref, cf_ref, ci_ref, tab_ref, of_ref, oi_ref, *, kspec, cspec, num_steps,
-            ground, shared, block, width):
+def table(trajectory: Any, dtype: Any) -> Array:
+    """The trajectory as one ``(..., T, 16)`` table of :data:`COLUMNS` (heading as cos / sin)."""
+    tr = trajectory
+    cols = [tr.t[..., None], tr.p, tr.v, tr.a, tr.j, jnp.cos(tr.yaw)[..., None],
+            jnp.sin(tr.yaw)[..., None], tr.yaw_rate[..., None]]
+    return jnp.concatenate([jnp.asarray(x, dtype) for x in cols], axis=-1)
+
+
+class TableTrajectory:
+    """A trajectory read from a flat table ``tab[world, index * 16 + column]`` (a kernel ref or
+    an array): what the controller's row sampling asks of a :class:`quadjax.Trajectory`."""
+
+    def __init__(self, tab, world, length):
+        self.tab, self.world, self.length = tab, world, length
+
+    def _at(self, index, column):
+        return self.tab[self.world, index * WIDTH + column]
+
+    def time_at(self, index):
+        return self._at(index, 0)
+
+    def row(self, index) -> Reference:
+        c = [self._at(index, k) for k in range(1, WIDTH)]
+        return Reference(p=tuple(c[0:3]), v=tuple(c[3:6]), a=tuple(c[6:9]), j=tuple(c[9:12]),
+                         yaw=(c[12], c[13]), yaw_rate=c[14])
+
+
+def _kernel(kf_ref, ki_ref, cf_ref, ci_ref, tab_ref, of_ref, oi_ref, *, body, kspec, cspec, num_steps,
+            shared, block):
     from jax.experimental import pallas as pl
 
     consts = _unpack(kspec, lambda k: kf_ref[k], lambda k: ki_ref[k])
     carry = _unpack(cspec, lambda k: cf_ref[k], lambda k: ci_ref[k])
     lanes = jax.lax.broadcasted_iota(jnp.int32, (block,), 0)
     world = jnp.zeros_like(lanes) if shared else pl.program_id(0) * block + lanes
-    rows = _lookup(tab_ref, world, width)
-    carry = jax.lax.fori_loop(0, num_steps, lambda _, c: fused._step(c, consts, rows, ground), carry)
+    model, length = consts
+    trajectory = TableTrajectory(tab_ref, world, length)
+    carry = jax.lax.fori_loop(0, num_steps, lambda _, c: body(c, model, trajectory), carry)
     for (kind, k), x in zip(cspec.slots, jax.tree_util.tree_leaves(carry)):
         if kind == "f":
             of_ref[k] = x.astype(of_ref.dtype)
@@ -108,8 +133,7 @@ def _kernel(kf_ref, ki_ref, cf_ref, ci_ref, tab_ref, of_ref, oi_ref, *, kspec, c
             oi_ref[k] = x.astype(jnp.int32)
 
 
-def _pallas(kf, ki, cf, ci, tab, *, kspec, cspec, num_steps, ground, shared, block, num_warps,
-            interpret):
+def _pallas(kf, ki, cf, ci, tab, *, body, kspec, cspec, num_steps, shared, block, num_warps, interpret):
     from jax.experimental import pallas as pl
     from jax.experimental.pallas import triton as plt
 
@@ -120,8 +144,8 @@ def _pallas(kf, ki, cf, ci, tab, *, kspec, cspec, num_steps, ground, shared, blo
     def by_world(rows):
         return pl.BlockSpec((rows, block), lambda b: (0, b))
 
-    kernel = functools.partial(_kernel, kspec=kspec, cspec=cspec, num_steps=num_steps, ground=ground,
-                               shared=shared, block=block, width=len(fused.COLUMNS))
+    kernel = functools.partial(_kernel, body=body, kspec=kspec, cspec=cspec, num_steps=num_steps,
+                               shared=shared, block=block)
     return pl.pallas_call(
         kernel,
         out_shape=(out_f, out_i),
@@ -135,26 +159,20 @@ def _pallas(kf, ki, cf, ci, tab, *, kspec, cspec, num_steps, ground, shared, blo
     )(kf, ki, cf, ci, tab)
 
 
-def reference(kf, ki, cf, ci, tab, *, kspec, cspec, num_steps, ground, shared, checkpoint=True,
-              **_):
-    """The kernel's computation as a ``lax.scan`` over the whole batch (same packing, same step)."""
+def reference(kf, ki, cf, ci, tab, *, body, kspec, cspec, num_steps, shared, checkpoint=True, **_):
+    """The kernel's computation as a ``lax.scan`` over the whole batch (same packing, same body)."""
     size = kf.shape[1]
-    consts = _unpack(kspec, lambda k: kf[k], lambda k: ki[k])
+    model, length = _unpack(kspec, lambda k: kf[k], lambda k: ki[k])
     carry = _unpack(cspec, lambda k: cf[k], lambda k: ci[k])
-    width = len(fused.COLUMNS)
-    if shared:  # the gather XLA fuses into the step (as quadjax.fused under vmap)
-        rows = fused._Rows(jnp.reshape(tab, (-1, width)))
-    else:
-        table = jnp.reshape(tab, (size, -1, width))
-        world = jnp.arange(size, dtype=jnp.int32)
-        rows = lambda index, column: table[world, index, column]  # noqa: E731
+    world = jnp.zeros((size,), jnp.int32) if shared else jnp.arange(size, dtype=jnp.int32)
+    trajectory = TableTrajectory(tab, world, length)
 
-    def body(c, _):
-        return fused._step(c, consts, rows, ground), None
+    def step(c, _):
+        return body(c, model, trajectory), None
 
     if checkpoint:
-        body = jax.checkpoint(body)
-    carry, _ = jax.lax.scan(body, carry, None, length=num_steps)
+        step = jax.checkpoint(step)
+    carry, _ = jax.lax.scan(step, carry, None, length=num_steps)
     f, i, _ = _pack(carry, cf.dtype)
     return f, i
 
@@ -178,8 +196,8 @@ def _zeros_like_int(x):
 
 
 @functools.lru_cache(maxsize=64)
-def _differentiable(kspec, cspec, num_steps, ground, shared, block, num_warps, interpret):
-    static = dict(kspec=kspec, cspec=cspec, num_steps=num_steps, ground=ground, shared=shared)
+def _differentiable(body, kspec, cspec, num_steps, shared, block, num_warps, interpret):
+    static = dict(body=body, kspec=kspec, cspec=cspec, num_steps=num_steps, shared=shared)
 
     @jax.custom_vjp
     def run(kf, ki, cf, ci, tab):
@@ -225,13 +243,14 @@ def _pad(x: Array, size: int) -> Array:
     return jnp.concatenate([x, jnp.repeat(x[..., -1:], extra, axis=-1)], axis=-1)
 
 
-def loop(consts: Any, rows: Array, carry: Any, num_steps: int, *, ground: bool,
+def loop(body: Any, model: Any, length: Array, rows: Array, carry: Any, num_steps: int, *,
          block: int = DEFAULT_BLOCK, num_warps: int = DEFAULT_WARPS,
          interpret: bool | None = None, use_kernel: bool = True) -> Any:
-    """Fly ``num_steps`` fused steps for a batch; the final carry (leaves ``(B,)``).
+    """Fly ``num_steps`` steps of ``body`` for a batch; the final carry (leaves ``(B,)``).
 
-    ``consts`` and ``carry``: :func:`quadjax.fused.prepare`'s, every leaf with a leading batch
-    axis ``B``; ``rows``: the trajectory :func:`quadjax.fused.table`, ``(T, 16)`` shared by every
+    ``body(carry, model, trajectory) -> carry`` is one step (:meth:`quadjax.sim.Loop.body`);
+    ``model`` and ``carry`` are component-form pytrees, every leaf ``(B,)``; ``length`` ``(B,)``
+    the trajectory's valid rows; ``rows`` the trajectory :func:`table`, ``(T, 16)`` shared by every
     world or ``(B, T, 16)`` one per world. ``interpret``: run the kernel in Pallas' interpreter
     (default: on the CPU). ``use_kernel=False`` runs :func:`reference` instead (the same numbers
     through XLA; for comparison).
@@ -242,12 +261,11 @@ def loop(consts: Any, rows: Array, carry: Any, num_steps: int, *, ground: bool,
         raise ValueError(f"block must be a power of two; got {block}")
     leaves = jax.tree_util.tree_leaves(carry)
     size = int(jnp.shape(leaves[0])[0])
-    dtype = jnp.asarray(carry["p"][0]).dtype
-    kf, ki, kspec = _pack(consts, dtype)
+    dtype = jnp.result_type(*[x for x in leaves if jnp.issubdtype(jnp.result_type(x), jnp.floating)])
+    kf, ki, kspec = _pack((model, length), dtype)
     cf, ci, cspec = _pack(carry, dtype)
-    width = len(fused.COLUMNS)
-    if rows.shape[-1] != width:
-        raise ValueError(f"rows must have {width} columns (fused.table); got shape {rows.shape}")
+    if rows.shape[-1] != WIDTH:
+        raise ValueError(f"rows must have {WIDTH} columns (kernels.table); got shape {rows.shape}")
     shared = rows.ndim == 2
     tab = jnp.reshape(rows.astype(dtype), (1, -1) if shared else (size, -1))
     if not shared and tab.shape[0] != size:
@@ -256,15 +274,15 @@ def loop(consts: Any, rows: Array, carry: Any, num_steps: int, *, ground: bool,
         raise ValueError(f"the trajectory table has {tab.size} entries; the kernel indexes with int32")
     if interpret is None:
         interpret = jax.devices()[0].platform == "cpu"
-    static = dict(kspec=kspec, cspec=cspec, num_steps=int(num_steps), ground=bool(ground), shared=shared)
+    static = dict(body=body, kspec=kspec, cspec=cspec, num_steps=int(num_steps), shared=shared)
     if not use_kernel:
         f, i = reference(kf, ki, cf, ci, tab, **static)
     else:
         padded = -(-size // block) * block
         kf_, ki_, cf_, ci_ = (_pad(x, padded) for x in (kf, ki, cf, ci))
         tab_ = tab if shared else jnp.concatenate([tab, jnp.repeat(tab[-1:], padded - size, 0)], 0)
-        run = _differentiable(kspec, cspec, int(num_steps), bool(ground), shared, int(block),
-                              int(num_warps), bool(interpret))
+        run = _differentiable(body, kspec, cspec, int(num_steps), shared, int(block), int(num_warps),
+                              bool(interpret))
         f, i = run(kf_, ki_, cf_, ci_, tab_)
         f, i = f[:, :size], i[:, :size]
     return _unpack(cspec, lambda k: f[k], lambda k: i[k])
@@ -272,4 +290,65 @@ def loop(consts: Any, rows: Array, carry: Any, num_steps: int, *, ground: bool,
 
 def supports(engine: Any, model: Any, backends: Any, sim_state: Any, **options: Any) -> str | None:
     """``None`` if the kernel can fly this configuration (one world's state), else the reason."""
-    return fused.supports(engine, model, backends, sim_state, **options)
+    from quadjax import sim
+    from quadjax.controllers import NonlinearControllerState
+
+    reason = sim.fusable(engine, model, sim_state)
+    if reason is not None:
+        return reason
+    if options.get("record_states") or options.get("record_statistics"):
+        return "recording states or statistics is not done in the kernel (it keeps no per-step rows)"
+    if options.get("record_every", 1) != 1:
+        return "record_every is not done in the kernel"
+    if sim_state.wind is not None:
+        return "the wind's gust process draws from JAX's PRNG, which does not lower to Triton"
+    tabulated = [cs for cs in sim_state.ctrl if getattr(cs, "trajectory", None) is not None]
+    if len(tabulated) != 1 or not isinstance(sim_state.ctrl[0], NonlinearControllerState):
+        return "the kernel needs the first backend to be a NonlinearController with the only tabulated trajectory"
+    return None
+
+
+def rollout_worlds(loop: Any, engine: Any, model: Any, backends: tuple, worlds: Any, init_world: Any,
+                   num_steps: int, mesh: Any = None, **tuning: Any):
+    """``(final SimState, Rollout)`` of every world through the kernel (leading world axis).
+
+    ``loop``: the :class:`quadjax.sim.Loop`; ``init_world(engine, model, backends, world)`` gives
+    one world's model and initial state (:func:`quadjax.batch.init_world`).
+    """
+    from jax.sharding import PartitionSpec
+
+    def prep(world):
+        m, s0 = init_world(engine, model, backends, world)
+        reason = supports(engine, m, backends, s0)
+        if reason is not None:
+            raise ValueError(f"fused='kernel', but the kernel does not cover this: {reason}")
+        carry, lm, trajectories = loop.start(m, s0, True)
+        traj = next(t for t in trajectories if t is not None)
+        return m, s0, carry, lm, table(traj, m.dt.dtype), jnp.asarray(traj.length, jnp.int32)
+
+    first = jax.tree_util.tree_map(lambda x: x[0], worlds)
+    _, _, _, _, shared_rows, _ = prep(first)
+    models, s0, carry, lm, rows, length = jax.vmap(prep)(worlds)
+    rows = shared_rows if worlds.trajectory is None else rows
+    slot = [k for k, cs in enumerate(s0.ctrl) if getattr(cs, "trajectory", None) is not None][0]
+
+    def body(c, model_c, trajectory):
+        trajectories = tuple(trajectory if k == slot else None for k in range(len(backends)))
+        return loop.body(c, model_c, trajectories)[0]
+
+    run = functools.partial(loop_cached, body, num_steps=num_steps, **tuning)
+    if mesh is None:
+        c = run(lm, length, rows, carry)
+    else:
+        axis = PartitionSpec("batch")
+        c = jax.shard_map(lambda a, b, r, d: run(a, b, r, d), mesh=mesh,
+                          in_specs=(axis, axis, PartitionSpec() if worlds.trajectory is None else axis, axis),
+                          out_specs=axis, check_vma=False)(lm, length, rows, carry)
+    from quadjax.sim import _trajectory_of
+
+    return jax.vmap(lambda m, s, cc: loop.finish(m, s, cc, tuple(_trajectory_of(cs) for cs in s.ctrl),
+                                                 num_steps))(models, s0, c)
+
+
+def loop_cached(body, model, length, rows, carry, *, num_steps, **tuning):
+    return loop(body, model, length, rows, carry, num_steps, **tuning)

@@ -240,3 +240,23 @@ def safe_sqrt(x):
 def clip(x, lo, hi):
     """``clip(x, lo, hi)`` whose gradient w.r.t. ``x`` is 1 on the closed range ``[lo, hi]``."""
     return jnp.where(x > hi, hi, jnp.where(x < lo, lo, x))
+
+
+def is_components(x) -> bool:
+    """Whether ``x`` is a (nested) tuple of scalars, i.e. a vector in component form."""
+    return isinstance(x, tuple) and len(x) > 0 and all(
+        is_components(e) if isinstance(e, tuple) else hasattr(e, "dtype") or isinstance(e, (int, float))
+        for e in x)
+
+
+def join_tree(tree):
+    """Every component tuple of ``tree`` joined into an array (other nodes kept)."""
+    return jax.tree_util.tree_map(lambda x: join(x) if isinstance(x, tuple) else x, tree, is_leaf=is_components)
+
+
+def form_of(template):
+    """``join`` if ``template`` is an array, identity if it is a component tuple: outputs of a
+    stage in the form of its inputs."""
+    if isinstance(template, tuple):
+        return lambda t: t
+    return join

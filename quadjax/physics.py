@@ -100,7 +100,7 @@ from quadjax._pytree import pytree_dataclass, static_field, to_jax
 from quadjax.constants import DT
 from quadjax.scene import Scene, build_mjcf, vehicle_names
 from quadjax.state import State
-from quadjax.vehicle import Vehicle, body_wrench, clip_rotor_speeds
+from quadjax.vehicle import Vehicle, body_wrench, rotor_lag
 
 Array = jax.Array
 
@@ -410,15 +410,6 @@ def _materialise(leaf: np.ndarray | _Constant, traced: bool) -> Array:
     if isinstance(leaf, _Constant):
         return jnp.full(leaf.shape, leaf.value, leaf.dtype)
     return jnp.asarray(leaf) if traced else jax.device_put(leaf)
-
-
-def rotor_lag(vehicle: Vehicle, omega: Array, omega_ref: Array, dt: Array) -> Array:
-    """Rotor speeds after ``dt`` of first-order lag towards the clipped command."""
-    target = clip_rotor_speeds(vehicle, omega_ref)
-    tau = vehicle.rotor_time_constant
-    lagged = tau > 0
-    alpha = jnp.where(lagged, jnp.exp(-dt / jnp.where(lagged, tau, 1.0)), 0.0)
-    return target + alpha * (omega - target)
 
 
 @pytree_dataclass

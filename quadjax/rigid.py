@@ -81,13 +81,12 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from quadjax import rotations
+from quadjax import linalg, rotations
 from quadjax._pytree import astype, dtype_of, pytree_dataclass, static_field
-from quadjax.physics import rotor_lag
 from quadjax.constants import DT
 from quadjax.scene import Scene
 from quadjax.state import State
-from quadjax.vehicle import Vehicle, body_wrench
+from quadjax.vehicle import Vehicle, body_wrench, lag, rotor_lag, wrench
 
 Array = jax.Array
 
@@ -239,52 +238,111 @@ class RigidEngine:
         """One physics step with rotor speed commands ``rotor_ref`` (rad/s, one per rotor).
 
         ``wind`` (world frame, m/s, held over the step) makes the drag act on the air-relative
-        velocity ``R^T (v - wind)``, as in MjxEngine.
+        velocity ``R^T (v - wind)``, as in MjxEngine. The state may be arrays or, in the fused
+        loops, component tuples (:mod:`quadjax.linalg`); the result has the same form.
         """
+        components = isinstance(pstate.position, tuple)
+        if model.integrator == "RK4":
+            if components:
+                raise ValueError("the RK4 integrator runs on arrays only (it is not fused)")
+            return self._step_rk4(model, pstate, rotor_ref, wind)
+        out = euler_step(model, pstate, rotor_ref, wind)
+        return out if components else jax.tree_util.tree_map(
+            lambda ref, c: linalg.join(c).astype(ref.dtype), pstate, out)
+
+    def _step_rk4(self, model, pstate, rotor_ref, wind):
         dt = model.dt
         omega = rotor_lag(model.vehicle, pstate.rotor_speed, rotor_ref, dt).astype(dt.dtype)
         p, q, v, w = (pstate.position, pstate.quaternion, pstate.linear_velocity,
                       pstate.angular_velocity)
         wind = None if wind is None else jnp.asarray(wind, v.dtype)
-        if model.integrator == "RK4":
-            p1, q1, v1, w1 = _rk4(model, omega, wind, p, q, v, w)
-            if model.ground:
-                v1c, w1c, contact = _ground_impulse(model, p1[2], v1, w1)
-                p1 = jnp.where(_Z & contact, model.landing_height, p1 + dt * (v1c - v1))
-                q1 = _quat_integrate(q1, w1c - w1, dt)
-                v1, w1 = v1c, w1c
-        else:  # "Euler" / "implicitfast": MuJoCo's semi-implicit Euler
-            a, alpha = _accelerations(model, omega, wind, _rotation(q), v, w)
-            v1 = v + dt * a
-            w1 = w + dt * alpha
-            if model.ground:
-                v1, w1, contact = _ground_impulse(model, p[2] + dt * v1[2], v1, w1)
-            p1 = p + dt * v1
-            if model.ground:
-                p1 = jnp.where(_Z & contact, model.landing_height, p1)
-            q1 = _quat_integrate(q, w1, dt)
-        return RigidState(
-            position=p1,
-            quaternion=q1,
-            linear_velocity=v1,
-            angular_velocity=w1,
-            rotor_speed=omega,
-            linear_acceleration=(v1 - v) / dt,
-        )
+        p1, q1, v1, w1 = _rk4(model, omega, wind, p, q, v, w)
+        if model.ground:
+            v1c, w1c, contact = _ground_impulse(model, p1[2], v1, w1)
+            p1 = jnp.where(_Z & contact, model.landing_height, p1 + dt * (v1c - v1))
+            q1 = _quat_integrate(q1, w1c - w1, dt)
+            v1, w1 = v1c, w1c
+        return RigidState(position=p1, quaternion=q1, linear_velocity=v1, angular_velocity=w1,
+                          rotor_speed=omega, linear_acceleration=(v1 - v) / dt)
 
     # -------------------------------------------------------------------------- read state
     def read_state(self, model: RigidModel, pstate: RigidState) -> State:
-        """The :class:`quadjax.State` (ENU / FLU, attitude **[x, y, z, w]**)."""
+        """The :class:`quadjax.State` (ENU / FLU, attitude **[x, y, z, w]**), in the form
+        (arrays or component tuples) of ``pstate``."""
         del model
-        v = pstate.linear_velocity
+        q = pstate.quaternion
+        components = isinstance(pstate.position, tuple)
+        v_body = linalg.rotate_back(linalg.rotation(linalg.split(q)), linalg.split(pstate.linear_velocity))
         return State(
             position=pstate.position,
-            attitude=pstate.quaternion,
-            linear_velocity=v,
-            linear_body_velocity=_rotate_back(_rotation(pstate.quaternion), v),
+            attitude=q,
+            linear_velocity=pstate.linear_velocity,
+            linear_body_velocity=v_body if components else linalg.join(v_body),
             angular_velocity=pstate.angular_velocity,
             linear_acceleration=pstate.linear_acceleration,
         )
+
+    # -------------------------------------------------------------------------- capabilities
+    def fusable(self, model: RigidModel) -> str | None:
+        """None if the fused loops can fly ``model`` (component form), else the reason."""
+        if model.integrator not in ("Euler", "implicitfast"):
+            return f"the rigid engine's {model.integrator!r} integrator runs on arrays only (Euler / implicitfast fuse)"
+        return None
+
+
+def euler_step(model: RigidModel, pstate: RigidState, rotor_ref, wind=None) -> RigidState:
+    """MuJoCo's semi-implicit Euler step of the free body, with the ground (component form).
+
+    The stage every loop runs for the rigid engine: inputs may be arrays or component tuples,
+    the returned :class:`RigidState` holds component tuples.
+    """
+    L = linalg
+    veh, dt = model.vehicle, model.dt
+    omega = lag(veh, L.split(pstate.rotor_speed), L.split(rotor_ref), dt)
+    p, q = L.split(pstate.position), L.split(pstate.quaternion)
+    v, w = L.split(pstate.linear_velocity), L.split(pstate.angular_velocity)
+    R = L.rotation(q)  # the engine keeps its quaternion unit
+    v_air = v if wind is None else L.vsub(v, L.split(wind))
+    force, torque = wrench(veh, omega, L.rotate_back(R, v_air))
+    mass, inertia, gravity = veh.mass, L.split(veh.inertia), L.split(model.gravity)
+    a = tuple(L.vdot(R[i], force) / mass + gravity[i] for i in range(3))
+    gyro = L.vcross(w, tuple(inertia[i] * w[i] for i in range(3)))
+    alpha = tuple((torque[i] - gyro[i]) / inertia[i] for i in range(3))
+    v1 = tuple(v[i] + dt * a[i] for i in range(3))
+    w1 = tuple(w[i] + dt * alpha[i] for i in range(3))
+    if model.ground:
+        contact = p[2] + dt * v1[2] < model.landing_height
+        sink = -v1[2]  # normal impulse per unit mass that stops the body, when positive
+        touching = contact & (sink > 0)
+        cap = model.friction * sink
+        v_c = (v1[0] - jnp.clip(v1[0], -cap, cap), v1[1] - jnp.clip(v1[1], -cap, cap), jnp.zeros_like(v1[2]))
+        caps = tuple(sink * mass * model.contact_radius / inertia[i] * (model.friction if i == 2 else 1.0)
+                     for i in range(3))
+        w_c = tuple(w1[i] - jnp.clip(w1[i], -caps[i], caps[i]) for i in range(3))
+        v1 = tuple(jnp.where(touching, v_c[i], v1[i]) for i in range(3))
+        w1 = tuple(jnp.where(touching, w_c[i], w1[i]) for i in range(3))
+    p1 = tuple(p[i] + dt * v1[i] for i in range(3))
+    if model.ground:
+        p1 = (p1[0], p1[1], jnp.where(contact, model.landing_height, p1[2]))
+    return RigidState(position=p1, quaternion=quat_integrate(q, w1, dt), linear_velocity=v1,
+                      angular_velocity=w1, rotor_speed=omega,
+                      linear_acceleration=tuple((v1[i] - v[i]) / dt for i in range(3)))
+
+
+def quat_integrate(q, w, dt):
+    """``normalize(q * exp(dt w / 2))`` for body rates ``w`` (components, ``(x, y, z, w)``).
+
+    MuJoCo's ``mju_quatIntegrate``; value and gradient exact at ``w = 0``.
+    """
+    n2 = linalg.vdot(w, w)
+    nonzero = n2 > 0
+    n = jnp.sqrt(jnp.where(nonzero, n2, 1.0))
+    half = 0.5 * dt * n
+    s = jnp.where(nonzero, jnp.sin(half) / n, 0.5 * dt)  # sin(dt |w| / 2) / |w|
+    c = jnp.where(nonzero, jnp.cos(half), 1.0)
+    q1 = linalg.quat_multiply(q, (s * w[0], s * w[1], s * w[2], c))
+    inv = jax.lax.rsqrt(linalg.vdot(q1, q1))
+    return tuple(x * inv for x in q1)
 
 
 # ------------------------------------------------------------------------------- dynamics
@@ -331,19 +389,8 @@ def _accelerations(model: RigidModel, omega: Array, wind: Array | None, R: Array
 
 
 def _quat_integrate(q: Array, w: Array, dt: Array) -> Array:
-    """``normalize(q * exp(dt w / 2))`` for body rates ``w`` ([x, y, z, w] quaternions).
-
-    MuJoCo's ``mju_quatIntegrate``; written so that value and gradient are exact at ``w = 0``.
-    """
-    n2 = _dot(w, w)
-    nonzero = n2 > 0
-    n = jnp.sqrt(jnp.where(nonzero, n2, 1.0))
-    half = 0.5 * dt * n
-    s = jnp.where(nonzero, jnp.sin(half) / n, 0.5 * dt)  # sin(dt |w| / 2) / |w|
-    c = jnp.where(nonzero, jnp.cos(half), 1.0)
-    dq = jnp.concatenate([s * w, c[None]])
-    q = rotations.quat_multiply_xyzw(q, dq)
-    return q / jnp.sqrt(_dot(q, q))
+    """:func:`quat_integrate` on arrays."""
+    return linalg.join(quat_integrate(linalg.split(q), linalg.split(w), dt))
 
 
 def _rk4(model: RigidModel, omega: Array, wind: Array | None, p: Array, q: Array, v: Array,

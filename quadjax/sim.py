@@ -18,13 +18,15 @@ from __future__ import annotations
 import dataclasses
 import os
 import warnings
-from typing import Any, Sequence
+from typing import Any, Mapping, Sequence
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
 from quadjax import linalg, remat, rotations
+from quadjax import metrics as metrics_mod
+from quadjax.metrics import Outcome
 from quadjax import wind as wind_process
 from quadjax._pytree import dtype_of, pytree_dataclass
 from quadjax.constants import DT, LANDING_HEIGHT
@@ -56,22 +58,6 @@ class SimState:
 
 
 @pytree_dataclass
-class Outcome:
-    """Per-flight summary accumulated during :func:`rollout` (no per-step storage needed).
-
-    Position errors come from the first backend that records :class:`StepStatistics`
-    (``ep``); they are NaN when no backend does.
-    """
-
-    rms_position_error: Array
-    max_position_error: Array
-    final_position_error: Array
-    min_altitude: Array
-    saturation_fraction: Array  # fraction of steps with some rotor commanded at its limit
-    diverged: Array  # a non-finite state or command appeared
-
-
-@pytree_dataclass
 class Rollout:
     """What :func:`rollout` returns besides the final state.
 
@@ -79,13 +65,16 @@ class Rollout:
     state has no ``statistics``, or when not recorded); ``states`` the vehicle state *before* each
     recorded step (None unless recorded); ``rotor_ref`` the commanded rotor speeds (None unless
     states are recorded). Histories have a leading time axis with one row per ``record_every``
-    steps. ``outcome`` summarises the whole flight; ``diverged`` is ``outcome.diverged``.
+    steps. ``outcome`` summarises the whole flight (:class:`quadjax.metrics.Outcome`);
+    ``metrics`` holds the value of every extra metric asked for, by name; ``diverged`` is
+    ``outcome.diverged``.
     """
 
     statistics: tuple
     states: State | None
     rotor_ref: Array | None
     outcome: Outcome
+    metrics: dict = dataclasses.field(default_factory=dict)
 
     @property
     def diverged(self) -> Array:
@@ -96,19 +85,44 @@ def _finite(tree: Any) -> Array:
     return linalg.all_finite(tree)
 
 
-def step(
-    engine: Engine, model: Any, backends: Sequence[Backend], sim_state: SimState,
-    sensors: Any = None,
-) -> tuple[SimState, tuple[State, Array]]:
-    """Advance one physics step. Returns the new state and (state before the step, rotor_ref)."""
+def _statistics(cs: Any) -> StepStatistics | None:
+    stats = getattr(cs, "statistics", None)
+    return stats if isinstance(stats, StepStatistics) else None
+
+
+def _first_statistics(ctrl: tuple) -> StepStatistics | None:
+    for cs in ctrl:
+        stats = _statistics(cs)
+        if stats is not None:
+            return stats
+    return None
+
+
+def _view(engine: Engine, model: Any, backends: Sequence[Backend], sim_state: SimState,
+          sensors: Any = None) -> tuple[SimState, metrics_mod.View]:
+    """One step of the closed loop: the new state and what the metrics see of it.
+
+    The stages, in Pegasus' order: the engine's state is read as a :class:`State`; every
+    backend's ``update(state, sensors, ctrl_state, dt)`` runs (the **first** backend's rotor
+    references drive the rotors, the others observe); the engine advances one ``dt`` with them
+    and the wind in effect; the wind process advances. Arrays or component tuples: the loop
+    decides (:func:`rollout`'s ``fused``), the stages keep the form they are given.
+    """
     if not backends:
         raise ValueError("at least one backend is needed to drive the rotors")
     dt = model.dt
     state = engine.read_state(model, sim_state.physics)
+    components = isinstance(state.position, tuple)
+    arrays = None
     sensors = {} if sensors is None else sensors
     ctrl, refs = [], []
     for backend, cs in zip(backends, sim_state.ctrl):
-        rotor_ref, cs = backend.update(state, sensors, cs, dt)
+        if components and not getattr(backend, "components", False):
+            arrays = _join_state(state) if arrays is None else arrays
+            rotor_ref, cs = backend.update(arrays, sensors, cs, dt)
+            rotor_ref = linalg.split(rotor_ref)
+        else:
+            rotor_ref, cs = backend.update(state, sensors, cs, dt)
         ctrl.append(cs)
         refs.append(rotor_ref)
     wind = sim_state.wind
@@ -118,7 +132,24 @@ def step(
         physics = engine.step(model, sim_state.physics, refs[0], wind=wind.velocity)
         wind = wind_process.step(wind, dt)
     new = SimState(physics=physics, ctrl=tuple(ctrl), step=sim_state.step + 1, wind=wind)
-    return new, (state, refs[0])
+    stats = _first_statistics(new.ctrl)
+    view = metrics_mod.View(state=state, command=refs[0], reference=None if stats is None else stats.desired_p,
+                            statistics=stats, model=model,
+                            backend_statistics=tuple(_statistics(cs) for cs in new.ctrl))
+    return new, view
+
+
+def _join_state(state: State) -> State:
+    return linalg.join_tree(state)
+
+
+def step(
+    engine: Engine, model: Any, backends: Sequence[Backend], sim_state: SimState,
+    sensors: Any = None,
+) -> tuple[SimState, tuple[State, Array]]:
+    """Advance one physics step. Returns the new state and (state before the step, rotor_ref)."""
+    new, view = _view(engine, model, backends, sim_state, sensors)
+    return new, (view.state, view.command)
 
 
 def init(engine: Engine, model: Any, backends: Sequence[Backend], state: State,
@@ -142,25 +173,45 @@ def _with_trajectories(ctrl: tuple, trajectories: tuple) -> tuple:
     """``ctrl`` with each backend state's tabulated trajectory set (or removed, with None)."""
     out = []
     for cs, traj in zip(ctrl, trajectories):
-        if hasattr(cs, "replace") and isinstance(getattr(cs, "trajectory", None), Trajectory) or (
-                traj is not None):
+        tabulated = hasattr(getattr(cs, "trajectory", None), "time_at")  # a Trajectory or a kernel's table
+        if hasattr(cs, "replace") and (tabulated or traj is not None):
             cs = cs.replace(trajectory=traj)
         out.append(cs)
     return tuple(out)
-
-
-def _first_statistics(ctrl: tuple) -> StepStatistics | None:
-    for cs in ctrl:
-        stats = getattr(cs, "statistics", None)
-        if isinstance(stats, StepStatistics):
-            return stats
-    return None
 
 
 def _checkpoint_mode(engine: Engine, checkpoint: bool | str) -> bool | str:
     """``checkpoint`` of :func:`rollout` with ``"auto"`` resolved (:func:`quadjax.remat.resolve`:
     ``"pinned"`` for the rigid engine on the CPU, ``jax.checkpoint`` elsewhere)."""
     return remat.resolve(checkpoint, engine)
+
+
+def split_tree(tree: Any) -> Any:
+    """Every floating leaf of ``tree`` as component tuples (:func:`quadjax.linalg.split`);
+    integer leaves (indices, PRNG keys) stay arrays."""
+    def go(x):
+        if isinstance(x, (jax.Array, np.ndarray)) and jnp.issubdtype(x.dtype, jnp.floating) and x.ndim:
+            return linalg.split(x)
+        return x
+    return jax.tree_util.tree_map(go, tree)
+
+
+def join_like(reference: Any, tree: Any) -> Any:
+    """``tree`` (component form) back in the arrays of ``reference``'s structure and dtypes."""
+    return jax.tree_util.tree_map(lambda r, c: linalg.join(c).astype(jnp.result_type(r)), reference, tree)
+
+
+def fusable(engine: Engine, model: Any, sim_state: SimState) -> str | None:
+    """None if the fused loop (component form) can fly this, else the reason."""
+    check = getattr(engine, "fusable", None)
+    if check is None:
+        return f"the {type(engine).__name__} engine steps arrays (MuJoCo's pipeline), it is not fused"
+    reason = check(model)
+    if reason is not None:
+        return reason
+    if jnp.ndim(model.vehicle.mass) != 0:
+        return "one vehicle per world (vmap for batches)"
+    return None
 
 
 def rollout(
@@ -170,6 +221,7 @@ def rollout(
     sim_state: SimState,
     num_steps: int,
     *,
+    metrics: Mapping[str, metrics_mod.Metric] | None = None,
     record_states: bool = True,
     record_statistics: bool = True,
     record_every: int = 1,
@@ -181,31 +233,26 @@ def rollout(
 
     Parameters
     ----------
+    metrics:
+        Extra :class:`quadjax.metrics.Metric` s by name, accumulated every step; their values
+        are in ``Rollout.metrics``. The :class:`Outcome` is always accumulated.
     record_states, record_statistics:
-        Keep the per-step vehicle states / backend statistics. Turn them off for large batches:
-        the :class:`Outcome` summary is accumulated either way.
+        Keep the per-step vehicle states / backend statistics. Turn them off for large batches.
     record_every:
         Keep one row every ``record_every`` steps (the last row of each block); ``num_steps`` must
         be a multiple of it.
     checkpoint:
-        Rematerialise each step in the backward pass: the backward keeps only each step's carry
-        (far less memory when differentiating long rollouts), same values. ``True``:
-        ``jax.checkpoint``; ``"pinned"``: :mod:`quadjax.remat`'s custom VJP, which has the
-        compiler compute each shared intermediate of the backward step once (same gradients to
-        rounding; on the CPU 2.5-3x less gradient time for the rigid engine, none for MJX; no
-        forward-mode derivatives); ``"auto"``: ``"pinned"`` for the rigid engine (fused or not)
-        when JAX's default backend is the CPU, ``True`` otherwise. ``False``: no
-        rematerialisation.
+        Rematerialise each step in the backward pass: the backward keeps only each step's carry,
+        same values. ``True``: ``jax.checkpoint``; ``"pinned"``: :mod:`quadjax.remat`'s custom
+        VJP (each shared intermediate of the backward step computed once; no forward-mode
+        derivatives); ``"auto"``: :func:`quadjax.remat.resolve`; ``False``: none.
     unroll:
-        Steps per iteration of the compiled loop (``lax.scan``'s ``unroll``): fewer loop
-        iterations and kernel launches on a GPU at large batch, longer compile; same values.
+        Steps per iteration of the compiled loop (``lax.scan``'s ``unroll``); same values.
     fused:
-        ``True``: fly the closed loop with :mod:`quadjax.fused` (the rigid engine and one
-        NonlinearController as a single scalar step, about 3x faster from thousands of worlds
-        up, slower for a few; raises if the configuration is not covered); ``"auto"``: do so
-        whenever it applies (one rigid-engine vehicle, one row-sampled NonlinearController, no
-        wind, nothing recorded); ``False`` (default): the generic loop. Both give the same values
-        to rounding. :func:`quadjax.batch.rollout` picks ``"auto"`` for large chunks.
+        ``True``: fly the same step on the carry split into scalar components
+        (:mod:`quadjax.linalg`), which XLA compiles into a few loop fusions per step (raises if
+        the engine cannot, e.g. MJX); ``"auto"``: do so wherever it applies; ``False``
+        (default): the step on arrays. Same values to rounding.
     """
     if num_steps < 1:
         raise ValueError(f"num_steps must be at least 1; got {num_steps}")
@@ -215,89 +262,108 @@ def rollout(
         )
     if fused not in (True, False, "auto"):
         raise ValueError(f"fused must be True, False or 'auto'; got {fused!r}")
+    if unroll < 1:
+        raise ValueError(f"unroll must be a positive number of steps; got {unroll}")
     checkpoint = _checkpoint_mode(engine, checkpoint)
+    extra = dict(metrics or {})
+    for name, m in extra.items():
+        if not isinstance(m, metrics_mod.Metric):
+            raise TypeError(f"metric {name!r} must be a quadjax.metrics.Metric; got {type(m).__name__}")
+    components = False
     if fused:
-        from quadjax import fused as fused_loop
-
-        options = dict(record_states=record_states, record_statistics=record_statistics,
-                       record_every=record_every)
-        reason = fused_loop.supports(engine, model, backends, sim_state, **options)
+        reason = fusable(engine, model, sim_state)
         if reason is None:
-            return fused_loop.rollout(engine, model, backends, sim_state, num_steps,
-                                      checkpoint=checkpoint, unroll=unroll, **options)
-        if fused is True:
+            components = True
+        elif fused is True:
             raise ValueError(f"fused=True, but the fused rollout does not cover this: {reason}")
-    vehicle = model.vehicle
-    limit = vehicle.max_rotor_speed * (1.0 - 1e-6)
-
-    # Tabulated trajectories never change during a flight: keep them out of the loop carry, so
-    # that jax.checkpoint does not save a copy of every trajectory at every step (with it, the
-    # gradient of 4000 steps x 20 worlds needed 6.9 GiB instead of 83 MiB).
-    trajectories = tuple(_trajectory_of(cs) for cs in sim_state.ctrl)
-    sim_state = sim_state.replace(ctrl=_with_trajectories(sim_state.ctrl, (None,) * len(trajectories)))
+    loop = Loop(engine, tuple(backends), tuple(extra.items()), bool(record_states), bool(record_statistics))
+    carry, loop_model, trajectories = loop.start(model, sim_state, components)
 
     def one_step(carry, _):
-        sim_state, acc = carry
-        sim_state = sim_state.replace(ctrl=_with_trajectories(sim_state.ctrl, trajectories))
-        new_state, (state, rotor_ref) = step(engine, model, backends, sim_state)
-        new_state = new_state.replace(
-            ctrl=_with_trajectories(new_state.ctrl, (None,) * len(trajectories)))
-        stats = _first_statistics(new_state.ctrl)
-        # worst vehicle when several share the scene (statistics then carry a vehicle axis);
-        # written per component so the bookkeeping fuses with the step (quadjax.linalg)
-        if stats is None:
-            err = jnp.asarray(jnp.nan, dtype)
-        else:
-            ep = jnp.reshape(stats.ep, (-1, 3))
-            err2 = linalg.amax(jnp.stack([linalg.dot(ep[i], ep[i]) for i in range(ep.shape[0])]))
-            err = safe_sqrt(err2)  # |e_p|, with a finite gradient at e_p = 0
-        acc = dict(
-            sq=acc["sq"] + (err**2 if stats is None else err2),
-            max=jnp.maximum(acc["max"], err),
-            last=jnp.asarray(err, acc["last"].dtype),
-            zmin=jnp.minimum(acc["zmin"], linalg.amin(state.position[..., 2])),
-            sat=acc["sat"] + linalg.any_true(rotor_ref >= limit).astype(acc["sat"].dtype),
-            bad=acc["bad"] | ~_finite(state) | ~_finite(rotor_ref),
-        )
-        out = (
-            tuple(getattr(cs, "statistics", None) for cs in new_state.ctrl) if record_statistics else (),
-            state if record_states else None,
-            rotor_ref if record_states else None,
-        )
-        return (new_state, acc), out
+        return loop.body(carry, loop_model, trajectories)
 
     one_step = remat.wrap(one_step, checkpoint)
 
     def block(carry, _):
         if record_every == 1:
             return one_step(carry, None)
-        carry, outs = jax.lax.scan(one_step, carry, None, length=record_every)
-        return carry, jax.tree_util.tree_map(lambda x: x[-1], outs)
+        carry, rows = jax.lax.scan(one_step, carry, None, length=record_every)
+        return carry, jax.tree_util.tree_map(lambda x: x[-1], rows)
 
-    state0 = engine.read_state(model, sim_state.physics)
-    dtype = state0.position.dtype
-    acc0 = dict(
-        sq=jnp.zeros((), dtype), max=jnp.zeros((), dtype), last=jnp.zeros((), dtype),
-        zmin=jnp.asarray(jnp.inf, dtype), sat=jnp.zeros((), dtype), bad=jnp.asarray(False),
-    )
-    if unroll < 1:
-        raise ValueError(f"unroll must be a positive number of steps; got {unroll}")
-    (final, acc), (stats, states, rotor_ref) = jax.lax.scan(
-        block, (sim_state, acc0), None, length=num_steps // record_every, unroll=int(unroll)
-    )
-    final = final.replace(ctrl=_with_trajectories(final.ctrl, trajectories))
-    diverged = acc["bad"] | ~_finite(engine.read_state(model, final.physics))
-    outcome = Outcome(
-        rms_position_error=jnp.sqrt(acc["sq"] / num_steps),
-        max_position_error=acc["max"],
-        final_position_error=acc["last"],
-        min_altitude=acc["zmin"],
-        saturation_fraction=acc["sat"] / num_steps,
-        diverged=diverged,
-    )
-    if not record_statistics:
-        stats = tuple(None for _ in backends)
-    return final, Rollout(statistics=stats, states=states, rotor_ref=rotor_ref, outcome=outcome)
+    carry, rows = jax.lax.scan(block, carry, None, length=num_steps // record_every, unroll=int(unroll))
+    return loop.finish(model, sim_state, carry, trajectories, num_steps, rows)
+
+
+@dataclasses.dataclass(frozen=True)
+class Loop:
+    """The one closed loop, as the pieces every compilation of it uses.
+
+    ``start`` builds the carry (the :class:`SimState` without its tabulated trajectories, plus
+    every metric's accumulator), in arrays or in components; ``body`` is one step (:func:`step`'s
+    stages, then every metric's update, and the recorded row); ``finish`` joins the carry back and
+    finishes the metrics. :func:`rollout` scans ``body``; :mod:`quadjax.kernels` runs the same
+    ``body`` inside a Pallas kernel.
+    """
+
+    engine: Any
+    backends: tuple
+    metrics: tuple = ()  # (name, Metric) pairs
+    record_states: bool = False
+    record_statistics: bool = False
+
+    def all_metrics(self) -> dict:
+        return {"outcome": metrics_mod.outcome(), **dict(self.metrics)}
+
+    @property
+    def records(self) -> bool:
+        return self.record_states or self.record_statistics
+
+    def start(self, model: Any, sim_state: SimState, components: bool):
+        """``(carry, loop_model, trajectories)``: the loop's initial carry and model, and the
+        backends' tabulated trajectories, which stay out of the carry (they never change; a
+        checkpointed backward pass would otherwise save a copy of each at every step)."""
+        trajectories = tuple(_trajectory_of(cs) for cs in sim_state.ctrl)
+        s = sim_state.replace(ctrl=_with_trajectories(sim_state.ctrl, (None,) * len(trajectories)))
+        loop_model = model
+        if components:
+            s, loop_model = split_tree(s), split_tree(model)
+        state0 = self.engine.read_state(loop_model, s.physics)
+        view0 = metrics_mod.View(state=state0, command=None, reference=None, statistics=None, model=loop_model)
+        accs = {k: m.init(view0) for k, m in self.all_metrics().items()}
+        return (s, accs), loop_model, trajectories
+
+    def body(self, carry, loop_model: Any, trajectories: tuple):
+        """One step: ``(carry, row)`` (``row`` None unless the loop records)."""
+        s, accs = carry
+        s = s.replace(ctrl=_with_trajectories(s.ctrl, trajectories))
+        new, view = _view(self.engine, loop_model, self.backends, s)
+        new = new.replace(ctrl=_with_trajectories(new.ctrl, (None,) * len(trajectories)))
+        metrics = self.all_metrics()
+        accs = {k: metrics[k].update(accs[k], view)[0] for k in metrics}
+        row = None
+        if self.records:
+            row = linalg.join_tree(metrics_mod.recording(self.record_states, self.record_statistics).update((), view)[1])
+        return (new, accs), row
+
+    def finish(self, model: Any, sim_state: SimState, carry, trajectories: tuple, num_steps: int, rows=None):
+        """``(final SimState, Rollout)`` from the loop's final carry (arrays again)."""
+        final, accs = carry
+        reference = sim_state.replace(ctrl=_with_trajectories(sim_state.ctrl, (None,) * len(trajectories)))
+        final = join_like(reference, final)
+        final = final.replace(ctrl=_with_trajectories(final.ctrl, trajectories))
+        final_state = self.engine.read_state(model, final.physics)
+        values = {k: m.finish(linalg.join_tree(accs[k]), final_state, num_steps)
+                  for k, m in self.all_metrics().items()}
+        outcome = values.pop("outcome")
+        nothing = tuple(None for _ in self.backends)
+        if self.records and rows is not None:
+            stats, states, rotor_ref = rows
+            if not self.record_statistics:
+                stats = nothing
+        else:
+            stats, states, rotor_ref = nothing, None, None
+        return final, Rollout(statistics=stats, states=states, rotor_ref=rotor_ref, outcome=outcome,
+                              metrics=values)
 
 
 # ----------------------------------------------------------------------------- statistics

@@ -80,6 +80,10 @@ class Trajectory:
         """Allocated rows, padding included."""
         return self.t.shape[-1]
 
+    def time_at(self, index: Array) -> Array:
+        """The time of row ``index``."""
+        return self.t[index]
+
     def row(self, index: Array) -> Reference:
         """The reference stored in row ``index``."""
         return Reference(
@@ -251,7 +255,7 @@ def pad(trajectory: Trajectory, num_rows: int) -> Trajectory:
 def advance_index(trajectory: Trajectory, index: Array, time: Array) -> Array:
     """The seed's row rule: move to the next row when ``time >= t[index + 1]`` (one row a call)."""
     nxt = jnp.minimum(index + 1, trajectory.length - 1)
-    step = (index < trajectory.length - 1) & (time >= trajectory.t[nxt])
+    step = (index < trajectory.length - 1) & (time >= trajectory.time_at(nxt))
     return jnp.where(step, index + 1, index)
 
 

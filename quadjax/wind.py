@@ -16,6 +16,7 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
+from quadjax import linalg
 from quadjax._pytree import pytree_dataclass
 
 Array = jax.Array
@@ -47,14 +48,20 @@ class Wind:
 
     @property
     def velocity(self) -> Array:
-        """Current wind velocity (world frame)."""
-        return self.mean + self.gust
+        """Current wind velocity (world frame; components in the fused loops)."""
+        form = linalg.form_of(self.gust)
+        return form(linalg.vadd(linalg.split(self.mean), linalg.split(self.gust)))
 
 
 def step(wind: Wind, dt: Array) -> Wind:
-    """Advance the gust process by ``dt`` (pure; consumes one split of the key)."""
+    """Advance the gust process by ``dt`` (pure; consumes one split of the key).
+
+    Arrays or component tuples (:mod:`quadjax.linalg`), the result in the form of ``wind.gust``.
+    """
     key, sub = jax.random.split(wind.key)
+    gust, std = linalg.split(wind.gust), linalg.split(wind.gust_std)
     a = jnp.exp(-dt / jnp.maximum(wind.gust_time_constant, 1e-6))
-    noise = jax.random.normal(sub, (3,), wind.gust.dtype)
-    gust = a * wind.gust + wind.gust_std * jnp.sqrt(jnp.maximum(1.0 - a * a, 0.0)) * noise
-    return wind.replace(gust=gust, key=key)
+    noise = linalg.split(jax.random.normal(sub, (3,), jnp.result_type(gust[0])))
+    scale = jnp.sqrt(jnp.maximum(1.0 - a * a, 0.0))
+    new = tuple(a * gust[i] + std[i] * scale * noise[i] for i in range(3))
+    return wind.replace(gust=linalg.form_of(wind.gust)(new), key=key)

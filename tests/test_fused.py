@@ -113,20 +113,39 @@ def test_a_diverged_world_is_flagged():
     assert bool(r.outcome.diverged)
 
 
+def test_recording_builtin_trajectory_smooth_saturation_and_wind_are_fused_too():
+    """Every stage is one function: the fused loop flies what the generic loop flies (recorded
+    histories, the built-in curve, the smooth allocation, gusty wind) to rounding."""
+    engine, model, backends, start = _setup(True)
+    for ctrl in (backends, (qj.NonlinearController(),),
+                 (qj.NonlinearController(trajectory=str(RELAY), saturation="smooth"),)):
+        wind = qj.wind.Wind.create(mean=(2.0, -1.0, 0.0), gust_std=0.5, key=jax.random.PRNGKey(2))
+        s0 = sim.init(engine, model, ctrl, qj.State.create(start if ctrl is backends else (-5.0, 0.0, 1.0)),
+                      wind=wind)
+        run = lambda f: jax.jit(lambda s: sim.rollout(engine, model, ctrl, s, 500, record_every=5, fused=f))(s0)
+        (fa, ra), (fb, rb) = run(False), run(True)
+        np.testing.assert_allclose(rb.states.position, ra.states.position, atol=1e-4)
+        np.testing.assert_allclose(rb.statistics[0].ep, ra.statistics[0].ep, atol=1e-4)
+        np.testing.assert_allclose(rb.rotor_ref, ra.rotor_ref, rtol=1e-3, atol=0.5)
+        np.testing.assert_allclose(fb.wind.gust, fa.wind.gust, atol=1e-5)
+        assert rb.states.position.shape == (100, 3)
+
+
 def test_uncovered_configurations_say_why():
     engine, model, backends, start = _setup(True)
-    s0 = sim.init(engine, model, backends, qj.State.create(start))
-    with pytest.raises(ValueError, match="recording"):
-        sim.rollout(engine, model, backends, s0, 10, fused=True)
     mjx = qj.MjxEngine(qj.Scene(ground=False))
     m2 = mjx.build(qj.IRIS, DT)
-    assert "RigidEngine" in fused.supports(mjx, m2, backends, sim.init(mjx, m2, backends, qj.State.create(start)))
-    builtin = (qj.NonlinearController(),)
-    assert "tabulated" in fused.supports(engine, model, builtin, sim.init(engine, model, builtin, qj.State.create(start)))
-    smooth = (qj.NonlinearController(trajectory=str(RELAY), saturation="smooth"),)
-    assert "smooth" in fused.supports(engine, model, smooth, sim.init(engine, model, smooth, qj.State.create(start)))
+    reason = fused.supports(mjx, m2, backends, sim.init(mjx, m2, backends, qj.State.create(start)))
+    assert "MjxEngine" in reason and "not fused" in reason
+    rk4 = qj.RigidEngine(qj.Scene(integrator="RK4"))
+    m3 = rk4.build(qj.IRIS, DT)
+    s3 = sim.init(rk4, m3, backends, qj.State.create(start))
+    assert "RK4" in fused.supports(rk4, m3, backends, s3)
+    with pytest.raises(ValueError, match="RK4"):
+        sim.rollout(rk4, m3, backends, s3, 10, fused=True)
+    s0 = sim.init(engine, model, backends, qj.State.create(start))
     with pytest.raises(ValueError, match="fused must be"):
         sim.rollout(engine, model, backends, s0, 10, fused="yes")
-    # "auto" falls back to the generic loop (and records) where the fused one does not apply
-    _, r = sim.rollout(engine, model, backends, s0, 10, fused="auto")
+    # "auto" falls back to the array loop where the fused one does not apply
+    _, r = sim.rollout(rk4, m3, backends, s3, 10, fused="auto")
     assert r.states is not None

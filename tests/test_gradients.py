@@ -312,7 +312,7 @@ def test_smooth_saturation_reaches_the_controller():
 
 def test_rotor_lag_gradient_at_zero_time_constant_is_finite():
     """tau = 0 is instantaneous; the where-guard gives d/dtau = 0 there (exp(-dt/tau) is flat at 0+)."""
-    from quadjax.physics import rotor_lag
+    from quadjax.vehicle import rotor_lag
 
     g = jax.grad(lambda tau: jnp.sum(rotor_lag(qj.IRIS.replace(rotor_time_constant=tau), jnp.zeros(4),
                                                jnp.full(4, 600.0), DT)))(0.0)

@@ -1,6 +1,6 @@
 """The closed loop as one Pallas kernel (quadjax.kernels), run in Pallas' interpreter on the CPU.
 
-The kernel is the same step function as quadjax.fused, so the references are the XLA fused loop
+The kernel runs the one loop's step (sim.Loop.body), so the references are the XLA fused loop
 (``batch.rollout(fused=True)``) and the kernel's own ``lax.scan`` twin; on a GPU the same code is
 compiled by Triton (benchmarks/throughput.py runs it there).
 """
@@ -15,7 +15,7 @@ import numpy as np
 import pytest
 
 import quadjax as qj
-from quadjax import batch, fused, kernels
+from quadjax import batch, kernels, sim
 
 ROOT = Path(__file__).resolve().parents[1]
 RELAY = ROOT / "trajectories" / "relay_90deg.csv"
@@ -84,29 +84,32 @@ def test_sharded_kernel_equals_unsharded():
 
 
 def _loop_inputs(worlds_n=8):
+    """The kernel's inputs built as batch.rollout builds them: the one loop's body and carry."""
     engine, model, backends, worlds = _setup(True, worlds=worlds_n)
+    loop = sim.Loop(engine, tuple(backends))
 
     def prep(world):
         m, s0 = batch.init_world(engine, model, backends, world)
-        return fused.prepare(engine, m, backends, s0)
+        carry, lm, trajectories = loop.start(m, s0, True)
+        return lm, carry, kernels.table(trajectories[0], m.dt.dtype), trajectories[0].length
 
-    consts, _, carry = jax.vmap(prep)(worlds)
-    rows = prep(jax.tree_util.tree_map(lambda x: x[0], worlds))[1]
-    return consts, rows, carry
+    lm, carry, rows, length = jax.vmap(prep)(worlds)
+    return (lambda c, mdl, tr: loop.body(c, mdl, (tr,))[0]), lm, length, rows[0], carry
 
 
 def _gradient_setup():
-    consts, rows, carry = _loop_inputs()
-    dt, veh, length, gains, *rest = consts
+    body, lm, length, rows, carry = _loop_inputs()
     shift = jnp.zeros(rows.shape[-1]).at[3].set(1.0)  # the reference's z column
 
     def loss(params, use_kernel):
         kp_scale, mass_scale, dz = params
-        g = (tuple(x * kp_scale for x in gains[0]),) + tuple(gains[1:])
-        v = dict(veh, mass=veh["mass"] * mass_scale)
-        k = (dt, v, length, g, *rest)
-        c = kernels.loop(k, rows + dz * shift, carry, 60, ground=True, block=8, use_kernel=use_kernel)
-        return jnp.mean(c["sq"]) / 60
+        s, accs = carry
+        cs = s.ctrl[0]
+        c = (s.replace(ctrl=(cs.replace(gains=cs.gains.replace(Kp=tuple(x * kp_scale for x in cs.gains.Kp))),)),
+             accs)
+        m = lm.replace(vehicle=lm.vehicle.replace(mass=lm.vehicle.mass * mass_scale))
+        out = kernels.loop(body, m, length, rows + dz * shift, c, 60, block=8, use_kernel=use_kernel)
+        return jnp.mean(out[1]["outcome"]["sq"]) / 60
 
     return loss, jnp.array([1.0, 1.0, 0.0])
 
@@ -134,13 +137,13 @@ def test_kernel_gradient_is_the_slope():
 
 
 def test_bad_input_is_named():
-    consts, rows, carry = _loop_inputs()
+    body, lm, length, rows, carry = _loop_inputs()
     with pytest.raises(ValueError, match="power of two"):
-        kernels.loop(consts, rows, carry, 10, ground=True, block=12)
+        kernels.loop(body, lm, length, rows, carry, 10, block=12)
     with pytest.raises(ValueError, match="num_steps"):
-        kernels.loop(consts, rows, carry, 0, ground=True)
+        kernels.loop(body, lm, length, rows, carry, 0)
     with pytest.raises(ValueError, match="columns"):
-        kernels.loop(consts, rows[:, :3], carry, 10, ground=True)
+        kernels.loop(body, lm, length, rows[:, :3], carry, 10)
     engine, model, backends, worlds = _setup(True, worlds=4)
     with pytest.raises(ValueError, match="fused must be"):
         batch.rollout(engine, model, backends, worlds, 10, fused="gpu", **KW)

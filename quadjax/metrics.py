@@ -1,0 +1,283 @@
+"""Metrics of a flight: pure ``(init, update, finish)`` triples accumulated inside the rollout.
+
+A metric sees every step of the one closed loop (:func:`quadjax.sim.rollout`) through a
+:class:`View`: the vehicle state before the step, the rotor command, the reference position
+and the first recording backend's statistics. It keeps an accumulator pytree::
+
+    acc = metric.init(view0)                 # view0: the initial state, no command yet
+    acc, row = metric.update(acc, view)      # every step; row: a per-step output or None
+    value = metric.finish(acc, final_state, num_steps)
+
+like an optax transform, written once and run by every loop: the generic one (arrays), the
+fused ones and the Pallas kernel (component tuples, :mod:`quadjax.linalg`), so every update
+here is written on components (:func:`vec`). The per-flight :class:`Outcome`, Monte Carlo's
+flags (:func:`monte_carlo_flags`), the tuning losses (:func:`tracking_losses`) and the recording
+of per-step histories (:func:`recording`) are metrics.
+
+A non-finite state or command marks the world ``diverged`` and its metric values stay what they
+were accumulated to (NaN where the NaN reached them): the runners flag such worlds and keep them
+out of every statistic.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Any, Callable, NamedTuple
+
+import jax
+import jax.numpy as jnp
+
+from quadjax import linalg
+from quadjax._pytree import pytree_dataclass
+
+Array = jax.Array
+
+
+class View(NamedTuple):
+    """What a metric sees of one step (arrays or component tuples, as the loop runs them).
+
+    state: the :class:`quadjax.State` before the step; command: the rotor references the step
+    applied (None in ``init``); reference: the desired position of the first backend that records
+    statistics (None if no backend does); statistics: that backend's :class:`StepStatistics`
+    after the step (None if none); model: the engine's model (its ``vehicle``, ``dt``);
+    backend_statistics: every backend's ``statistics`` (None where it records none).
+    """
+
+    state: Any
+    command: Any
+    reference: Any
+    statistics: Any
+    model: Any
+    backend_statistics: tuple = ()
+
+
+@dataclasses.dataclass(frozen=True)
+class Metric:
+    """A metric: ``init(view) -> acc``, ``update(acc, view) -> (acc, row)``,
+    ``finish(acc, final_state, num_steps) -> value``; all pure (see the module docstring)."""
+
+    init: Callable[[View], Any]
+    update: Callable[[Any, View], tuple[Any, Any]]
+    finish: Callable[[Any, Any, int], Any]
+
+
+# ----------------------------------------------------------------------------- helpers
+def vec(x: Any) -> tuple:
+    """The components of a vector: a tuple as it is, an array split along its *last* axis (so a
+    multi-vehicle ``(N, 3)`` array gives three ``(N,)`` arrays)."""
+    if isinstance(x, tuple):
+        return x
+    x = jnp.asarray(x)
+    return tuple(x[..., i] for i in range(x.shape[-1]))
+
+
+def _components(view: "View") -> bool:
+    """Whether the loop runs on components (then every leaf is one world's scalar, also when it
+    is a block of worlds inside a kernel, and nothing may be reduced over an array axis)."""
+    return isinstance(view.state.position, tuple)
+
+
+def _single(view: "View") -> bool:
+    """One vehicle per world (no vehicle axis)."""
+    return _components(view) or not jnp.ndim(view.model.vehicle.mass)
+
+
+def _worst(x: Array, view: "View") -> Array:
+    """The largest entry over a vehicle axis (one vehicle: ``x`` itself)."""
+    return x if _single(view) else linalg.amax(x)
+
+
+def _lowest(x: Array, view: "View") -> Array:
+    return x if _single(view) else linalg.amin(x)
+
+
+def finite(tree: Any, components: bool = False) -> Array:
+    """Whether every floating leaf of ``tree`` is finite (one fused test). ``components``: the
+    leaves are per-world scalars (sum them elementwise, reduce nothing)."""
+    if not components:
+        return linalg.all_finite(tree)
+    leaves = [x for x in jax.tree_util.tree_leaves(tree) if jnp.issubdtype(jnp.result_type(x), jnp.floating)]
+    if not leaves:
+        return jnp.asarray(True)
+    s = leaves[0]
+    for x in leaves[1:]:
+        s = s + x
+    return jnp.isfinite(s)
+
+
+def _dtype(view: View):
+    return jnp.result_type(vec(view.state.position)[0])
+
+
+def _position_error_sq(view: View) -> Array:
+    """``|e_p|^2`` (the worst vehicle's), NaN when no backend gives a reference."""
+    if view.reference is None:
+        return jnp.asarray(jnp.nan, _dtype(view))
+    e = linalg.vsub(vec(view.state.position), vec(view.reference))
+    return _worst(linalg.vdot(e, e), view)
+
+
+# ----------------------------------------------------------------------------- outcome
+@pytree_dataclass
+class Outcome:
+    """Per-flight summary accumulated during a rollout (no per-step storage needed).
+
+    Position errors are ``|p - p_ref|`` of the state before each step against the reference of
+    the first backend that records statistics (NaN when no backend does); with several vehicles
+    the worst one's.
+    """
+
+    rms_position_error: Array
+    max_position_error: Array
+    final_position_error: Array
+    min_altitude: Array
+    saturation_fraction: Array  # fraction of steps with some rotor commanded at its limit
+    diverged: Array  # a non-finite state or command appeared
+
+
+def outcome() -> Metric:
+    """The :class:`Outcome` metric (what every rollout returns)."""
+
+    def init(view):
+        dt = _dtype(view)
+        z = jnp.zeros((), dt)
+        return dict(sq=z, max=z, last=z, zmin=jnp.asarray(jnp.inf, dt), sat=z, bad=jnp.asarray(False))
+
+    def update(acc, view):
+        err2 = _position_error_sq(view)
+        err = linalg.safe_sqrt(err2)  # finite gradient at zero error
+        cmd = view.command
+        if _single(view):  # one vehicle: n rotors
+            limit = linalg.split(view.model.vehicle.max_rotor_speed)
+            c = linalg.split(cmd)
+            saturated = linalg.vany(tuple(c[i] >= limit[i] * (1.0 - 1e-6) for i in range(len(c))))
+        else:  # several vehicles: (N, n) commands against (N, n) limits
+            saturated = linalg.any_true(jnp.asarray(cmd) >= jnp.asarray(view.model.vehicle.max_rotor_speed) * (1.0 - 1e-6))
+        dt = acc["sq"].dtype
+        new = dict(
+            sq=acc["sq"] + err2.astype(dt), max=jnp.maximum(acc["max"], err.astype(dt)), last=err.astype(dt),
+            zmin=jnp.minimum(acc["zmin"], _lowest(vec(view.state.position)[2], view).astype(dt)),
+            sat=acc["sat"] + saturated.astype(dt),
+            bad=acc["bad"] | ~finite((view.state, cmd), _components(view)),
+        )
+        return new, None
+
+    def finish(acc, final_state, num_steps):
+        return Outcome(
+            rms_position_error=jnp.sqrt(acc["sq"] / num_steps), max_position_error=acc["max"],
+            final_position_error=acc["last"], min_altitude=acc["zmin"],
+            saturation_fraction=acc["sat"] / num_steps, diverged=acc["bad"] | ~finite(final_state))
+
+    return Metric(init, update, finish)
+
+
+# -------------------------------------------------------------------------- monte carlo
+@pytree_dataclass
+class Flags:
+    """Per-flight events and the step at which each first happened (-1: never)."""
+
+    hit_ground: Array
+    hit_ground_step: Array
+    saturated_step: Array
+    diverged_step: Array
+
+
+def monte_carlo_flags(ground_height: float, ground_margin: float = 0.02,
+                      airborne_clearance: float = 0.1) -> Metric:
+    """``hit_ground`` and the first step of a ground hit, a saturated command and divergence.
+
+    ``hit_ground``: after having been airborne (``airborne_clearance`` above the standing height
+    ``ground_height``), the body came down to within ``ground_margin`` of it while the reference
+    was still in the air (a planned landing is not a crash, nor a take-off that has not left yet).
+    """
+
+    def init(view):
+        z = _lowest(vec(view.state.position)[2], view)
+        never = jnp.asarray(-1, jnp.int32)
+        return dict(step=jnp.asarray(0, jnp.int32), airborne=z > ground_height + airborne_clearance,
+                    hit=never, sat=never, bad=jnp.where(finite(view.state, _components(view)), never, 0))
+
+    def update(acc, view):
+        z = _lowest(vec(view.state.position)[2], view)
+        ref_z = jnp.asarray(jnp.inf, z.dtype) if view.reference is None else _lowest(vec(view.reference)[2], view)
+        hit = acc["airborne"] & (z <= ground_height + ground_margin) & (ref_z > ground_height + airborne_clearance)
+        if _single(view):  # one vehicle: n rotors
+            c, lim = linalg.split(view.command), linalg.split(view.model.vehicle.max_rotor_speed)
+            saturated = linalg.vany(tuple(c[i] >= lim[i] * (1.0 - 1e-6) for i in range(len(c))))
+        else:
+            saturated = linalg.any_true(jnp.asarray(view.command)
+                                        >= jnp.asarray(view.model.vehicle.max_rotor_speed) * (1.0 - 1e-6))
+        bad = ~finite((view.state, view.command), _components(view))
+        k = acc["step"]
+
+        def first(prev, now):
+            return jnp.where((prev < 0) & now, k, prev)
+
+        new = dict(step=k + 1, airborne=acc["airborne"] | (z > ground_height + airborne_clearance),
+                   hit=first(acc["hit"], hit), sat=first(acc["sat"], saturated), bad=first(acc["bad"], bad))
+        return new, None
+
+    def finish(acc, final_state, num_steps):
+        bad = jnp.where((acc["bad"] < 0) & ~finite(final_state), num_steps, acc["bad"])
+        return Flags(hit_ground=acc["hit"] >= 0, hit_ground_step=acc["hit"], saturated_step=acc["sat"],
+                     diverged_step=bad)
+
+    return Metric(init, update, finish)
+
+
+# ------------------------------------------------------------------------------ tuning
+def tracking_losses(steps: Array, hover_speed: Any) -> Metric:
+    """The tuning loss's terms over the first ``steps`` steps (a per-world horizon).
+
+    ``position``: RMS ``|e_p|`` (m); ``attitude``: RMS ``|e_R|`` of the first backend's
+    statistics; ``effort``: RMS over steps and rotors of ``(omega_cmd - hover_speed) /
+    max_rotor_speed``; ``max_position``: the largest ``|e_p|`` (m). ``hover_speed``: per rotor.
+    """
+
+    def init(view):
+        z = jnp.zeros((), _dtype(view))
+        return dict(k=jnp.asarray(0, jnp.int32), ep=z, er=z, u=z, max=z)
+
+    def update(acc, view):
+        inside = acc["k"] < steps
+        err2 = _position_error_sq(view)
+        er = vec(view.statistics.er)
+        er2 = _worst(linalg.vdot(er, er), view)
+        c = linalg.split(view.command)
+        limit = linalg.split(view.model.vehicle.max_rotor_speed)
+        hover = linalg.split(hover_speed)
+        u2 = linalg.vsum(tuple(((c[i] - hover[i]) / limit[i]) ** 2 for i in range(len(c)))) / len(c)
+        z = jnp.zeros_like(err2)
+        new = dict(k=acc["k"] + 1, ep=acc["ep"] + jnp.where(inside, err2, z),
+                   er=acc["er"] + jnp.where(inside, er2, z), u=acc["u"] + jnp.where(inside, u2, z),
+                   max=jnp.maximum(acc["max"], jnp.where(inside, err2, z)))
+        return new, None
+
+    def finish(acc, final_state, num_steps):
+        n = jnp.maximum(steps, 1).astype(acc["ep"].dtype)
+        return dict(position=linalg.safe_sqrt(acc["ep"] / n), attitude=linalg.safe_sqrt(acc["er"] / n),
+                    effort=linalg.safe_sqrt(acc["u"] / n), max_position=linalg.safe_sqrt(acc["max"]))
+
+    return Metric(init, update, finish)
+
+
+# --------------------------------------------------------------------------- recording
+def recording(states: bool = True, statistics: bool = True) -> Metric:
+    """Per-step rows: ``(statistics of every backend, state before the step, rotor command)``.
+
+    The rollout keeps one row every ``record_every`` steps (the last of each block) and stacks
+    them along a leading time axis; rows are arrays whatever the loop's form.
+    """
+
+    def init(view):
+        return ()
+
+    def update(acc, view):
+        row = (view.backend_statistics if statistics else (), view.state if states else None,
+               view.command if states else None)
+        return acc, row
+
+    def finish(acc, final_state, num_steps):
+        return None
+
+    return Metric(init, update, finish)
