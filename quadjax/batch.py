@@ -138,10 +138,12 @@ def _kernel_rollout(engine: Engine, backends: tuple, num_steps: int, options: di
     if options.get("record_states") or options.get("record_statistics") or options.get("record_every", 1) != 1:
         raise ValueError("fused='kernel', but the kernel does not cover this: recording states or statistics "
                          "is not done in the kernel (it keeps no per-step rows)")
-    loop = sim.Loop(engine, backends, tuple(sorted((options.pop("metrics", None) or {}).items())))
+    loop = sim.Loop(engine, backends, tuple(options.pop("metrics", None) or ()))
 
     def many(model, worlds):
-        return kernels.rollout_worlds(loop, engine, model, backends, worlds, init_world, num_steps, mesh, **tuning)
+        final, out = kernels.rollout_worlds(loop, engine, model, backends, worlds, init_world, num_steps, mesh,
+                                            **tuning)
+        return _without_trajectories(final), out
 
     return many
 
@@ -153,11 +155,37 @@ def _compiled(engine: Engine, backends: tuple, num_steps: int, options: tuple, s
         kwargs.pop("fused")
         return jax.jit(_kernel_rollout(engine, backends, num_steps, kwargs, _mesh() if sharded else None))
 
+    if kwargs.get("metrics") is not None:
+        kwargs["metrics"] = dict(kwargs["metrics"])
+
     def one(model, world):
         m, s0 = init_world(engine, model, backends, world)
-        return sim.rollout(engine, m, backends, s0, num_steps, **kwargs)
+        final, out = sim.rollout(engine, m, backends, s0, num_steps, **kwargs)
+        return _without_trajectories(final), out
 
     return jax.jit(jax.vmap(one, in_axes=(None, 0), axis_name=WORLD_AXIS))
+
+
+def _without_trajectories(final: sim.SimState) -> sim.SimState:
+    """The final state without the backends' tabulated trajectories (inputs, not results)."""
+    return final.replace(ctrl=sim._with_trajectories(final.ctrl, (None,) * len(final.ctrl)))
+
+
+def default_chunk(worlds: Worlds, num_steps: int, rows_per_world: int = 0) -> int:
+    """Worlds per compiled call: on a GPU as many as half its free memory holds, at an estimated
+    64 times one world's inputs plus its recorded rows (the loop's carry, its temporaries and the
+    outputs), rounded down to a power of two; on the CPU 16,384 (cache-sized chunks)."""
+    del num_steps
+    n = worlds.size
+    device = jax.devices()[0]
+    if device.platform != "gpu":
+        return min(n, 16384)
+    per_world = sum(np.dtype(jnp.result_type(x)).itemsize * int(np.prod(jnp.shape(x)[1:]))
+                    for x in jax.tree_util.tree_leaves(worlds)) * 64 + 4 * rows_per_world
+    stats = device.memory_stats() or {}
+    free = stats.get("bytes_limit", 16 << 30) - stats.get("bytes_in_use", 0)
+    fit = max(1024, int(free // 2 // max(per_world, 1)))
+    return min(n, 1 << (fit.bit_length() - 1))
 
 
 def _kernel_applies(engine: Engine, model: Any, backends: tuple, worlds: Worlds, options: dict) -> bool:
@@ -209,20 +237,23 @@ def rollout(
     chunk_size: int | None = None,
     shard: bool = True,
     progress: bool = False,
+    host: bool = False,
     **rollout_kwargs: Any,
 ) -> tuple[sim.SimState, sim.Rollout]:
     """Fly every world of ``worlds`` for ``num_steps`` steps; results have a leading batch axis.
 
-    ``rollout_kwargs`` go to :func:`quadjax.sim.rollout` (``record_states``, ``record_statistics``,
-    ``record_every``, ``checkpoint``, ``unroll``, ``fused``); for large batches turn recording off
-    and read ``Rollout.outcome``. ``fused="auto"`` (the default here) uses, where they apply (one
-    rigid-engine vehicle, one row-sampled NonlinearController, no wind, nothing recorded), the
-    Pallas kernel of :mod:`quadjax.kernels` on a GPU from :data:`KERNEL_MIN_WORLDS` worlds per
-    device, else the fused closed loop of :mod:`quadjax.fused` from :data:`FUSED_MIN_WORLDS`
-    worlds per call. ``fused="kernel"`` asks for the kernel (on a CPU it runs in Pallas'
-    interpreter: slow, for tests), with its options ``block``, ``num_warps`` and ``interpret``.
-    Returns host (numpy) arrays when ``chunk_size`` is given or the batch is
-    sharded over several processes, device arrays otherwise.
+    ``rollout_kwargs`` go to :func:`quadjax.sim.rollout` (``metrics``, ``record_states``,
+    ``record_statistics``, ``record_every``, ``checkpoint``, ``unroll``, ``fused``); for large
+    batches turn recording off and read ``Rollout.outcome`` and ``Rollout.metrics``.
+    ``fused="auto"`` (the default here) flies the one loop on components (:mod:`quadjax.fused`)
+    wherever the engine steps components (the rigid engine), from :data:`FUSED_MIN_WORLDS` worlds
+    per call, and as the Pallas kernel of :mod:`quadjax.kernels` on a GPU from
+    :data:`KERNEL_MIN_WORLDS` worlds per device where the kernel applies (no gusts, nothing
+    recorded). ``fused="kernel"`` asks for the kernel (on a CPU it runs in Pallas' interpreter:
+    slow, for tests), with its options ``block``, ``num_warps`` and ``interpret``. The returned
+    final state leaves out the backends' tabulated trajectories (inputs, never copied per world
+    into results). Returns host (numpy) arrays when ``host``, ``chunk_size`` is given or the batch
+    is sharded over several processes, device arrays otherwise.
     """
     backends = tuple(backends)
     n = worlds.size
@@ -247,6 +278,8 @@ def rollout(
             if k in rollout_kwargs:
                 raise ValueError(f"{k}= is an option of fused='kernel' only")
     rollout_kwargs["fused"] = fused
+    if rollout_kwargs.get("metrics") is not None:
+        rollout_kwargs["metrics"] = tuple(sorted(dict(rollout_kwargs["metrics"]).items()))
     fn = _compiled(engine, backends, int(num_steps), tuple(sorted(rollout_kwargs.items())), devices > 1)
     mesh = _mesh() if devices > 1 else None
     if mesh is not None:
@@ -265,8 +298,9 @@ def rollout(
         out = fn(model, part)
         keep = min(chunk, n - start)
         out = jax.tree_util.tree_map(lambda x: x[:keep], out)
-        outs.append(_to_host(out) if (chunk_size is not None or jax.process_count() > 1) else out)
+        to_host = host or chunk_size is not None or jax.process_count() > 1
+        outs.append(_to_host(out) if to_host else out)
     if len(outs) == 1:
         return outs[0]
-    cat = np.concatenate if chunk_size is not None else jnp.concatenate
+    cat = np.concatenate if (host or chunk_size is not None) else jnp.concatenate
     return jax.tree_util.tree_map(lambda *xs: cat(xs, axis=0), *outs)

@@ -22,6 +22,7 @@ out of every statistic.
 from __future__ import annotations
 
 import dataclasses
+import functools
 from typing import Any, Callable, NamedTuple
 
 import jax
@@ -135,6 +136,7 @@ class Outcome:
     diverged: Array  # a non-finite state or command appeared
 
 
+@functools.lru_cache(maxsize=None)  # one Metric per configuration: compiled once
 def outcome() -> Metric:
     """The :class:`Outcome` metric (what every rollout returns)."""
 
@@ -182,6 +184,7 @@ class Flags:
     diverged_step: Array
 
 
+@functools.lru_cache(maxsize=None)  # one Metric per configuration: compiled once
 def monte_carlo_flags(ground_height: float, ground_margin: float = 0.02,
                       airborne_clearance: float = 0.1) -> Metric:
     """``hit_ground`` and the first step of a ground hit, a saturated command and divergence.
@@ -262,6 +265,17 @@ def tracking_losses(steps: Array, hover_speed: Any) -> Metric:
 
 
 # --------------------------------------------------------------------------- recording
+@functools.lru_cache(maxsize=None)  # one Metric per configuration: compiled once
+def positions() -> Metric:
+    """The position before every step as a per-step row (for spaghetti plots)."""
+
+    def update(acc, view):
+        return acc, view.state.position
+
+    return Metric(lambda view: (), update, lambda acc, final_state, num_steps: None)
+
+
+@functools.lru_cache(maxsize=None)  # one Metric per configuration: compiled once
 def recording(states: bool = True, statistics: bool = True) -> Metric:
     """Per-step rows: ``(statistics of every backend, state before the step, rotor command)``.
 

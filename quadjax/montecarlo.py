@@ -69,11 +69,11 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from quadjax import batch, rotations, sim
+from quadjax import batch, metrics, rotations
 from quadjax.batch import Worlds
 from quadjax._pytree import to_jax
 from quadjax.controllers import Backend, StepStatistics
-from quadjax.physics import WORLD_AXIS, Engine
+from quadjax.physics import Engine
 from quadjax.state import State
 from quadjax.vehicle import Vehicle
 from quadjax.wind import Wind
@@ -466,83 +466,6 @@ def invalid_worlds(worlds: Worlds, landing_height: float | None = None) -> dict[
     return reasons
 
 
-# ---------------------------------------------------------------------------------- flying
-def fly(engine: Engine, model: Any, backends: Sequence[Backend], world: Worlds, num_steps: int, *,
-        record_every: int = 0, ground_height: float = 0.0, ground_margin: float = 0.02,
-        airborne_clearance: float = 0.1, unroll: int = 1) -> tuple[dict, Array | None]:
-    """Fly one (unbatched) world; returns its outcome dict and the recorded positions (or None).
-
-    Pure and jittable (``num_steps``, ``record_every`` static); :func:`run` vmaps it over chunks.
-    ``ground_height`` is the body height when standing (the scene's ``landing_height``).
-    """
-    m, s0 = batch.init_world(engine, model, backends, world)
-    limit = m.vehicle.max_rotor_speed * (1.0 - 1e-6)
-    state0 = engine.read_state(m, s0.physics)
-    dtype = state0.position.dtype
-    z_ground = jnp.asarray(ground_height, dtype)
-    z_air = z_ground + airborne_clearance
-    z_hit = z_ground + ground_margin
-
-    def one_step(carry, _):
-        s, acc = carry
-        new, (state, rotor_ref) = sim.step(engine, m, backends, s)
-        stats = sim._first_statistics(new.ctrl)
-        if stats is not None:
-            err = jnp.linalg.norm(stats.ep)
-            ref_z = stats.desired_p[2]
-        else:
-            err, ref_z = jnp.asarray(jnp.nan, dtype), jnp.asarray(jnp.inf, dtype)
-        z = state.position[2]
-        hit = acc["airborne"] & (z <= z_hit) & (ref_z > z_air)
-        acc = dict(
-            sq=acc["sq"] + err**2,
-            max=jnp.maximum(acc["max"], err),
-            last=err.astype(dtype),
-            zmin=jnp.minimum(acc["zmin"], z),
-            airborne=acc["airborne"] | (z > z_air),
-            hit=acc["hit"] | hit,
-            sat=acc["sat"] + jnp.any(rotor_ref >= limit).astype(dtype),
-            bad=acc["bad"] | ~sim._finite(state) | ~sim._finite(rotor_ref),
-        )
-        return (new, acc), None
-
-    acc0 = dict(sq=jnp.zeros((), dtype), max=jnp.zeros((), dtype), last=jnp.zeros((), dtype),
-                zmin=jnp.asarray(state0.position[2], dtype), airborne=state0.position[2] > z_air,
-                hit=jnp.asarray(False), sat=jnp.zeros((), dtype), bad=~sim._finite(state0))
-    carry = (s0, acc0)
-    positions = None
-    if record_every:
-        def block(carry, _):
-            carry, _ = jax.lax.scan(one_step, carry, None, length=record_every, unroll=unroll)
-            return carry, engine.read_state(m, carry[0].physics).position
-
-        carry, positions = jax.lax.scan(block, carry, None, length=num_steps // record_every)
-        tail = num_steps % record_every
-    else:
-        tail = num_steps
-    if tail:
-        carry, _ = jax.lax.scan(one_step, carry, None, length=tail, unroll=unroll)
-    final, acc = carry
-    bad = acc["bad"] | ~sim._finite(engine.read_state(m, final.physics))
-    outcome = dict(
-        rms_position_error=jnp.sqrt(acc["sq"] / num_steps),
-        max_position_error=acc["max"],
-        final_position_error=acc["last"],
-        min_altitude=acc["zmin"],
-        saturation_fraction=acc["sat"] / num_steps,
-        diverged=bad,
-        hit_ground=acc["hit"],
-    )
-    return outcome, positions
-
-
-@functools.lru_cache(maxsize=16)
-def _compiled(engine: Engine, backends: tuple, num_steps: int, options: tuple):
-    kwargs = dict(options)
-    return jax.jit(jax.vmap(lambda model, world: fly(engine, model, backends, world, num_steps, **kwargs),
-                            in_axes=(None, 0), axis_name=WORLD_AXIS))
-
-
 # ---------------------------------------------------------------------------------- results
 @dataclasses.dataclass(frozen=True)
 class MonteCarloResult:
@@ -555,7 +478,8 @@ class MonteCarloResult:
     summary: :func:`summarize`'s dictionary.
     parameters: sampled quantities per world (:func:`world_parameters`).
     positions: (P, T, 3) recorded positions of worlds ``path_index`` (None if not recorded), one
-        row every ``record_every`` steps, after the step (row ``k`` at ``(k + 1) record_every dt``).
+        row every ``record_every`` steps: the state before the last step of each block (row ``k``
+        at ``((k + 1) record_every - 1) dt``).
     time: (T,) time of each recorded row, s.
     path_index: (P,) world index of each recorded path.
     info: free-form metadata (engine, steps, dt, wall time, sweep), saved as JSON.
@@ -685,7 +609,7 @@ def run(
     worlds: Worlds,
     num_steps: int,
     *,
-    chunk_size: int | None = 4096,
+    chunk_size: int | str | None = "auto",
     record_every: int | None = None,
     record_paths: int = 200,
     success_threshold: float = 0.25,
@@ -701,7 +625,8 @@ def run(
 
     Parameters
     ----------
-    chunk_size: worlds per compiled call (the last chunk is padded); None flies all at once.
+    chunk_size: worlds per compiled call (the last chunk is padded); None flies all at once;
+        ``"auto"`` (default): :func:`quadjax.batch.default_chunk` (on a GPU from its free memory).
     record_every, record_paths: keep the position every ``record_every`` steps for the first
         ``record_paths`` worlds (for :func:`plot`'s spaghetti plot); None records nothing.
     success_threshold, max_error_threshold, saturation_threshold: see :func:`summarize`.
@@ -728,43 +653,24 @@ def run(
     landing = float(getattr(scene, "landing_height", 0.0))
     has_ground = bool(getattr(scene, "ground", False))
     record = record_every is not None and record_paths > 0
-    options = (("airborne_clearance", float(airborne_clearance)), ("ground_height", landing),
-               ("ground_margin", float(ground_margin)), ("record_every", int(record_every) if record else 0),
-               ("unroll", int(unroll)))
-    fn = _compiled(engine, backends, num_steps, options)
-
-    devices = len(jax.devices()) if shard else 1
-    chunk = n if chunk_size is None else int(chunk_size)
-    if chunk < 1:
-        raise ValueError(f"chunk_size must be positive; got {chunk_size}")
-    chunk = math.ceil(min(chunk, n) / devices) * devices
-    mesh = batch._mesh() if devices > 1 else None
-    if mesh is not None:
-        model = batch._replicate(model, mesh)
-
-    bar = None
-    if progress:
-        from tqdm.auto import tqdm
-
-        bar = tqdm(total=n, desc="worlds", unit="world", unit_scale=True)
-    outs, paths = [], []
-    try:
-        for start in range(0, n, chunk):
-            idx = np.minimum(np.arange(start, start + chunk), n - 1)  # pad with copies of the last world
-            part = jax.tree_util.tree_map(lambda x: jnp.asarray(x)[idx], worlds)
-            if mesh is not None:
-                part = batch._place(part, mesh)
-            o, pos = fn(model, part)
-            keep = min(chunk, n - start)
-            outs.append({k: np.asarray(jax.device_get(v))[:keep] for k, v in o.items()})
-            if record and start < record_paths:
-                paths.append(np.asarray(jax.device_get(pos))[:min(keep, record_paths - start)])
-            if bar is not None:
-                bar.update(keep)
-    finally:
-        if bar is not None:
-            bar.close()
-    outcome = {k: np.concatenate([o[k] for o in outs]) for k in outs[0]}
+    if record and num_steps % int(record_every):
+        raise ValueError(f"record_every ({record_every}) must divide num_steps ({num_steps})")
+    wanted = {"flags": metrics.monte_carlo_flags(landing, float(ground_margin), float(airborne_clearance))}
+    if record:
+        wanted["positions"] = metrics.positions()
+    chunk = batch.default_chunk(worlds, num_steps) if chunk_size == "auto" else chunk_size
+    _, out = batch.rollout(engine, model, backends, worlds, num_steps, chunk_size=chunk, shard=shard,
+                           progress=progress, record_states=False, record_statistics=False,
+                           record_every=int(record_every) if record else 1, unroll=int(unroll),
+                           metrics=wanted, host=True)
+    flagged = out.metrics["flags"]
+    o = out.outcome
+    outcome = dict(rms_position_error=o.rms_position_error, max_position_error=o.max_position_error,
+                   final_position_error=o.final_position_error, min_altitude=o.min_altitude,
+                   saturation_fraction=o.saturation_fraction, diverged=o.diverged,
+                   hit_ground=flagged.hit_ground, hit_ground_step=flagged.hit_ground_step,
+                   saturated_step=flagged.saturated_step, diverged_step=flagged.diverged_step)
+    outcome = {k: np.asarray(v) for k, v in outcome.items()}
     reasons = invalid_worlds(worlds, landing if has_ground else None)
     outcome["invalid"] = np.any(np.stack(list(reasons.values())), axis=0)
     for k in ("diverged", "hit_ground"):
@@ -778,9 +684,9 @@ def run(
     summary["invalid_reasons"] = {k: int(v.sum()) for k, v in reasons.items() if v.any()}
     positions = time = path_index = None
     if record:
-        positions = np.concatenate(paths, axis=0)
+        positions = np.asarray(out.rows["positions"])[:record_paths]
         dt = float(np.asarray(model.dt))
-        time = (np.arange(positions.shape[1]) + 1) * int(record_every) * dt
+        time = ((np.arange(positions.shape[1]) + 1) * int(record_every) - 1) * dt  # before each block's last step
         path_index = np.arange(positions.shape[0])
     info = {"num_steps": num_steps, "dt": float(np.asarray(model.dt)), "engine": type(engine).__name__,
             "scene": repr(scene), "chunk_size": chunk}

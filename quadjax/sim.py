@@ -66,7 +66,8 @@ class Rollout:
     recorded step (None unless recorded); ``rotor_ref`` the commanded rotor speeds (None unless
     states are recorded). Histories have a leading time axis with one row per ``record_every``
     steps. ``outcome`` summarises the whole flight (:class:`quadjax.metrics.Outcome`);
-    ``metrics`` holds the value of every extra metric asked for, by name; ``diverged`` is
+    ``metrics`` holds the value of every extra metric asked for, by name, and ``rows`` the
+    per-step rows of those that emit them (one every ``record_every`` steps); ``diverged`` is
     ``outcome.diverged``.
     """
 
@@ -75,6 +76,7 @@ class Rollout:
     rotor_ref: Array | None
     outcome: Outcome
     metrics: dict = dataclasses.field(default_factory=dict)
+    rows: dict = dataclasses.field(default_factory=dict)
 
     @property
     def diverged(self) -> Array:
@@ -339,11 +341,13 @@ class Loop:
         new, view = _view(self.engine, loop_model, self.backends, s)
         new = new.replace(ctrl=_with_trajectories(new.ctrl, (None,) * len(trajectories)))
         metrics = self.all_metrics()
-        accs = {k: metrics[k].update(accs[k], view)[0] for k in metrics}
-        row = None
+        updated = {k: metrics[k].update(accs[k], view) for k in metrics}
+        accs = {k: u[0] for k, u in updated.items()}
+        rows = {k: linalg.join_tree(u[1]) for k, u in updated.items() if u[1] is not None}
         if self.records:
-            row = linalg.join_tree(metrics_mod.recording(self.record_states, self.record_statistics).update((), view)[1])
-        return (new, accs), row
+            rows["_recording"] = linalg.join_tree(
+                metrics_mod.recording(self.record_states, self.record_statistics).update((), view)[1])
+        return (new, accs), (rows or None)
 
     def finish(self, model: Any, sim_state: SimState, carry, trajectories: tuple, num_steps: int, rows=None):
         """``(final SimState, Rollout)`` from the loop's final carry (arrays again)."""
@@ -356,14 +360,16 @@ class Loop:
                   for k, m in self.all_metrics().items()}
         outcome = values.pop("outcome")
         nothing = tuple(None for _ in self.backends)
-        if self.records and rows is not None:
-            stats, states, rotor_ref = rows
+        rows = dict(rows or {})
+        recorded = rows.pop("_recording", None)
+        if recorded is not None:
+            stats, states, rotor_ref = recorded
             if not self.record_statistics:
                 stats = nothing
         else:
             stats, states, rotor_ref = nothing, None, None
         return final, Rollout(statistics=stats, states=states, rotor_ref=rotor_ref, outcome=outcome,
-                              metrics=values)
+                              metrics=values, rows=rows)
 
 
 # ----------------------------------------------------------------------------- statistics

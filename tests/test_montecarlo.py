@@ -234,7 +234,8 @@ def test_recorded_paths_are_the_first_worlds(flown):
     res, _ = flown
     assert res.positions.shape == (5, STEPS // 25, 3)
     np.testing.assert_array_equal(res.path_index, np.arange(5))
-    np.testing.assert_allclose(res.time, (np.arange(STEPS // 25) + 1) * 25 / 250.0)
+    # the state before the last step of each 25-step block
+    np.testing.assert_allclose(res.time, ((np.arange(STEPS // 25) + 1) * 25 - 1) / 250.0, rtol=1e-6)
     assert res.positions[2, -1, 2] <= ENGINE.scene.landing_height + 0.02  # the heavy one is down
 
 
