@@ -75,14 +75,14 @@ def to_jax(tree: T, dtype: Any = None) -> T:
 
     def convert(x: Any) -> Any:
         if isinstance(x, (jax.Array, jax.core.Tracer)):
-            if dtype is not None and jnp.issubdtype(x.dtype, jnp.floating):
+            if dtype is not None and jnp.issubdtype(x.dtype, jnp.floating) and x.dtype != jnp.dtype(dtype):
                 return x.astype(dtype)
             return x
         kind = np.asarray(x).dtype
         floating = np.issubdtype(kind, np.floating)
         target = (dtype if dtype is not None else jnp.result_type(float)) if floating else (
             jax.dtypes.canonicalize_dtype(kind))
-        return jnp.asarray(np.array(x, dtype=target))
+        return jax.device_put(np.array(x, dtype=target))  # device_put: no per-shape compilation
 
     return jax.tree_util.tree_map(convert, tree)
 

@@ -117,9 +117,8 @@ def init_world(engine: Engine, model: Any, backends: Sequence[Backend], world: W
 
 
 #: From this many worlds per call, ``rollout(fused="auto")`` (the default) flies the rigid engine
-#: with one NonlinearController through :mod:`quadjax.fused`: measured (benchmarks/results/
-#: throughput_*.json) 2.2x faster than the generic loop at 4,096 worlds on a 2-core CPU and 3x at
-#: 262,144 on an H100; at 256 worlds the generic loop is faster on both.
+#: on components (:mod:`quadjax.fused`); below it the array loop is as fast or faster
+#: (``docs/kernels.md``, ``benchmarks/results/``).
 FUSED_MIN_WORLDS = 4096
 
 

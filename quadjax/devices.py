@@ -15,7 +15,7 @@ process-wide opt-in that a script calls first thing; it never runs on import. It
 Plain JAX code keeps running on the first device; only code that shards over ``jax.devices()``
 (quadjax's batches) spreads.
 
-Known limitation (jaxlib 0.10, 2026-12-13): a *gradient* of the MJX engine sharded over several CPU
+Known limitation (jaxlib 0.10; ``docs/gradients.md``): a *gradient* of the MJX engine sharded over several CPU
 devices hung at 4,096 worlds (256 worked): every XLA worker thread sat in jaxlib's LAPACK
 triangular-solve kernel (MJX's mass-matrix solves), each waiting for batch work queued on the
 same exhausted thread pool (``--xla_cpu_multi_thread_eigen=false`` did not help). Forward

@@ -91,8 +91,7 @@ def rollout_fn(
     rollout_kwargs:
         ``record_states``, ``record_statistics``, ``record_every``, ``unroll`` and ``fused`` of
         :func:`quadjax.sim.rollout`; ``fused`` defaults to ``"auto"`` here (the fused loop
-        wherever it applies: same values to rounding; on the CPU measured faster than the generic
-        loop for forward and gradient at 64 and 1,024 worlds, ``docs/gradients.md``).
+        wherever it applies: same values to rounding; costs in ``docs/gradients.md``).
     """
     backends = tuple(backends)
     rollout_kwargs.setdefault("fused", "auto")

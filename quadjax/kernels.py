@@ -40,9 +40,8 @@ from quadjax.trajectories import Reference
 Array = jax.Array
 
 #: Worlds per Pallas program (a power of two); one world per GPU thread at ``num_warps * 32``.
-#: Measured on an H100 at 1M worlds x 1000 steps (benchmarks/results/kernel_sweep_h100.json):
-#: 32 / 1 warp 3.06e10 steps/s, 64 / 2 3.05e10, 128 / 4 3.04e10, 256 / 8 2.99e10; small blocks
-#: keep more SMs busy at small batches.
+#: Small blocks keep more SMs busy at small batches; the block sweep is in ``docs/kernels.md``
+#: (``benchmarks/results/kernel_sweep_h100.json``).
 DEFAULT_BLOCK = 32
 #: Warps per program (Triton).
 DEFAULT_WARPS = 1

@@ -22,7 +22,7 @@ Why this path rather than MuJoCo site actuators:
 * the linear drag needs the body velocity, which actuators cannot express, so a wrench is needed
   anyway; per-rotor thrust, yaw moment and drag then live in one differentiable function;
 * the thrust curve and rotor lag act on rotor *speed* (as in Pegasus) instead of on ``ctrl``;
-* SPEC's measurements: ``xfrc_applied`` agrees with the site-actuator path to float32 precision.
+* ``xfrc_applied`` agrees with the site-actuator path to float32 precision (``docs/mjx_options.md``).
 
 The attitude is always rebuilt from ``qpos[3:7]``: ``mjx.make_data`` leaves ``xmat`` zero and after
 a step it is one step stale. MuJoCo's ``qpos`` quaternion is **[w, x, y, z]**; the free joint's
@@ -70,9 +70,8 @@ MJX 3.x bundles MuJoCo Warp, the same physics written as NVIDIA Warp kernels (a 
 contact or constraint row) and called from JAX through XLA's FFI. It needs
 ``pip install quadjax[warp]`` (``warp-lang``) and runs on a GPU (on the CPU too, slowly). It has
 no JAX reverse mode: ``jax.grad`` through it raises a :class:`TypeError` that says so; use
-``impl="jax"`` for gradients. Measured on an H100 (``docs/mjx_options.md``) it agrees with
-``impl="jax"`` to 2e-6 m but is not faster for this one-body model (8.1e7 against 1.2e8
-closed-loop steps/s at 1M worlds, 108 kernels per step against 75). Warp allocates contacts for
+``impl="jax"`` for gradients. It agrees with ``impl="jax"`` and, for this one-body model, is not
+faster on a GPU (``docs/mjx_options.md`` has the figures). Warp allocates contacts for
 all worlds of a call at once (``naconmax``): with contacts, set ``max_worlds`` to at least the
 batch size of one call, or contacts beyond that are dropped (MuJoCo Warp prints an overflow
 warning). ``solver_loop`` must stay ``"auto"`` (it only chooses how the JAX solver is differentiated).
@@ -395,8 +394,8 @@ def _quiet_iteration_limits(m: mjx.Model) -> mjx.Model:
     """Turn off MuJoCo Warp's per-step "(line search) iterations limit reached" prints.
 
     The scene's few solver and line-search iterations are deliberate (MJX's JAX solver stops there
-    silently; ``docs/mjx_options.md`` has the rest checks): on an H100 run at 1M worlds these two
-    lines filled 16 MB of output. Warp's buffer overflow warnings (contacts, constraint rows) stay on.
+    silently; ``docs/mjx_options.md`` has the rest checks): at a million worlds they fill
+    megabytes of output (``docs/mjx_options.md``). Warp's buffer overflow warnings (contacts, constraint rows) stay on.
     """
     from mujoco.mjx.third_party.mujoco_warp._src.types import OverflowType  # noqa: PLC0415
 
@@ -478,8 +477,8 @@ class MjxEngine:
     module docstring.
 
     ``impl``: ``"jax"`` (default) is MJX's JAX pipeline (differentiable); ``"warp"`` runs MuJoCo
-    Warp's kernels (``pip install quadjax[warp]``; forward only; on an H100 not faster than
-    ``"jax"`` for this one-body model, ``docs/mjx_options.md``).
+    Warp's kernels (``pip install quadjax[warp]``; forward only; not faster than ``"jax"``
+    for this one-body model, ``docs/mjx_options.md``).
     ``max_worlds`` (Warp only) is the largest number of worlds one call flies: Warp allocates the
     contact buffer for all of them at once.
 

@@ -41,7 +41,7 @@ except ImportError:  # pragma: no cover - older jax
 MODES = (False, True, "pinned")
 
 #: Default operation count of a chain below which a shared intermediate is left to XLA to
-#: recompute (measured best on the fused loop at 64 and 1,024 worlds on the CPU).
+#: recompute (chosen by measurement, ``docs/gradients.md``).
 THRESHOLD = 4
 
 # primitives that cost nothing after compilation (layout, dtype, shape) or inline (calls)
@@ -52,9 +52,8 @@ _CALLS = frozenset({"jit", "pjit", "closed_call", "core_call"})
 
 def resolve(checkpoint: Any, engine: Any, otherwise: bool = True) -> bool | str:
     """``checkpoint`` with ``"auto"`` resolved: ``"pinned"`` for the rigid engine when JAX's
-    default backend is the CPU (measured 2.5-3x less gradient time there, ``docs/gradients.md``),
-    ``otherwise`` elsewhere (MJX: pinning measured no gain; GPUs: one H100 run favoured pinned for
-    the fused loop, not yet enough to switch, ``docs/gradients.md``). Any other value
+    default backend is the CPU, ``otherwise`` elsewhere (MJX, GPUs; the measurements behind the
+    rule are in ``docs/gradients.md``). Any other value
     must be one of :data:`MODES`."""
     if checkpoint == "auto":
         from quadjax.rigid import RigidEngine  # lazy: quadjax.rigid imports modules that import this one

@@ -43,13 +43,10 @@ The pipeline, one stage per function::
 
 **Rematerialisation** (``tune(checkpoint="auto")``, the default): on the rigid engine with JAX on
 the CPU the rollout's step is rematerialised with :mod:`quadjax.remat`'s "pinned" VJP, elsewhere
-it is not rematerialised (``checkpoint=False``). Measured on the 2-core CPU (one core, 16 worlds
-= 2 trajectories x 8 samples, 2,537 steps, the tuning gradient): 0.198 s and 43 MiB of
-temporaries without rematerialisation, 0.115 s / 6 MiB with ``jax.checkpoint``
-(``checkpoint=True``), 0.068 s / 7 MiB pinned, the same gradient to 1e-6 relative; the forward
-(loss only) takes 0.014 s. (Before the rollout kept tabulated trajectories out of its loop carry,
-``jax.checkpoint`` saved a copy of every trajectory at every step and cost 18 s and 6.9 GiB for
-20 worlds x 4,000 steps; that is why the default used to be off.)
+it is not rematerialised (``checkpoint=False``); the measured costs of each mode are in
+``docs/tuning.md``. Each world's loss terms are a metric of the one rollout
+(:func:`quadjax.metrics.tracking_losses`), so nothing is recorded per step and the rigid engine
+flies the fused loop (``fused="auto"``).
 """
 
 from __future__ import annotations
@@ -68,6 +65,7 @@ import numpy as np
 import optax
 
 from quadjax import batch, remat, sim, trajectories as traj_mod
+from quadjax import metrics as metrics_mod
 from quadjax._pytree import dtype_of, pytree_dataclass, static_field
 from quadjax.batch import Worlds
 from quadjax.controllers import DEFAULT_GAINS, Gains, NonlinearController
@@ -76,7 +74,7 @@ from quadjax.physics import WORLD_AXIS, get_engine
 from quadjax.scene import Scene
 from quadjax.trajectories import Trajectory
 from quadjax.constants import DT
-from quadjax.vehicle import IRIS, Vehicle, hover_rotor_speeds, safe_sqrt
+from quadjax.vehicle import IRIS, Vehicle, equal_share_hover_speed, safe_sqrt
 
 Array = jax.Array
 
@@ -335,25 +333,11 @@ def world_metrics(engine: Any, model: Any, backends: tuple, gains: Gains, world:
     ``max_position`` (m) and ``diverged`` (bool: a non-finite state, command or metric).
     """
     m, s0 = batch.init_world(engine, model, backends, world.replace(gains=gains))
-    _, out = sim.rollout(engine, m, backends, s0, num_steps, record_states=True, record_statistics=True,
-                         checkpoint=checkpoint)
-    stats = out.statistics[0]
-    dtype = stats.ep.dtype
-    mask = (jnp.arange(num_steps) < steps).astype(dtype)
-    n = jnp.maximum(steps, 1).astype(dtype)
-    ep2 = jnp.sum(stats.ep**2, axis=-1)
-    er2 = jnp.sum(stats.er**2, axis=-1)
-    vehicle = m.vehicle
-    # equal-share hover speed of this world's vehicle: sum_i k_T,i omega^2 = m g
-    hover = jnp.sqrt(vehicle.mass * GRAVITY / jnp.sum(vehicle.thrust_coefficient))
-    u = (out.rotor_ref - hover) / vehicle.max_rotor_speed
-    u2 = jnp.mean(u**2, axis=-1)
-    metrics = dict(
-        position=safe_sqrt(jnp.sum(mask * ep2) / n),
-        attitude=safe_sqrt(jnp.sum(mask * er2) / n),
-        effort=safe_sqrt(jnp.sum(mask * u2) / n),
-        max_position=safe_sqrt(jnp.max(jnp.where(mask > 0, ep2, 0.0))),
-    )
+    hover = equal_share_hover_speed(m.vehicle)
+    _, out = sim.rollout(engine, m, backends, s0, num_steps, record_states=False, record_statistics=False,
+                         checkpoint=checkpoint, fused="auto",
+                         metrics={"tracking": metrics_mod.tracking_losses(steps, hover)})
+    metrics = dict(out.metrics["tracking"])
     finite = jnp.all(jnp.stack([jnp.isfinite(v) for v in metrics.values()]))
     metrics["diverged"] = out.diverged | ~finite
     return metrics
@@ -540,7 +524,7 @@ class TuneResult:
 
 def _checkpoint(engine: Any, checkpoint: bool | str) -> bool | str:
     """``tune``'s ``checkpoint`` resolved: ``"auto"`` is ``"pinned"`` for the rigid engine on the
-    CPU (measured 2.9x faster than none there, module docstring), ``False`` otherwise."""
+    CPU, ``False`` otherwise (``docs/tuning.md``)."""
     return remat.resolve(checkpoint, engine, otherwise=False)
 
 
@@ -625,7 +609,7 @@ def tune(
     checkpoint: rematerialise the rollout's steps in the backward pass: ``"auto"`` (default:
         ``"pinned"`` for the rigid engine on the CPU, else ``False``), ``False``, ``True``
         (``jax.checkpoint``) or ``"pinned"`` (:func:`quadjax.sim.rollout`; the module docstring
-        has the measured costs).
+        and ``docs/gradients.md`` have the costs).
     progress: show a tqdm progress bar.
     """
     t_start = time.perf_counter()

@@ -476,6 +476,14 @@ def force_and_torques_to_velocities(vehicle: Vehicle, force: Array, torque: Arra
     return allocate(Allocation.from_vehicle(vehicle), force, torque)
 
 
+def equal_share_hover_speed(vehicle: Vehicle, gravity: float = GRAVITY) -> Array:
+    """The speed at which every rotor carries an equal share of the weight, one per rotor:
+    ``sqrt(m g / sum_i k_T,i)`` (the reference of the tuning loss's effort term). Unlike
+    :func:`hover_rotor_speeds` it ignores the torque balance (which differs per rotor)."""
+    speed = jnp.sqrt(vehicle.mass * gravity / linalg.total(vehicle.thrust_coefficient))
+    return speed * jnp.ones_like(jnp.asarray(vehicle.thrust_coefficient))
+
+
 def hover_rotor_speeds(vehicle: Vehicle, gravity: float = GRAVITY) -> Array:
     """Rotor speeds that hold the vehicle still: thrust ``m g`` and zero torque.
 
