@@ -247,8 +247,7 @@ def rollout(
     ``fused="auto"`` (the default here) flies the one loop on components (:mod:`quadjax.fused`)
     wherever the engine steps components (the rigid engine), from :data:`FUSED_MIN_WORLDS` worlds
     per call, and as the Pallas kernel of :mod:`quadjax.kernels` on a GPU from
-    :data:`KERNEL_MIN_WORLDS` worlds per device where the kernel applies (no gusts, nothing
-    recorded). ``fused="kernel"`` asks for the kernel (on a CPU it runs in Pallas' interpreter:
+    :data:`KERNEL_MIN_WORLDS` worlds per device where the kernel applies (nothing recorded). ``fused="kernel"`` asks for the kernel (on a CPU it runs in Pallas' interpreter:
     slow, for tests), with its options ``block``, ``num_warps`` and ``interpret``. The returned
     final state leaves out the backends' tabulated trajectories (inputs, never copied per world
     into results). Returns host (numpy) arrays when ``host``, ``chunk_size`` is given or the batch

@@ -13,8 +13,9 @@ they stay in cache).
 
 :func:`quadjax.batch.rollout` picks it with ``fused="auto"`` on a GPU from
 :data:`quadjax.batch.KERNEL_MIN_WORLDS` worlds per device. It covers what the fused loop covers
-with at most one tabulated trajectory (row sampling), no PRNG-driven stage (gusts: the PRNG does
-not lower to Triton), nothing recorded: :func:`supports` says why not. Values are those of the
+with at most one tabulated trajectory (row sampling) and nothing recorded, wind and gusts
+included (their noise is counter-based elementwise arithmetic, :mod:`quadjax.wind`):
+:func:`supports` says why not. Values are those of the
 fused loop to rounding (the same step; tests/test_kernels.py compares them in Pallas' interpreter).
 
 Gradients: a Pallas kernel has no derivative, so :func:`loop` is a ``jax.custom_vjp`` whose
@@ -299,8 +300,6 @@ def supports(engine: Any, model: Any, backends: Any, sim_state: Any, **options: 
         return "recording states or statistics is not done in the kernel (it keeps no per-step rows)"
     if options.get("record_every", 1) != 1:
         return "record_every is not done in the kernel"
-    if sim_state.wind is not None:
-        return "the wind's gust process draws from JAX's PRNG, which does not lower to Triton"
     tabulated = [cs for cs in sim_state.ctrl if getattr(cs, "trajectory", None) is not None]
     if len(tabulated) != 1 or not isinstance(sim_state.ctrl[0], NonlinearControllerState):
         return "the kernel needs the first backend to be a NonlinearController with the only tabulated trajectory"

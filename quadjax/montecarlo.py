@@ -411,7 +411,8 @@ def _sample_jit(key: Array, n: int, vehicle: Vehicle, start: State, sweep: Sweep
         tc = draw("gust_time_constant")
         gust0 = std * jax.scipy.special.ndtri(u[:, cols + 1:cols + 4])  # stationary start
         wind_keys = jax.random.split(jax.random.fold_in(key, 1), n)
-        wind = Wind(mean=mean, gust_std=std, gust_time_constant=tc, gust=gust0, key=wind_keys)
+        wind = Wind(mean=mean, gust_std=std, gust_time_constant=tc, gust=gust0, key=wind_keys,
+                    count=jnp.zeros((n,), jnp.int32))
     return Worlds(state=states, vehicle=vehicles, wind=wind)
 
 

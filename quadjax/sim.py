@@ -158,6 +158,8 @@ def init(engine: Engine, model: Any, backends: Sequence[Backend], state: State,
          wind: Wind | None = None) -> SimState:
     """The initial :class:`SimState` for ``state`` (every backend's ``init`` with the vehicle)."""
     vehicle = model.vehicle
+    if wind is not None and wind.count is None:
+        wind = wind.replace(count=jnp.zeros(jnp.shape(wind.gust_time_constant), jnp.int32))
     return SimState(
         physics=engine.init(model, state),
         ctrl=tuple(b.init(vehicle) for b in backends),
@@ -189,10 +191,10 @@ def _checkpoint_mode(engine: Engine, checkpoint: bool | str) -> bool | str:
 
 
 def split_tree(tree: Any) -> Any:
-    """Every floating leaf of ``tree`` as component tuples (:func:`quadjax.linalg.split`);
-    integer leaves (indices, PRNG keys) stay arrays."""
+    """Every array leaf of ``tree`` (floats, and integer ones such as PRNG keys) as component
+    tuples of scalars (:func:`quadjax.linalg.split`)."""
     def go(x):
-        if isinstance(x, (jax.Array, np.ndarray)) and jnp.issubdtype(x.dtype, jnp.floating) and x.ndim:
+        if isinstance(x, (jax.Array, np.ndarray)) and x.ndim:
             return linalg.split(x)
         return x
     return jax.tree_util.tree_map(go, tree)

@@ -153,3 +153,24 @@ def test_bad_input_is_named():
         batch.rollout(engine, model, backends, worlds, 10, fused="kernel", record_states=True)
     # auto never picks the interpreter on the CPU
     assert not batch._kernel_applies(engine, model, tuple(backends), worlds, KW)
+
+
+def test_kernel_flies_wind_and_gusts_and_monte_carlo_metrics():
+    """The gusts' counter-based noise lowers into the kernel: same gusts, same flight, same
+    Monte Carlo flags as the XLA fused loop."""
+    from quadjax import metrics
+
+    engine, model, backends, worlds = _setup(True, worlds=8)
+    keys = jax.random.split(jax.random.PRNGKey(5), 8)
+    wind = jax.vmap(lambda k, s: qj.wind.Wind.create(mean=(2.0 * s, -1.0, 0.0), gust_std=0.8, key=k))(
+        keys, jnp.linspace(0.0, 1.0, 8))
+    worlds = worlds.replace(wind=wind)
+    extra = dict(metrics={"flags": metrics.monte_carlo_flags(0.07)}, **KW)
+    ref = batch.rollout(engine, model, backends, worlds, 200, fused=True, **extra)
+    ker = batch.rollout(engine, model, backends, worlds, 200, fused="kernel", block=8, **extra)
+    _compare(ref, ker, atol=1e-5)
+    np.testing.assert_allclose(ker[0].wind.gust, ref[0].wind.gust, atol=1e-6)
+    np.testing.assert_array_equal(ker[0].wind.count, 200)
+    for k in ("hit_ground_step", "saturated_step", "diverged_step"):
+        np.testing.assert_array_equal(getattr(ker[1].metrics["flags"], k), getattr(ref[1].metrics["flags"], k))
+    assert float(np.std(np.asarray(ker[0].wind.gust))) > 0.1  # the gusts blew

@@ -1,0 +1,219 @@
+#!/usr/bin/env python
+"""Throughput of what users call: ``mc.run`` and ``batch.rollout``, against peers in one process.
+
+    python benchmarks/workflows.py [--worlds 4096] [--steps 500] [--repeats 3] [--engine rigid]
+        [--no-crazyflow] [--json benchmarks/results/workflows_cpu.json]
+
+Cases, each timed warm (best of ``--repeats``, compile reported apart), results on the host:
+
+* ``mc.run``: a Monte Carlo sweep with mass, drag, start, mean wind and gusts, called with its
+  default arguments (``chunk_size="auto"``, the ``Outcome`` and flags of every world, summary);
+* ``batch.rollout``: the same worlds without wind, default arguments and outputs (final state and
+  ``Rollout`` with every world's ``Outcome``), copied to the host;
+* ``hand-written``: a plain vmapped JAX hover loop written without quadjax (rigid body, PD
+  attitude and altitude control, allocation matrix, semi-implicit Euler; ``lax.scan``), its final
+  states copied to the host: the code a user would write instead;
+* ``crazyflow`` (``pip install .[bench]``, if installed): its default ``Sim`` stepping a hover
+  command at the same batch.
+
+A "step" is one physics step of one world (physics and control). The JSON, written after every
+case, has the device, the commit, the batch and the ratios.
+"""
+
+from __future__ import annotations
+
+import os
+
+os.environ.setdefault("SCIPY_ARRAY_API", "1")  # crazyflow's requirement; harmless otherwise
+
+try:  # must come before anything imports scipy (mujoco-mjx does)
+    from crazyflow.sim import Sim as _CrazyflowSim
+    import crazyflow
+
+    CRAZYFLOW = crazyflow.__version__
+except Exception as exc:  # not installed: say why in the output
+    _CrazyflowSim = None
+    CRAZYFLOW = f"unavailable ({type(exc).__name__}: {exc})"
+
+import argparse
+import json
+import platform
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+TRAJECTORY = ROOT / "trajectories" / "relay_90deg.csv"
+
+
+def _commit() -> str:
+    try:
+        out = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=ROOT, capture_output=True,
+                             text=True, check=True).stdout.strip()
+        dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"], cwd=ROOT,
+                               capture_output=True, text=True).stdout.strip()
+        return out + ("+dirty" if dirty else "")
+    except Exception:
+        return "unknown"
+
+
+def _device() -> str:
+    d = jax.devices()[0]
+    if d.platform == "cpu":
+        return f"CPU ({os.cpu_count()} cores, {platform.processor() or platform.machine()}), {len(jax.devices())} device(s)"
+    return getattr(d, "device_kind", d.platform)
+
+
+def _time(fn, repeats: int) -> tuple[float, float]:
+    """(first call incl. compile, best warm call), seconds; ``fn`` returns host results."""
+    t0 = time.perf_counter()
+    fn()
+    first = time.perf_counter() - t0
+    best = np.inf
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        fn()
+        best = min(best, time.perf_counter() - t0)
+    return first, best
+
+
+def hand_written_hover(worlds: int, steps: int):
+    """A plain vmapped JAX hover loop (no quadjax): what the baseline flies."""
+    m, g, dt = 1.5, 9.81, 1.0 / 250.0
+    inertia = jnp.array([0.029125, 0.029125, 0.055225])
+    kt, km = 8.54858e-6, 1e-6
+    r = jnp.array([[0.13799, -0.20672], [-0.12511, 0.21875], [0.13800, 0.20258], [-0.12415, -0.22235]])
+    spin = jnp.array([-1.0, -1.0, 1.0, 1.0])
+    A = jnp.stack([kt * jnp.ones(4), kt * r[:, 1], -kt * r[:, 0], km * spin])
+    A_inv = jnp.linalg.pinv(A)
+
+    def quat_to_R(q):
+        x, y, z, w = q
+        return jnp.array([[1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
+                          [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
+                          [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)]])
+
+    def step(s, _):
+        p, v, q, w = s
+        R = quat_to_R(q)
+        target = jnp.array([0.0, 0.0, 1.0])
+        f = m * (g + 4.0 * (target[2] - p[2]) - 3.0 * v[2]) / jnp.maximum(R[2, 2], 0.5)
+        tilt = jnp.array([R[2, 1], -R[2, 0], 0.0])
+        tau = -2.0 * tilt - 0.3 * w
+        omega = jnp.sqrt(jnp.clip(A_inv @ jnp.concatenate([f[None], tau]), 0.0, 1100.0**2))
+        thrust = kt * omega**2
+        torque = jnp.array([jnp.sum(r[:, 1] * thrust), -jnp.sum(r[:, 0] * thrust), jnp.sum(km * omega**2 * spin)])
+        a = R @ jnp.array([0.0, 0.0, jnp.sum(thrust)]) / m - jnp.array([0.0, 0.0, g])
+        v = v + dt * a
+        w = w + dt * (torque - jnp.cross(w, inertia * w)) / inertia
+        p = p + dt * v
+        dq = jnp.concatenate([0.5 * dt * w, jnp.ones(1)])
+        x1, y1, z1, r1 = q
+        x2, y2, z2, r2 = dq
+        q = jnp.array([r1 * x2 + x1 * r2 + y1 * z2 - z1 * y2, r1 * y2 - x1 * z2 + y1 * r2 + z1 * x2,
+                       r1 * z2 + x1 * y2 - y1 * x2 + z1 * r2, r1 * r2 - x1 * x2 - y1 * y2 - z1 * z2])
+        return (p, v, q / jnp.linalg.norm(q), w), None
+
+    def fly(p0):
+        s = (p0, jnp.zeros(3), jnp.array([0.0, 0.0, 0.0, 1.0]), jnp.zeros(3))
+        return jax.lax.scan(step, s, None, length=steps)[0]
+
+    run = jax.jit(jax.vmap(fly))
+    p0 = jnp.asarray(np.random.default_rng(0).normal(0.0, 0.2, (worlds, 3)) + [0.0, 0.0, 1.0], jnp.float32)
+    return lambda: jax.device_get(run(p0))
+
+
+def crazyflow_hover(worlds: int, steps: int):
+    """crazyflow's default Sim (Mellinger state control) holding a hover command, as
+    ``benchmarks/throughput.py`` flies it (two warm-up calls: its first output flips a static
+    flag of its data, so the second call compiles once more)."""
+    device = "gpu" if jax.devices()[0].platform == "gpu" else "cpu"
+    cf = _CrazyflowSim(n_worlds=worlds, n_drones=1, control="state", device=device)
+    cmd = np.zeros((worlds, 1, 16), np.float32)
+    cmd[..., 2] = 1.0  # hover 1 m up
+    cmd[..., 12] = 1.0  # qw of the (xyzw) quaternion
+    cf.state_control(jnp.asarray(cmd))
+
+    def run():
+        cf.step(steps)
+        jax.block_until_ready(cf.data)
+
+    run()
+    return run
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--worlds", type=int, default=4096)
+    parser.add_argument("--steps", type=int, default=500)
+    parser.add_argument("--repeats", type=int, default=3)
+    parser.add_argument("--engine", default="rigid", choices=["rigid", "mjx"])
+    parser.add_argument("--cpu-devices", type=int, default=None, help="qj.use_cpu_cores(N) first (CPU only)")
+    parser.add_argument("--no-crazyflow", action="store_true")
+    parser.add_argument("--cases", nargs="*", default=["mc", "batch", "hand", "crazyflow"])
+    parser.add_argument("--json", default=None)
+    args = parser.parse_args(argv)
+
+    import quadjax as qj
+
+    if args.cpu_devices:
+        qj.use_cpu_cores(args.cpu_devices)
+    from quadjax import batch, montecarlo as mc
+
+    n, steps = args.worlds, args.steps
+    record = dict(device=_device(), commit=_commit(), jax=jax.__version__, crazyflow=CRAZYFLOW,
+                  worlds=n, steps=steps, engine=args.engine, cases={}, ratios={})
+
+    def save():
+        if args.json:
+            Path(args.json).parent.mkdir(parents=True, exist_ok=True)
+            Path(args.json).write_text(json.dumps(record, indent=2) + "\n")
+
+    def report(name, first, best, **extra):
+        rate = n * steps / best
+        record["cases"][name] = dict(first_call_s=first, warm_s=best, steps_per_s=rate, **extra)
+        print(f"{name:<28} {rate:10.3e} steps/s   warm {best:8.4f} s   first call {first:7.2f} s", flush=True)
+        save()
+
+    traj = qj.load_csv(TRAJECTORY)
+    engine = qj.RigidEngine(qj.Scene()) if args.engine == "rigid" else qj.MjxEngine(qj.Scene())
+    model = engine.build(qj.IRIS)
+    backends = (qj.NonlinearController(trajectory=traj, model=qj.IRIS, Ki=0.5, Kr=2.0),)
+    start = qj.State.create(np.asarray(traj.p[0]))
+    windy = mc.Sweep(mass=mc.Uniform(0.8, 1.2), drag=mc.Uniform(0.5, 1.5), position=mc.Normal(0.0, 0.1),
+                     wind_speed=mc.Uniform(0.0, 4.0), gust_std=mc.Uniform(0.0, 1.0))
+    worlds = mc.sample(jax.random.PRNGKey(0), n, qj.IRIS, start, windy)
+    calm = worlds.replace(wind=None)
+    print(f"{record['device']}, {n} worlds x {steps} steps, commit {record['commit']}", flush=True)
+
+    if "mc" in args.cases:
+        first, best = _time(lambda: mc.run(engine, model, backends, worlds, steps, progress=False), args.repeats)
+        report("mc.run (wind, gusts)", first, best)
+    if "batch" in args.cases:
+        first, best = _time(lambda: jax.device_get(batch.rollout(engine, model, backends, calm, steps)), args.repeats)
+        report("batch.rollout (no wind)", first, best)
+    if "hand" in args.cases:
+        first, best = _time(hand_written_hover(n, steps), args.repeats)
+        report("hand-written vmapped hover", first, best)
+    if "crazyflow" in args.cases and not args.no_crazyflow and _CrazyflowSim is not None:
+        first, best = _time(crazyflow_hover(n, steps), args.repeats)
+        report("crazyflow " + CRAZYFLOW, first, best)
+    c = {k: v["steps_per_s"] for k, v in record["cases"].items()}
+    for a, b in (("mc.run (wind, gusts)", "hand-written vmapped hover"),
+                 ("mc.run (wind, gusts)", "batch.rollout (no wind)"),
+                 ("batch.rollout (no wind)", "crazyflow " + CRAZYFLOW),
+                 ("mc.run (wind, gusts)", "crazyflow " + CRAZYFLOW)):
+        if a in c and b in c:
+            record["ratios"][f"{a} / {b}"] = c[a] / c[b]
+            print(f"{a} / {b}: {c[a] / c[b]:.2f}x")
+    save()
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
