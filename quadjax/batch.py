@@ -242,8 +242,10 @@ def rollout(
     """Fly every world of ``worlds`` for ``num_steps`` steps; results have a leading batch axis.
 
     ``rollout_kwargs`` go to :func:`quadjax.sim.rollout` (``metrics``, ``record_states``,
-    ``record_statistics``, ``record_every``, ``checkpoint``, ``unroll``, ``fused``); for large
-    batches turn recording off and read ``Rollout.outcome`` and ``Rollout.metrics``.
+    ``record_statistics``, ``record_every``, ``checkpoint``, ``unroll``, ``fused``). Unlike
+    :func:`quadjax.sim.rollout`, nothing is recorded per step unless ``record_states`` /
+    ``record_statistics`` ask for it: a batch returns every world's ``Rollout.outcome`` and
+    ``Rollout.metrics``.
     ``fused="auto"`` (the default here) flies the one loop on components (:mod:`quadjax.fused`)
     wherever the engine steps components (the rigid engine), from :data:`FUSED_MIN_WORLDS` worlds
     per call, and as the Pallas kernel of :mod:`quadjax.kernels` on a GPU from
@@ -256,6 +258,8 @@ def rollout(
     backends = tuple(backends)
     n = worlds.size
     fused = rollout_kwargs.pop("fused", "auto")
+    rollout_kwargs.setdefault("record_states", False)  # a batch records nothing unless asked
+    rollout_kwargs.setdefault("record_statistics", False)
     if n < 1:
         raise ValueError("worlds is empty")
     devices = len(jax.devices()) if shard else 1

@@ -50,7 +50,7 @@ def test_batch_equals_single_runs_with_per_world_everything(setup):
     winds = [qj.wind.Wind.create((1.0, 0.0, 0.0), 0.3, key=jax.random.PRNGKey(i)) for i in range(n)]
     worlds = batch.Worlds(state=batch.stack(states), vehicle=batch.stack(vehicles), gains=batch.stack(gains),
                           trajectory=batch.stack_trajectories(trajs), wind=batch.stack(winds))
-    final, out = batch.rollout(ENGINE, model, backends, worlds, STEPS)
+    final, out = batch.rollout(ENGINE, model, backends, worlds, STEPS, record_states=True, record_statistics=True)
     assert out.statistics[0].ep.shape == (n, STEPS, 3)
     for i in range(n):
         f_i, o_i = _single(model, backends, states[i], vehicles[i], gains[i], trajs[i], winds[i])
