@@ -155,7 +155,8 @@ def main(argv=None) -> int:
     parser.add_argument("--engine", default="rigid", choices=["rigid", "mjx"])
     parser.add_argument("--cpu-devices", type=int, default=None, help="qj.use_cpu_cores(N) first (CPU only)")
     parser.add_argument("--no-crazyflow", action="store_true")
-    parser.add_argument("--cases", nargs="*", default=["mc", "batch", "hand", "crazyflow"])
+    parser.add_argument("--cases", nargs="*", default=["mc", "batch", "hand", "crazyflow"],
+                        help="of: check (kernel vs fused loop), mc, mc-xla, batch, hand, crazyflow")
     parser.add_argument("--json", default=None)
     args = parser.parse_args(argv)
 
@@ -174,6 +175,16 @@ def main(argv=None) -> int:
             Path(args.json).parent.mkdir(parents=True, exist_ok=True)
             Path(args.json).write_text(json.dumps(record, indent=2) + "\n")
 
+    def case(name, fn):
+        try:
+            first, best = _time(fn, args.repeats)
+        except Exception as exc:  # report and go on with the other cases
+            record["cases"][name] = dict(error=f"{type(exc).__name__}: {str(exc)[:2000]}")
+            print(f"{name:<28} FAILED: {type(exc).__name__}: {str(exc)[:500]}", flush=True)
+            save()
+            return
+        report(name, first, best)
+
     def report(name, first, best, **extra):
         rate = n * steps / best
         record["cases"][name] = dict(first_call_s=first, warm_s=best, steps_per_s=rate, **extra)
@@ -191,18 +202,32 @@ def main(argv=None) -> int:
     calm = worlds.replace(wind=None)
     print(f"{record['device']}, {n} worlds x {steps} steps, commit {record['commit']}", flush=True)
 
+    if "check" in args.cases:  # the kernel against the XLA fused loop on a small windy batch
+        small = jax.tree_util.tree_map(lambda x: x[:1024], worlds)
+        try:
+            _, a = batch.rollout(engine, model, backends, small, 250, fused=True, host=True)
+            _, b = batch.rollout(engine, model, backends, small, 250, fused="kernel", host=True)
+            diff = float(np.nanmax(np.abs(a.outcome.rms_position_error - b.outcome.rms_position_error)))
+            record["kernel_check"] = dict(worlds=1024, steps=250, max_rms_difference_m=diff)
+            print(f"kernel vs fused loop, 1,024 windy worlds x 250 steps: max RMS difference {diff:.2e} m", flush=True)
+        except Exception as exc:
+            record["kernel_check"] = dict(error=f"{type(exc).__name__}: {str(exc)[:3000]}")
+            print(f"kernel check FAILED: {type(exc).__name__}: {str(exc)[:3000]}", flush=True)
+        save()
     if "mc" in args.cases:
-        first, best = _time(lambda: mc.run(engine, model, backends, worlds, steps, progress=False), args.repeats)
-        report("mc.run (wind, gusts)", first, best)
+        case("mc.run (wind, gusts)", lambda: mc.run(engine, model, backends, worlds, steps, progress=False))
+    if "mc-xla" in args.cases:
+        case("mc.run (wind, gusts), XLA fused",
+             lambda: mc.run(engine, model, backends, worlds, steps, progress=False, fused=True))
     if "batch" in args.cases:
-        first, best = _time(lambda: jax.device_get(batch.rollout(engine, model, backends, calm, steps)), args.repeats)
-        report("batch.rollout (no wind)", first, best)
+        case("batch.rollout (no wind)", lambda: jax.device_get(batch.rollout(engine, model, backends, calm, steps)))
     if "hand" in args.cases:
-        first, best = _time(hand_written_hover(n, steps), args.repeats)
-        report("hand-written vmapped hover", first, best)
+        case("hand-written vmapped hover", hand_written_hover(n, steps))
     if "crazyflow" in args.cases and not args.no_crazyflow and _CrazyflowSim is not None:
-        first, best = _time(crazyflow_hover(n, steps), args.repeats)
-        report("crazyflow " + CRAZYFLOW, first, best)
+        try:
+            case("crazyflow " + CRAZYFLOW, crazyflow_hover(n, steps))
+        except Exception as exc:
+            print(f"crazyflow FAILED: {exc}", flush=True)
     c = {k: v["steps_per_s"] for k, v in record["cases"].items()}
     for a, b in (("mc.run (wind, gusts)", "hand-written vmapped hover"),
                  ("mc.run (wind, gusts)", "batch.rollout (no wind)"),

@@ -118,8 +118,8 @@ def init_world(engine: Engine, model: Any, backends: Sequence[Backend], world: W
 
 #: From this many worlds per call, ``rollout(fused="auto")`` (the default) flies the rigid engine
 #: on components (:mod:`quadjax.fused`); below it the array loop is as fast or faster
-#: (``docs/kernels.md``, ``benchmarks/results/``).
-FUSED_MIN_WORLDS = 4096
+#: (``docs/kernels.md``).
+FUSED_MIN_WORLDS = 16
 
 
 #: From this many worlds per device, ``rollout(fused="auto")`` on a GPU flies the fused closed loop

@@ -621,6 +621,7 @@ def run(
     progress: bool = True,
     shard: bool = True,
     unroll: int = 1,
+    fused: bool | str = "auto",
 ) -> MonteCarloResult:
     """Fly every world, flag each one and summarise.
 
@@ -636,6 +637,8 @@ def run(
         compile).
     shard: split each chunk over all of ``jax.devices()`` (no effect with one device).
     unroll: ``lax.scan`` unroll of the time loop.
+    fused: :func:`quadjax.batch.rollout`'s ``fused`` (``"auto"``: the fused loop, or on a GPU the
+        Pallas kernel, wherever it applies).
     """
     backends = tuple(backends)
     n = worlds.size
@@ -663,7 +666,7 @@ def run(
     _, out = batch.rollout(engine, model, backends, worlds, num_steps, chunk_size=chunk, shard=shard,
                            progress=progress, record_states=False, record_statistics=False,
                            record_every=int(record_every) if record else 1, unroll=int(unroll),
-                           metrics=wanted, host=True)
+                           metrics=wanted, host=True, fused=fused)
     flagged = out.metrics["flags"]
     o = out.outcome
     outcome = dict(rms_position_error=o.rms_position_error, max_position_error=o.max_position_error,
