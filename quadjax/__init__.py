@@ -26,12 +26,12 @@ only when a plot is made. Importing runs no JAX computation.
 
 import importlib
 
-from quadjax import constants, controllers, physics, rigid, rotations, scene, sim, state, trajectories, vehicle, wind
+from quadjax import backends, constants, controllers, metrics, physics, sensors, rigid, rotations, scene, sim, state, trajectories, vehicle, wind
 from quadjax._pytree import astype
 from quadjax.compile_options import fast_cpu_compile
 from quadjax.devices import use_cpu_cores
+from quadjax.backends import Backend, chain, observe, params, with_params
 from quadjax.controllers import (
-    Backend,
     ConstantRotorSpeeds,
     ControllerModel,
     Gains,
@@ -43,6 +43,7 @@ from quadjax.controllers import (
 from quadjax.physics import MjxEngine, get_engine
 from quadjax.rigid import RigidEngine, RigidModel, RigidState
 from quadjax.scene import Scene
+from quadjax.sensors import Sensors
 from quadjax.sim import (
     ROBOTS,
     Multirotor,
@@ -71,7 +72,7 @@ from quadjax.vehicle import (
 __version__ = "0.1.0"
 
 __all__ = [
-    "Allocation", "Backend", "DT", "constants", "ConstantRotorSpeeds", "ControllerModel", "GRAVITY", "Gains", "HEXACOPTER", "IRIS",
+    "Allocation", "Backend", "DT", "constants", "backends", "metrics", "sensors", "Sensors", "chain", "observe", "params", "with_params", "ConstantRotorSpeeds", "ControllerModel", "GRAVITY", "Gains", "HEXACOPTER", "IRIS",
     "MjxEngine", "RigidEngine", "RigidModel", "RigidState", "batch", "minsnap", "montecarlo", "rigid", "wind", "Multirotor", "MultirotorConfig", "NonlinearController", "Outcome", "ROBOTS", "Reference",
     "Rollout", "Scene", "SimState", "World", "PerVehicle", "State", "StepStatistics", "Trajectory", "TrajectoryError",
     "Vehicle", "allocate", "astype", "controllers", "force_and_torques_to_velocities",

@@ -34,6 +34,7 @@ import jax.numpy as jnp
 import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
+from quadjax import backends as backends_mod
 from quadjax import sim
 from quadjax._pytree import pytree_dataclass
 from quadjax.controllers import Backend
@@ -93,17 +94,18 @@ def broadcast(tree: Any, size: int) -> Any:
 
 
 def _customize_controller(cs: Any, world: Worlds) -> Any:
+    """The first backend's state with the world's parameters (:func:`quadjax.backends.with_params`)."""
     if world.gains is not None:
-        if not hasattr(cs, "gains"):
-            raise ValueError("Worlds.gains is set but the first backend's state has no 'gains'")
-        cs = cs.replace(gains=world.gains)
+        if not backends_mod.has_param(cs, "gains"):
+            raise ValueError("Worlds.gains is set but the first backend's state has no 'gains' parameter")
+        cs = backends_mod.with_params(cs, gains=world.gains)
     if world.trajectory is not None:
-        if getattr(cs, "trajectory", None) is None:
+        if backends_mod.get_param(cs, "trajectory") is None:
             raise ValueError(
                 "Worlds.trajectory is set but the first backend has no tabulated trajectory to "
                 "replace: build it with trajectory=<any Trajectory or CSV>"
             )
-        cs = cs.replace(trajectory=world.trajectory)
+        cs = backends_mod.with_params(cs, trajectory=world.trajectory)
     return cs
 
 

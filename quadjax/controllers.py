@@ -1,14 +1,10 @@
-"""Backends (control transforms) and the Mellinger–Kumar geometric controller.
+"""The Mellinger–Kumar geometric controller and the built-in backends.
 
-A backend is a pair of pure functions, in the style of an optax ``GradientTransformation``::
-
-    ctrl_state = backend.init(vehicle)
-    rotor_ref, ctrl_state = backend.update(state, sensors, ctrl_state, dt)
-
-``rotor_ref`` holds one rotor angular velocity (rad/s) per rotor. Everything the backend needs
-between calls lives in ``ctrl_state`` (a pytree): gains, the controller's own vehicle model,
-the trajectory, the integral term, the trajectory index. That is what lets ``vmap`` batch gains
-and trajectories and ``grad`` reach them: there is no hidden Python state.
+Backends are pure ``(init, update)`` pairs (:mod:`quadjax.backends`). The controller's state is
+its **parameters** (gains, its own vehicle model, the trajectory: :class:`ControllerParams`) apart
+from its **memory** (clock, trajectory row, integral, statistics: :class:`ControllerMemory`), so
+``vmap`` batches the parameters and ``grad`` reaches them through one route
+(:func:`quadjax.backends.with_params`); there is no hidden Python state.
 
 :func:`NonlinearController` is Pegasus' tutorial controller (Pinto et al. 2021, Mellinger & Kumar
 2011) as such a backend; :func:`geometric_control` is its control law as a plain function of
@@ -26,6 +22,7 @@ import jax.numpy as jnp
 
 from quadjax import linalg, rotations, trajectories
 from quadjax._pytree import dtype_of, pytree_dataclass, to_jax
+from quadjax.backends import Backend
 from quadjax.state import State
 from quadjax.trajectories import Reference, Trajectory
 from quadjax.constants import GRAVITY
@@ -35,25 +32,6 @@ Array = jax.Array
 
 #: The seed's default gains (diagonal entries).
 DEFAULT_GAINS = dict(Kp=10.0, Kd=8.5, Ki=1.5, Kr=3.5, Kw=0.5)
-
-
-@dataclasses.dataclass(frozen=True)
-class Backend:
-    """A control backend: ``init(vehicle) -> ctrl_state`` and
-    ``update(state, sensors, ctrl_state, dt) -> (rotor_ref, ctrl_state)``, both pure.
-
-    ``results_file`` (optional) is where :meth:`quadjax.Multirotor.stop` saves the statistics this
-    backend records, as Pegasus' ``stop()`` does. ``components``: ``update`` also takes a state
-    whose vectors are component tuples (:mod:`quadjax.linalg`) and then returns its rotor
-    references and state in that form (the fused loops run such backends as they are; others get
-    array states there). Arrays in, arrays out, either way.
-    """
-
-    init: Callable[[Vehicle], Any]
-    update: Callable[[State, Any, Any, Array], tuple[Array, Any]]
-    name: str = "backend"
-    results_file: str | None = None
-    components: bool = False
 
 
 # ------------------------------------------------------------------------------- pytrees
@@ -120,16 +98,64 @@ class StepStatistics:
 
 
 @pytree_dataclass
-class NonlinearControllerState:
-    """Everything :func:`NonlinearController` carries between steps."""
+class ControllerParams:
+    """What :func:`NonlinearController` is told: gains, its own vehicle model, the trajectory
+    (None: the built-in curve). Batching, tuning and gradients vary these
+    (:func:`quadjax.backends.with_params`)."""
 
     gains: Gains
     model: ControllerModel
     trajectory: Trajectory | None
+
+
+@pytree_dataclass
+class ControllerMemory:
+    """What :func:`NonlinearController` evolves: its clock, the trajectory row, the integral of
+    the position error and the last step's statistics."""
+
     time: Array
     index: Array
     integral: Array
     statistics: StepStatistics
+
+
+_PARAMS = ("gains", "model", "trajectory")
+_MEMORY = ("time", "index", "integral", "statistics")
+
+
+@pytree_dataclass
+class NonlinearControllerState:
+    """Everything :func:`NonlinearController` carries between steps: ``params`` and ``memory``.
+
+    Their fields read through (``cs.gains``, ``cs.integral``, ...), and ``replace`` takes either
+    kind (``cs.replace(gains=g, integral=i)``).
+    """
+
+    params: ControllerParams
+    memory: ControllerMemory
+
+    gains = property(lambda self: self.params.gains)
+    model = property(lambda self: self.params.model)
+    trajectory = property(lambda self: self.params.trajectory)
+    time = property(lambda self: self.memory.time)
+    index = property(lambda self: self.memory.index)
+    integral = property(lambda self: self.memory.integral)
+    statistics = property(lambda self: self.memory.statistics)
+
+
+def _replace_controller_state(self: NonlinearControllerState, **changes: Any) -> NonlinearControllerState:
+    unknown = sorted(set(changes) - set(_PARAMS) - set(_MEMORY) - {"params", "memory"})
+    if unknown:
+        raise ValueError(f"NonlinearControllerState has no field(s) {unknown}; parameters {list(_PARAMS)}, "
+                         f"memory {list(_MEMORY)}")
+    p = changes.pop("params", self.params)
+    m = changes.pop("memory", self.memory)
+    p = p.replace(**{k: v for k, v in changes.items() if k in _PARAMS})
+    m = m.replace(**{k: v for k, v in changes.items() if k in _MEMORY})
+    return dataclasses.replace(self, params=p, memory=m)
+
+
+NonlinearControllerState.replace = _replace_controller_state  # type: ignore[method-assign]
 
 
 class ControlOutput(NamedTuple):
@@ -287,14 +313,13 @@ def NonlinearController(
             lambda x: x.astype(dtype) if jnp.issubdtype(x.dtype, jnp.floating) else x, trajectory
         )
         return NonlinearControllerState(
-            gains=jax.tree_util.tree_map(lambda x: x.astype(dtype), gains0),
-            model=ctrl_model,
-            trajectory=traj,
-            time=jnp.asarray(trajectories.GAUSSIAN_START_TIME if builtin else 0.0, dtype),
-            index=jnp.zeros((), jnp.int32),
-            integral=z3,
-            statistics=StepStatistics(
-                time=jnp.zeros((), dtype), p=z3, desired_p=z3, ep=z3, ev=z3, er=z3, ew=z3
+            params=ControllerParams(gains=jax.tree_util.tree_map(lambda x: x.astype(dtype), gains0),
+                                    model=ctrl_model, trajectory=traj),
+            memory=ControllerMemory(
+                time=jnp.asarray(trajectories.GAUSSIAN_START_TIME if builtin else 0.0, dtype),
+                index=jnp.zeros((), jnp.int32),
+                integral=z3,
+                statistics=StepStatistics(time=jnp.zeros((), dtype), p=z3, desired_p=z3, ep=z3, ev=z3, er=z3, ew=z3),
             ),
         )
 

@@ -31,6 +31,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from quadjax import backends as backends_mod
 from quadjax import sim
 from quadjax._pytree import astype, pytree_dataclass
 from quadjax.controllers import Backend, Gains
@@ -109,10 +110,11 @@ def rollout_fn(
         s0 = s0.replace(physics=engine.init(sim_model, params.state))
         if params.gains is not None:
             cs = s0.ctrl[0]
-            if not hasattr(cs, "gains"):
-                raise ValueError("Params.gains is set but the first backend's state has no 'gains'")
-            gains = jax.tree_util.tree_map(lambda g, ref: jnp.asarray(g, ref.dtype), params.gains, cs.gains)
-            s0 = s0.replace(ctrl=(cs.replace(gains=gains),) + tuple(s0.ctrl[1:]))
+            if not backends_mod.has_param(cs, "gains"):
+                raise ValueError("Params.gains is set but the first backend's state has no 'gains' parameter")
+            own = backends_mod.get_param(cs, "gains")
+            gains = jax.tree_util.tree_map(lambda g, ref: jnp.asarray(g, ref.dtype), params.gains, own)
+            s0 = s0.replace(ctrl=(backends_mod.with_params(cs, gains=gains),) + tuple(s0.ctrl[1:]))
         return sim.rollout(engine, sim_model, backends, s0, int(num_steps), checkpoint=checkpoint,
                            **rollout_kwargs)
 

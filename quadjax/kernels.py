@@ -300,7 +300,7 @@ def supports(engine: Any, model: Any, backends: Any, sim_state: Any, **options: 
         return "recording states or statistics is not done in the kernel (it keeps no per-step rows)"
     if options.get("record_every", 1) != 1:
         return "record_every is not done in the kernel"
-    tabulated = [cs for cs in sim_state.ctrl if getattr(cs, "trajectory", None) is not None]
+    tabulated = [cs for cs in sim_state.ctrl if sim._trajectory_of(cs) is not None]
     if len(tabulated) != 1 or not isinstance(sim_state.ctrl[0], NonlinearControllerState):
         return "the kernel needs the first backend to be a NonlinearController with the only tabulated trajectory"
     return None
@@ -328,7 +328,9 @@ def rollout_worlds(loop: Any, engine: Any, model: Any, backends: tuple, worlds: 
     _, _, _, _, shared_rows, _ = prep(first)
     models, s0, carry, lm, rows, length = jax.vmap(prep)(worlds)
     rows = shared_rows if worlds.trajectory is None else rows
-    slot = [k for k, cs in enumerate(s0.ctrl) if getattr(cs, "trajectory", None) is not None][0]
+    from quadjax.sim import _trajectory_of
+
+    slot = [k for k, cs in enumerate(s0.ctrl) if _trajectory_of(cs) is not None][0]
 
     def body(c, model_c, trajectory):
         trajectories = tuple(trajectory if k == slot else None for k in range(len(backends)))

@@ -33,6 +33,7 @@ from quadjax.constants import DT, LANDING_HEIGHT
 from quadjax.controllers import Backend, StepStatistics
 from quadjax.physics import Engine, get_engine
 from quadjax.scene import Scene
+from quadjax.sensors import Sensors
 from quadjax.state import State
 from quadjax.trajectories import Trajectory
 from quadjax.vehicle import IRIS, HEXACOPTER, Vehicle, safe_sqrt
@@ -116,13 +117,14 @@ def _view(engine: Engine, model: Any, backends: Sequence[Backend], sim_state: Si
     state = engine.read_state(model, sim_state.physics)
     components = isinstance(state.position, tuple)
     arrays = None
-    sensors = {} if sensors is None else sensors
+    sensors = Sensors() if sensors is None else sensors
     ctrl, refs = [], []
     for backend, cs in zip(backends, sim_state.ctrl):
         if components and not getattr(backend, "components", False):
+            # a backend on arrays: its inputs and its own state joined, its outputs split again
             arrays = _join_state(state) if arrays is None else arrays
-            rotor_ref, cs = backend.update(arrays, sensors, cs, dt)
-            rotor_ref = linalg.split(rotor_ref)
+            rotor_ref, cs = backend.update(arrays, sensors, linalg.join_tree(cs), dt)
+            rotor_ref, cs = linalg.split(rotor_ref), split_tree(cs)
         else:
             rotor_ref, cs = backend.update(state, sensors, cs, dt)
         ctrl.append(cs)
@@ -169,17 +171,19 @@ def init(engine: Engine, model: Any, backends: Sequence[Backend], state: State,
 
 
 def _trajectory_of(cs: Any) -> Any:
-    traj = getattr(cs, "trajectory", None)
-    return traj if isinstance(traj, Trajectory) and hasattr(cs, "replace") else None
+    """The tabulated trajectory parameter of a backend state (None if it has none)."""
+    traj = getattr(getattr(cs, "params", None), "trajectory", None)
+    return traj if isinstance(traj, Trajectory) else None
 
 
 def _with_trajectories(ctrl: tuple, trajectories: tuple) -> tuple:
     """``ctrl`` with each backend state's tabulated trajectory set (or removed, with None)."""
     out = []
     for cs, traj in zip(ctrl, trajectories):
-        tabulated = hasattr(getattr(cs, "trajectory", None), "time_at")  # a Trajectory or a kernel's table
-        if hasattr(cs, "replace") and (tabulated or traj is not None):
-            cs = cs.replace(trajectory=traj)
+        params = getattr(cs, "params", None)
+        tabulated = hasattr(getattr(params, "trajectory", None), "time_at")  # a Trajectory or a kernel's table
+        if tabulated or traj is not None:
+            cs = cs.replace(params=params.replace(trajectory=traj))
         out.append(cs)
     return tuple(out)
 
@@ -192,12 +196,12 @@ def _checkpoint_mode(engine: Engine, checkpoint: bool | str) -> bool | str:
 
 def split_tree(tree: Any) -> Any:
     """Every array leaf of ``tree`` (floats, and integer ones such as PRNG keys) as component
-    tuples of scalars (:func:`quadjax.linalg.split`)."""
+    tuples of scalars (:func:`quadjax.linalg.split`); trajectories stay tables."""
     def go(x):
         if isinstance(x, (jax.Array, np.ndarray)) and x.ndim:
             return linalg.split(x)
-        return x
-    return jax.tree_util.tree_map(go, tree)
+        return x  # a scalar, or a tabulated trajectory: tables are looked up by row, not split
+    return jax.tree_util.tree_map(go, tree, is_leaf=lambda x: isinstance(x, Trajectory))
 
 
 def join_like(reference: Any, tree: Any) -> Any:
