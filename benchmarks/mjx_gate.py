@@ -1,7 +1,7 @@
 """What ``MjxEngine(gate_contacts=True)`` saves: the MJX closed loop with a ground, gated or not.
 
 Two flights of the geometric controller, ``--worlds`` worlds x ``--steps`` steps, one named
-batch (``quadjax.physics.WORLD_AXIS``, as ``quadjax.batch.rollout`` vmaps): the ellipse, which
+batch (``quadjax.engines.WORLD_AXIS``, as ``quadjax.batch.rollout`` vmaps): the ellipse, which
 starts and stays 1.5 m up (every contact inactive), and the relay, which takes off from the ground
 (contacts active, the gate always open). Prints steps/s without ground, with ground, with gated
 ground, and the largest difference of the worlds' RMS errors between gated and ungated; writes JSON.
@@ -23,7 +23,7 @@ import numpy as np
 
 import quadjax as qj
 from quadjax import sim
-from quadjax.physics import WORLD_AXIS
+from quadjax.engines import WORLD_AXIS
 
 ROOT = Path(__file__).resolve().parents[1]
 FLIGHTS = {"ellipse (in the air)": "ellipse.csv", "relay (take-off from the ground)": "relay_90deg.csv"}

@@ -14,7 +14,7 @@ defaults, the reference) this script measures, on the machine it runs on:
   hits every configuration alike);
 * free-flight correctness: the largest position deviation over a 4 s closed-loop flight from the
   reference configuration and from the rigid Newton-Euler engine (which is exactly MuJoCo's
-  semi-implicit Euler for this body, :mod:`quadjax.rigid`);
+  semi-implicit Euler for this body, :mod:`quadjax.engines.rigid`);
 * resting on the ground (configurations with a ground): an Iris standing on its landing box with
   the rotors off, one at 60 % of hover thrust, one dropped from 0.3 m with 0.1 rad tilt, and one
   landing 2 cm up while sliding at (1, 0.5) m/s (friction must stop it), 2 s each: final height error from the standing height, largest upward excursion, final speed and
@@ -72,8 +72,10 @@ def main() -> None:
     import numpy as np
 
     import quadjax as qj
-    from quadjax import physics, sim
-    from quadjax.physics import MjxEngine, MjxModel, MjxState, mjx, rotor_lag
+    from quadjax import sim
+from quadjax.engines import mjx as physics
+    from quadjax.engines.mjx import MjxEngine, MjxModel, MjxState, mjx
+from quadjax.vehicle import rotor_lag
 
     dt = 1.0 / 250.0
     iris = qj.IRIS

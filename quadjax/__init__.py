@@ -5,13 +5,20 @@ Modules, in pipeline order:
 * :mod:`quadjax.vehicle`: airframe parameters (:class:`Vehicle`, :data:`IRIS`, :data:`HEXACOPTER`),
   thrust curve, allocation (:func:`force_and_torques_to_velocities`).
 * :mod:`quadjax.state`: the :class:`State` backends see (ENU/FLU, quaternion [x, y, z, w]).
-* :mod:`quadjax.scene` and :mod:`quadjax.physics`: MJCF scene and the MJX engine
-  (one vehicle or several in one world); :mod:`quadjax.rigid`: the closed-form Newton–Euler engine.
-* :mod:`quadjax.wind`: mean wind plus a gust process.
+* :mod:`quadjax.scene`: the MJCF scene; :mod:`quadjax.engines`: the physics engines (MJX, with
+  one vehicle or several in one world, and the closed-form rigid engine), their protocol and
+  capabilities.
+* :mod:`quadjax.wind`: mean wind plus a gust process (counter-based noise).
 * :mod:`quadjax.trajectories`: Pegasus CSVs, the built-in curve, sampling rules.
 * :mod:`quadjax.minsnap`: the project's own minimum-snap trajectory generator.
-* :mod:`quadjax.controllers`: backends, the geometric controller (:func:`NonlinearController`).
-* :mod:`quadjax.sim`: :func:`step`, :func:`rollout`, :class:`Multirotor`, :class:`World`, statistics npz.
+* :mod:`quadjax.backends`: the backend protocol, :func:`chain`, :func:`observe`, the parameter route
+  (:func:`params`, :func:`with_params`); :mod:`quadjax.sensors`: the typed sensors pytree.
+* :mod:`quadjax.controllers`: the geometric controller (:func:`NonlinearController`) and built-in backends.
+* :mod:`quadjax.linalg`: the component algebra every stage is written in.
+* :mod:`quadjax.metrics`: ``(init, update, finish)`` metrics of a flight (outcome, flags, losses).
+* :mod:`quadjax.sim`: the one closed loop (:class:`Loop`, :func:`step`, :func:`rollout`),
+  :class:`Multirotor`, :class:`World`, statistics npz; :mod:`quadjax.fused` and
+  :mod:`quadjax.kernels`: that loop on components (XLA) and as one Pallas kernel.
 * :mod:`quadjax.batch`: batched rollouts over many worlds (vmap, chunking, device sharding).
 * :mod:`quadjax.montecarlo`: sampled sweeps, per-world outcomes and summaries.
 * :mod:`quadjax.tune`: gradient-based gain tuning with optax (:func:`quadjax.tune.tune`).
@@ -26,7 +33,8 @@ only when a plot is made. Importing runs no JAX computation.
 
 import importlib
 
-from quadjax import backends, constants, controllers, metrics, physics, sensors, rigid, rotations, scene, sim, state, trajectories, vehicle, wind
+from quadjax import (backends, constants, controllers, engines, metrics, rotations, scene, sensors, sim, state,
+                     trajectories, vehicle, wind)
 from quadjax._pytree import astype
 from quadjax.compile_options import fast_cpu_compile
 from quadjax.devices import use_cpu_cores
@@ -40,8 +48,7 @@ from quadjax.controllers import (
     StepStatistics,
     geometric_control,
 )
-from quadjax.physics import MjxEngine, get_engine
-from quadjax.rigid import RigidEngine, RigidModel, RigidState
+from quadjax.engines import MjxEngine, RigidEngine, RigidModel, RigidState, get_engine
 from quadjax.scene import Scene
 from quadjax.sensors import Sensors
 from quadjax.sim import (
@@ -72,14 +79,17 @@ from quadjax.vehicle import (
 __version__ = "0.1.0"
 
 __all__ = [
-    "Allocation", "Backend", "DT", "constants", "backends", "metrics", "sensors", "Sensors", "chain", "observe", "params", "with_params", "ConstantRotorSpeeds", "ControllerModel", "GRAVITY", "Gains", "HEXACOPTER", "IRIS",
-    "MjxEngine", "RigidEngine", "RigidModel", "RigidState", "batch", "minsnap", "montecarlo", "rigid", "wind", "Multirotor", "MultirotorConfig", "NonlinearController", "Outcome", "ROBOTS", "Reference",
-    "Rollout", "Scene", "SimState", "World", "PerVehicle", "State", "StepStatistics", "Trajectory", "TrajectoryError",
-    "Vehicle", "allocate", "astype", "controllers", "force_and_torques_to_velocities",
-    "geometric_control", "get_engine", "hover_rotor_speeds", "load_csv", "load_statistics",
-    "physics", "rollout", "rotations", "save_csv", "save_statistics", "scene", "sim", "state",
-    "trajectories", "vehicle", "tune", "LossWeights", "TuneResult", "fast_cpu_compile",
-    "use_cpu_cores",
+    # modules
+    "backends", "batch", "constants", "controllers", "engines", "metrics", "minsnap", "montecarlo",
+    "rotations", "scene", "sensors", "sim", "state", "trajectories", "tune", "vehicle", "wind",
+    # names
+    "Allocation", "Backend", "ConstantRotorSpeeds", "ControllerModel", "DT", "GRAVITY", "Gains", "HEXACOPTER",
+    "IRIS", "LossWeights", "MjxEngine", "Multirotor", "MultirotorConfig", "NonlinearController", "Outcome",
+    "PerVehicle", "ROBOTS", "Reference", "RigidEngine", "RigidModel", "RigidState", "Rollout", "Scene",
+    "Sensors", "SimState", "State", "StepStatistics", "Trajectory", "TrajectoryError", "TuneResult", "Vehicle",
+    "World", "allocate", "astype", "chain", "fast_cpu_compile", "force_and_torques_to_velocities",
+    "geometric_control", "get_engine", "hover_rotor_speeds", "load_csv", "load_statistics", "observe",
+    "params", "rollout", "save_csv", "save_statistics", "use_cpu_cores", "with_params",
 ]
 
 # Loaded on first access (module __getattr__), so that ``import quadjax`` stays the core only.

@@ -38,7 +38,7 @@ from quadjax import backends as backends_mod
 from quadjax import sim
 from quadjax._pytree import pytree_dataclass
 from quadjax.controllers import Backend
-from quadjax.physics import WORLD_AXIS, Engine
+from quadjax.engines import WORLD_AXIS, Engine
 from quadjax.state import State
 from quadjax.trajectories import Trajectory, pad
 from quadjax.vehicle import Vehicle

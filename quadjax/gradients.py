@@ -2,7 +2,7 @@
 
 Every part of a flight is a pure function of pytrees (:mod:`quadjax.sim`), so ``jax.grad`` of any
 loss of a rollout reaches the controller gains, the simulated vehicle's parameters and the initial
-state, on both engines (``"mjx"``: see :mod:`quadjax.physics` for how the contact solver is made
+state, on both engines (``"mjx"``: see :mod:`quadjax.engines.mjx` for how the contact solver is made
 reverse-differentiable; ``"rigid"``: closed form). This module packages that:
 
     f = gradients.rollout_fn(engine, model, backends, num_steps=500)
@@ -35,7 +35,7 @@ from quadjax import backends as backends_mod
 from quadjax import sim
 from quadjax._pytree import astype, pytree_dataclass
 from quadjax.controllers import Backend, Gains
-from quadjax.physics import Engine
+from quadjax.engines import Engine
 from quadjax.state import State
 from quadjax.vehicle import Vehicle
 

@@ -73,7 +73,7 @@ from quadjax import batch, metrics, rotations
 from quadjax.batch import Worlds
 from quadjax._pytree import to_jax
 from quadjax.controllers import Backend, StepStatistics
-from quadjax.physics import Engine
+from quadjax.engines import Engine
 from quadjax.state import State
 from quadjax.vehicle import Vehicle
 from quadjax.wind import Wind

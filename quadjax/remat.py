@@ -56,9 +56,10 @@ def resolve(checkpoint: Any, engine: Any, otherwise: bool = True) -> bool | str:
     rule are in ``docs/gradients.md``). Any other value
     must be one of :data:`MODES`."""
     if checkpoint == "auto":
-        from quadjax.rigid import RigidEngine  # lazy: quadjax.rigid imports modules that import this one
+        from quadjax.engines.base import capabilities  # lazy: the engines import the loop's modules
 
-        return "pinned" if isinstance(engine, RigidEngine) and jax.default_backend() == "cpu" else otherwise
+        fusable = capabilities(engine).fusable
+        return "pinned" if fusable and jax.default_backend() == "cpu" else otherwise
     if checkpoint not in MODES:
         raise ValueError(f"checkpoint must be False, True, 'pinned' or 'auto'; got {checkpoint!r}")
     return checkpoint

@@ -6,7 +6,7 @@ landing gear, with its bottom ``landing_height`` below the body origin, so the I
 z = 0.07 stands on the ground) and visual-only rotor discs. The world holds an optional ground
 plane and an optional walled room.
 
-Force path (see :mod:`quadjax.physics`): no MuJoCo actuators are declared; the engine writes the
+Force path (see :mod:`quadjax.engines.mjx`): no MuJoCo actuators are declared; the engine writes the
 total rotor + drag wrench into ``xfrc_applied`` every step.
 """
 

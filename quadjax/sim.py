@@ -31,7 +31,7 @@ from quadjax import wind as wind_process
 from quadjax._pytree import dtype_of, pytree_dataclass
 from quadjax.constants import DT, LANDING_HEIGHT
 from quadjax.controllers import Backend, StepStatistics
-from quadjax.physics import Engine, get_engine
+from quadjax.engines import Engine, get_engine
 from quadjax.scene import Scene
 from quadjax.sensors import Sensors
 from quadjax.state import State

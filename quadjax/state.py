@@ -3,7 +3,7 @@
 Frames: the world frame is ENU (x east, y north, z up) and the body frame is FLU (x front,
 y left, z up), as in Pegasus. ``attitude`` is the quaternion of FLU with respect to ENU in
 **scalar-last order** ``[x, y, z, w]`` (Pegasus and scipy order; MuJoCo's own ``qpos`` is
-scalar-first and is converted at the engine boundary, :mod:`quadjax.physics`).
+scalar-first and is converted at the engine boundary, :mod:`quadjax.engines.mjx`).
 
 The ``*_ned`` / ``*_frd`` methods give the PX4-style views: ENU->NED maps (x, y, z) to
 (y, x, -z), FLU->FRD maps (x, y, z) to (x, -y, -z) and the NED/FRD attitude is

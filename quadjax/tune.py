@@ -70,7 +70,7 @@ from quadjax._pytree import dtype_of, pytree_dataclass, static_field
 from quadjax.batch import Worlds
 from quadjax.controllers import DEFAULT_GAINS, Gains, NonlinearController
 from quadjax.montecarlo import Normal, Sweep, Uniform, sample as mc_sample
-from quadjax.physics import WORLD_AXIS, get_engine
+from quadjax.engines import WORLD_AXIS, get_engine
 from quadjax.scene import Scene
 from quadjax.trajectories import Trajectory
 from quadjax.constants import DT

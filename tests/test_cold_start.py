@@ -46,7 +46,7 @@ def test_import_quadjax_loads_the_core_only():
     for heavy in ("matplotlib", "optax", "tqdm", "quadjax.tune", "quadjax.montecarlo", "quadjax.minsnap",
                   "quadjax.batch", "quadjax.plotting", "quadjax.fused"):
         assert heavy not in mods, f"import quadjax imported {heavy}"
-    assert "quadjax.physics" in mods and "quadjax.sim" in mods
+    assert "quadjax.engines.mjx" in mods and "quadjax.sim" in mods
     # no JAX computation at import: the backends (and XLA_FLAGS) are not fixed yet
     assert out["backends"] is False
 

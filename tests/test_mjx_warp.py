@@ -8,7 +8,8 @@ import numpy as np
 import pytest
 
 import quadjax as qj
-from quadjax import physics, sim
+from quadjax import sim
+from quadjax.engines import mjx as physics
 
 needs_warp = pytest.mark.skipif(
     not physics._warp_installed(),

@@ -138,7 +138,7 @@ def _gated_drop(gate, scale, steps, heights):
         ps = jax.lax.fori_loop(0, steps, lambda _, p: engine.step(model, p, s * cmd), ps)
         return ps.data.qpos, ps.data.qvel
 
-    return jax.vmap(one, in_axes=(0, None), axis_name=qj.physics.WORLD_AXIS), jnp.asarray(heights), model
+    return jax.vmap(one, in_axes=(0, None), axis_name=qj.engines.WORLD_AXIS), jnp.asarray(heights), model
 
 
 def test_gated_contacts_give_the_full_steps_values():
@@ -164,7 +164,7 @@ def test_gated_contacts_differentiate():
         model = engine.build(iris, DT)
         cmd = jnp.asarray(qj.hover_rotor_speeds(iris))
         s0 = engine.init(model, qj.State.create(position=(0.0, 0.0, 0.34), dtype=jnp.float64))
-        threshold = model.reach + qj.physics.GATE_CLEARANCE
+        threshold = model.reach + qj.engines.mjx.GATE_CLEARANCE
 
         def final(s):
             return jax.lax.fori_loop(0, 12, lambda _, p: engine.step(model, p, s * cmd), s0).data.qpos[2]

@@ -9,7 +9,7 @@ import pytest
 
 import quadjax as qj
 from quadjax import sim
-from quadjax.rigid import RigidEngine, RigidModel, RigidState
+from quadjax.engines.rigid import RigidEngine, RigidModel, RigidState
 from quadjax.vehicle import allocation_matrix
 from quadjax.wind import Wind
 

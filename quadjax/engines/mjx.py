@@ -1,16 +1,6 @@
-"""Physics engines: build a model from a vehicle, step it, read the :class:`State` back.
+"""The MuJoCo MJX engine: the vehicle as a free body in a MuJoCo scene, stepped by MJX.
 
-An engine is a small, stateless object with four pure methods::
-
-    model  = engine.build(vehicle, dt)             # Python, once (not traced)
-    pstate = engine.init(model, state)             # physics state from a quadjax State
-    pstate = engine.step(model, pstate, rotor_ref) # one physics step, rotor speeds in rad/s
-                                                   # (optional wind=, world-frame m/s)
-    state  = engine.read_state(model, pstate)      # quadjax State (ENU / FLU, xyzw quaternion)
-    model  = engine.with_vehicle(model, vehicle)   # same scene, other vehicle parameters
-
-``model`` and ``pstate`` are pytrees, so ``step`` and ``read_state`` jit, vmap and (where the
-engine allows) differentiate.
+It implements the engine protocol of :mod:`quadjax.engines.base`.
 
 :class:`MjxEngine` runs MuJoCo MJX. Force path: each step the engine computes the body-frame
 wrench of the rotors and drag with :func:`quadjax.vehicle.body_wrench` (the same function any other
@@ -77,13 +67,14 @@ batch size of one call, or contacts beyond that are dropped (MuJoCo Warp prints 
 warning). ``solver_loop`` must stay ``"auto"`` (it only chooses how the JAX solver is differentiated).
 """
 
+
 from __future__ import annotations
 
 import contextlib
 import dataclasses
 import functools
 import io
-from typing import Any, Protocol, Sequence
+from typing import Any, Sequence
 
 import jax
 import jax.numpy as jnp
@@ -97,37 +88,17 @@ with contextlib.redirect_stdout(io.StringIO()):
 from quadjax import rotations
 from quadjax._pytree import pytree_dataclass, static_field, to_jax
 from quadjax.constants import DT
+from quadjax.engines.base import WORLD_AXIS, Capabilities
+from quadjax.engines.mjx_solver import SOLVER_LOOPS, mjx_step
+from quadjax.engines.warp import _materialise, _quiet_iteration_limits, _warp_data_template, _warp_installed, warp_step
 from quadjax.scene import Scene, build_mjcf, vehicle_names
 from quadjax.state import State
 from quadjax.vehicle import Vehicle, body_wrench, rotor_lag
 
 Array = jax.Array
 
-
-class Engine(Protocol):
-    """What the runner needs from a physics engine."""
-
-    def build(self, vehicle: Vehicle, dt: float) -> Any: ...
-
-    def init(self, model: Any, state: State) -> Any: ...
-
-    def step(self, model: Any, pstate: Any, rotor_ref: Array, wind: Array | None = None) -> Any: ...
-
-    def with_vehicle(self, model: Any, vehicle: Vehicle) -> Any: ...
-
-    def read_state(self, model: Any, pstate: Any) -> State: ...
-
-
-# ------------------------------------------------------------------ differentiable MJX step
-#: How :class:`MjxEngine` runs MJX's constraint solver loop (see the module docstring).
-SOLVER_LOOPS = ("auto", "scan", "while")
-
 #: MJX implementations :class:`MjxEngine` can run: MJX's JAX pipeline, or MuJoCo Warp.
 IMPLS = ("jax", "warp")
-
-#: Name of the world axis that quadjax's batched runners vmap over; ``gate_contacts`` takes one
-#: decision for all worlds along it.
-WORLD_AXIS = "worlds"
 
 #: ``gate_contacts``: the constraint stage is skipped while every vehicle's bounding sphere is at
 #: least this far (m) above the ground plane.
@@ -153,262 +124,6 @@ def _step_without_constraints(m: mjx.Model, d: mjx.Data) -> mjx.Data:
     out = mjx.step(free, d)
     return jax.tree_util.tree_map(
         lambda new, old: new.astype(old.dtype) if jnp.shape(new) == jnp.shape(old) else old, out, d)
-
-
-def _mjx_internals():
-    # MJX's building blocks of mjx.step (mujoco-mjx 3.17; the package pins that release line).
-    from mujoco.mjx._src import forward as mjx_forward
-    from mujoco.mjx._src import scan as mjx_scan
-    from mujoco.mjx._src import sensor as mjx_sensor
-    from mujoco.mjx._src import solver as mjx_solver
-    from mujoco.mjx._src.types import DisableBit, IntegratorType, SolverType
-
-    return mjx_forward, mjx_scan, mjx_sensor, mjx_solver, DisableBit, IntegratorType, SolverType
-
-
-def _solve_scan(m: mjx.Model, d: mjx.Data) -> mjx.Data:
-    """MJX's constraint solve with the outer ``while_loop`` replaced by a fixed-length scan.
-
-    Same warm start, iteration (line search, constraint and gradient update, Newton or
-    Polak-Ribiere CG direction) and stopping test (``iterations``, ``tolerance`` on the rescaled
-    improvement and gradient) as ``mujoco.mjx._src.solver.solve``; iterations after the test
-    passes are no-ops of a ``lax.cond``, so the result equals MJX's, and reverse mode works.
-    """
-    _, _, _, S, DisableBit, _, SolverType = _mjx_internals()
-
-    def cond(ctx):
-        improvement = S._rescale(m, d, ctx.prev_cost - ctx.cost)
-        gradient = S._rescale(m, d, S.math.norm(ctx.grad))
-        done = ctx.solver_niter >= m.opt.iterations
-        done |= improvement < m.opt.tolerance
-        done |= gradient < m.opt.tolerance
-        return ~done
-
-    def body(ctx):
-        ctx = S._linesearch(m, d, ctx)
-        prev_grad, prev_mgrad = ctx.grad, ctx.Mgrad
-        ctx = S._update_constraint(m, d, ctx)
-        ctx = S._update_gradient(m, d, ctx)
-        if m.opt.solver == SolverType.NEWTON:
-            search = -ctx.Mgrad
-        else:  # Polak-Ribiere conjugate gradient
-            beta = jnp.dot(ctx.grad, ctx.Mgrad - prev_mgrad)
-            beta = beta / jnp.maximum(mujoco.mjMINVAL, jnp.dot(prev_grad, prev_mgrad))
-            search = -ctx.Mgrad + jnp.maximum(0, beta) * ctx.search
-        return ctx.replace(search=search, solver_niter=ctx.solver_niter + 1)
-
-    qacc = d.qacc_smooth
-    if not m.opt.disableflags & DisableBit.WARMSTART:
-        warm = S.Context.create(m, d.replace(qacc=d.qacc_warmstart), grad=False)
-        smooth = S.Context.create(m, d.replace(qacc=d.qacc_smooth), grad=False)
-        qacc = jnp.where(warm.cost < smooth.cost, d.qacc_warmstart, d.qacc_smooth)
-    d = d.replace(qacc=qacc)
-    ctx = S.Context.create(m, d)
-    ctx = S._while_loop_scan(cond, body, ctx, m.opt.iterations)
-    return d.tree_replace({
-        "qfrc_constraint": ctx.qfrc_constraint,
-        "qacc": ctx.qacc,
-        "_impl.efc_force": ctx.efc_force,
-    })
-
-
-def _forward_scan(m: mjx.Model, d: mjx.Data) -> mjx.Data:
-    """``mjx.forward`` with :func:`_solve_scan` as the constraint solver."""
-    F, _, sensor, _, _, _, _ = _mjx_internals()
-    d = F.fwd_position(m, d)
-    d = sensor.sensor_pos(m, d)
-    d = F.fwd_velocity(m, d)
-    d = sensor.sensor_vel(m, d)
-    d = F.fwd_actuation(m, d)
-    d = F.fwd_acceleration(m, d)
-    if d._impl.efc_J.size == 0:
-        return d.replace(qacc=d.qacc_smooth)
-    d = _solve_scan(m, d)
-    return sensor.sensor_acc(m, d)
-
-
-def _rk4_scan(m: mjx.Model, d: mjx.Data) -> mjx.Data:
-    """``mjx.rungekutta4`` with :func:`_forward_scan` for the intermediate stages."""
-    F, scan, _, _, _, _, _ = _mjx_internals()
-    a_mat, b_vec = F._RK4_A, F._RK4_B
-    c_vec = np.tril(a_mat).sum(axis=0)
-    d0 = d
-    times = d.time + c_vec * m.opt.timestep
-    qvel, qacc, act_dot = (b_vec[0] * d.qvel, b_vec[0] * d.qacc, b_vec[0] * d.act_dot)
-
-    def integrate(*args):
-        return F._integrate_pos(*args, dt=m.opt.timestep)
-
-    def stage(carry, x):
-        qvel, qacc, act_dot, kqvel, d = carry
-        a, b, t = x
-        kqpos = scan.flat(m, integrate, "jqv", "q", m.jnt_type, d0.qpos, a * kqvel)
-        kact = d0.act + a * d.act_dot * m.opt.timestep
-        kqvel = d0.qvel + a * d.qacc * m.opt.timestep
-        d = _forward_scan(m, d.replace(qpos=kqpos, qvel=kqvel, act=kact, time=t))
-        return (qvel + b * kqvel, qacc + b * d.qacc, act_dot + b * d.act_dot, kqvel, d), None
-
-    table = jnp.asarray(np.vstack([np.diag(a_mat), b_vec[1:4], np.zeros(3)]).T)
-    table = table.at[:, 2].set(times)
-    (qvel, qacc, act_dot, _, d1), _ = jax.lax.scan(stage, (qvel, qacc, act_dot, d.qvel, d), table)
-    d = d1.replace(qpos=d0.qpos, qvel=d0.qvel, act=d0.act, time=d0.time)
-    return F._advance(m, d, act_dot, qacc, qvel)
-
-
-def _step_scan(m: mjx.Model, d: mjx.Data) -> mjx.Data:
-    F, _, _, _, _, Integrator, _ = _mjx_internals()
-    if m.opt.integrator == Integrator.RK4:
-        return _rk4_scan(m, _forward_scan(m, d))
-    d = _forward_scan(m, d)
-    if m.opt.integrator == Integrator.EULER:
-        return F.euler(m, d)
-    if m.opt.integrator == Integrator.IMPLICITFAST:
-        return F.implicit(m, d)
-    raise NotImplementedError(f"integrator {m.opt.integrator} is not supported")
-
-
-def _step_auto(m: mjx.Model, d: mjx.Data) -> mjx.Data:
-    """Values from ``mjx.step`` (MJX's while loop); reverse-mode derivatives from :func:`_step_scan`.
-
-    A ``jax.custom_vjp``: evaluated (jit, vmap) it is ``mjx.step``; under ``jax.grad`` / ``vjp`` its
-    forward pass is the scan solver, whose values are the same, and its backward pass that
-    solver's VJP. The model's numpy leaves (MJX dispatches on them while tracing) stay constants
-    of the rule; only JAX-array leaves are differentiated. Forward-mode ``jvp`` is not defined for
-    a ``custom_vjp``: use ``solver_loop="while"`` (or ``"scan"``) for that.
-    """
-    m_leaves, m_tree = jax.tree_util.tree_flatten(m)
-    d_leaves, d_tree = jax.tree_util.tree_flatten(d)
-    m_idx = [i for i, x in enumerate(m_leaves) if not isinstance(x, np.ndarray)]
-    d_idx = [i for i, x in enumerate(d_leaves) if not isinstance(x, np.ndarray)]
-
-    def rebuild(tree, leaves, idx, dynamic):
-        leaves = list(leaves)
-        for i, x in zip(idx, dynamic):
-            leaves[i] = x
-        return jax.tree_util.tree_unflatten(tree, leaves)
-
-    def run(step, m_dyn, d_dyn):
-        return step(rebuild(m_tree, m_leaves, m_idx, m_dyn), rebuild(d_tree, d_leaves, d_idx, d_dyn))
-
-    @jax.custom_vjp
-    def stepped(m_dyn, d_dyn):
-        return run(mjx.step, m_dyn, d_dyn)
-
-    def forward(m_dyn, d_dyn):
-        return jax.vjp(lambda a, b: run(_step_scan, a, b), m_dyn, d_dyn)
-
-    def backward(vjp, cotangent):
-        return vjp(cotangent)
-
-    stepped.defvjp(forward, backward)
-    return stepped([m_leaves[i] for i in m_idx], [d_leaves[i] for i in d_idx])
-
-
-def mjx_step(m: mjx.Model, d: mjx.Data, solver_loop: str = "auto") -> mjx.Data:
-    """``mjx.step``, with the constraint solver loop chosen by ``solver_loop``.
-
-    ``"while"`` is ``mjx.step`` itself (values and forward-mode derivatives only through
-    contacts). ``"scan"`` (:func:`_solve_scan`) gives the same values (to the last bits of XLA's
-    fusion choices) and supports reverse mode; it composes MJX's own stage functions (Euler,
-    implicitfast and RK4 integrators) around that solver. ``"auto"`` (:func:`_step_auto`) is
-    ``"while"`` when evaluated and ``"scan"`` when reverse-differentiated. Without constraint rows
-    all three are ``mjx.step``.
-    """
-    if solver_loop not in SOLVER_LOOPS:
-        raise ValueError(f"unknown solver_loop {solver_loop!r}; choose one of {SOLVER_LOOPS}")
-    if solver_loop == "while" or d._impl.efc_J.size == 0:  # no constraint rows: no solver loop
-        return mjx.step(m, d)
-    if solver_loop == "auto":
-        return _step_auto(m, d)
-    return _step_scan(m, d)
-
-
-@jax.custom_vjp
-def warp_step(m: mjx.Model, d: mjx.Data) -> mjx.Data:
-    """``mjx.step`` on MuJoCo Warp (``impl="warp"``), whose reverse mode raises a clear error.
-
-    Warp's kernels have no JAX differentiation rules: without this wrapper ``jax.grad`` would fail
-    deep inside the FFI call's transpose.
-    """
-    return mjx.step(m, d)
-
-
-def _warp_step_fwd(m, d):
-    return mjx.step(m, d), None
-
-
-def _warp_step_bwd(_, cotangent):
-    raise TypeError(
-        "MjxEngine(impl='warp') cannot be differentiated: MuJoCo Warp's kernels have no JAX reverse "
-        "mode. Use MjxEngine(impl='jax') (the default) or engine='rigid' for gradients."
-    )
-
-
-warp_step.defvjp(_warp_step_fwd, _warp_step_bwd)
-
-
-def _warp_installed() -> bool:
-    from mujoco.mjx import warp as mjx_warp  # noqa: PLC0415  (imported by mujoco.mjx already)
-
-    return bool(mjx_warp.WARP_INSTALLED)
-
-
-@functools.lru_cache(maxsize=16)
-def _warp_data_template(xml: str, num_vehicles: int, max_worlds: int) -> tuple:
-    """MuJoCo Warp's initial ``mjx.Data`` for one world, as numpy leaves plus the tree structure.
-
-    Buffers: contacts for all ``max_worlds`` worlds at once (8 a vehicle where anything collides:
-    a box on a plane makes 4, two boxes up to 8), constraint rows per world (4 a contact, pyramidal
-    cone). Kept on the host, a leaf whose values are all equal (the contact buffer's arrays: 1.5 GB
-    at 1M worlds with a ground) as its shape, dtype and value only: :meth:`MjxEngine.init` rebuilds
-    those with ``jnp.full`` in the traced program, so they are neither held here nor baked into
-    the compiled program as literals.
-    """
-    mj_model = mujoco.MjModel.from_xml_string(xml)
-    collides = bool(np.any(mj_model.geom_contype) and np.any(mj_model.geom_conaffinity))
-    per_world = 8 * num_vehicles if collides else 0
-    naconmax, njmax = per_world * max_worlds, max(64, 4 * per_world)
-    # make_data may be reached inside a trace (init under jit / vmap): its values are constants
-    with contextlib.redirect_stdout(io.StringIO()), jax.ensure_compile_time_eval():
-        data = mjx.make_data(mj_model, impl="warp", naconmax=naconmax, njmax=njmax)
-    leaves, treedef = jax.tree_util.tree_flatten(data)
-    return tuple(_compact(np.asarray(x)) for x in leaves), treedef
-
-
-@dataclasses.dataclass(frozen=True)
-class _Constant:
-    """A template leaf whose values are all ``value``."""
-
-    shape: tuple
-    dtype: np.dtype
-    value: Any
-
-
-def _compact(leaf: np.ndarray) -> np.ndarray | _Constant:
-    if leaf.size > 64 and np.all(leaf == leaf.reshape(-1)[0]):
-        return _Constant(leaf.shape, leaf.dtype, leaf.reshape(-1)[0].item())
-    return leaf
-
-
-def _quiet_iteration_limits(m: mjx.Model) -> mjx.Model:
-    """Turn off MuJoCo Warp's per-step "(line search) iterations limit reached" prints.
-
-    The scene's few solver and line-search iterations are deliberate (MJX's JAX solver stops there
-    silently; ``docs/mjx_options.md`` has the rest checks): at a million worlds they fill
-    megabytes of output (``docs/mjx_options.md``). Warp's buffer overflow warnings (contacts, constraint rows) stay on.
-    """
-    from mujoco.mjx.third_party.mujoco_warp._src.types import OverflowType  # noqa: PLC0415
-
-    opt = m.opt._impl
-    quiet = int(opt.warn_overflow) & ~int(OverflowType.LS_ITERATIONS | OverflowType.ITERATIONS)
-    return m.replace(opt=m.opt.replace(_impl=opt.replace(warn_overflow=quiet)))
-
-
-def _materialise(leaf: np.ndarray | _Constant, traced: bool) -> Array:
-    """One leaf of a host-side template as a device array."""
-    if isinstance(leaf, _Constant):
-        return jnp.full(leaf.shape, leaf.value, leaf.dtype)
-    return jnp.asarray(leaf) if traced else jax.device_put(leaf)
 
 
 @pytree_dataclass
@@ -491,6 +206,11 @@ class MjxEngine:
     impl: str = "jax"
     max_worlds: int = 65536
     gate_contacts: bool = False
+
+    @property
+    def capabilities(self) -> Capabilities:
+        """MuJoCo's pipeline on arrays (not fused); reverse mode on ``impl="jax"`` only."""
+        return Capabilities(fusable=False, reverse_mode=self.impl == "jax", contacts=True, multi_vehicle=True)
 
     def __post_init__(self):
         if self.solver_loop not in SOLVER_LOOPS:
@@ -670,21 +390,3 @@ class MjxEngine:
 
 def _rotation_wxyz(q_wxyz: Array) -> Array:
     return rotations.quat_xyzw_to_matrix(rotations.wxyz_to_xyzw(q_wxyz))
-
-
-def _rigid_engine(**kwargs: Any) -> Engine:
-    from quadjax.rigid import RigidEngine  # lazy: quadjax.rigid imports this module
-
-    return RigidEngine(**kwargs)
-
-
-ENGINES = {"mjx": MjxEngine, "rigid": _rigid_engine}
-
-
-def get_engine(engine: str | Engine = "mjx", **kwargs: Any) -> Engine:
-    """An engine by name (``"mjx"`` or ``"rigid"``), or the engine object itself."""
-    if not isinstance(engine, str):
-        return engine
-    if engine not in ENGINES:
-        raise ValueError(f"unknown engine {engine!r}; available: {sorted(ENGINES)}")
-    return ENGINES[engine](**kwargs)

@@ -1,8 +1,8 @@
 """A closed-form Newton–Euler engine: the vehicle as one free rigid body, no MuJoCo.
 
-:class:`RigidEngine` has the interface of :class:`quadjax.physics.MjxEngine`
-(``build / init / step / read_state``, see :mod:`quadjax.physics`), and the same vehicle model: the
-rotor lag is :func:`quadjax.physics.rotor_lag` and the wrench is :func:`quadjax.vehicle.body_wrench`.
+:class:`RigidEngine` has the interface of :class:`quadjax.MjxEngine`
+(``build / init / step / read_state``, see :mod:`quadjax.engines.mjx`), and the same vehicle model: the
+rotor lag is :func:`quadjax.vehicle.rotor_lag` and the wrench is :func:`quadjax.vehicle.body_wrench`.
 What it drops is everything MuJoCo does for a general scene (kinematic tree, mass matrix
 factorisation, collision detection, constraint solver), so a step is a few dozen fused arithmetic
 operations: it compiles in about a second with the controller in the loop, and a closed-loop
@@ -84,6 +84,7 @@ import numpy as np
 from quadjax import linalg, rotations
 from quadjax._pytree import astype, dtype_of, pytree_dataclass, static_field
 from quadjax.constants import DT
+from quadjax.engines.base import Capabilities
 from quadjax.scene import Scene
 from quadjax.state import State
 from quadjax.vehicle import Vehicle, body_wrench, lag, rotor_lag, wrench
@@ -162,6 +163,9 @@ class RigidEngine:
 
     scene: Scene = Scene()
     friction: float = 1.0
+
+    #: closed form on components: the fused loops fly it; a simple ground, no walls
+    capabilities = Capabilities(fusable=True, reverse_mode=True, contacts=True, multi_vehicle=False)
 
     def __post_init__(self):
         if not isinstance(self.scene, Scene):
