@@ -24,7 +24,7 @@ Backends compose as optax transforms do, because input and output types match:
 from __future__ import annotations
 
 import dataclasses
-from typing import Any, Callable, Sequence
+from typing import Any, Callable
 
 import jax
 

@@ -15,18 +15,18 @@ from __future__ import annotations
 
 import dataclasses
 import os
-from typing import Any, Callable, NamedTuple, Sequence
+from typing import Any, NamedTuple, Sequence
 
 import jax
 import jax.numpy as jnp
 
-from quadjax import linalg, rotations, trajectories
+from quadjax import linalg, trajectories
 from quadjax._pytree import dtype_of, pytree_dataclass, to_jax
 from quadjax.backends import Backend
 from quadjax.state import State
 from quadjax.trajectories import Reference, Trajectory
 from quadjax.constants import GRAVITY
-from quadjax.vehicle import Allocation, Vehicle, allocate, allocate_components
+from quadjax.vehicle import Allocation, Vehicle, allocate_components
 
 Array = jax.Array
 

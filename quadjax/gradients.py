@@ -33,7 +33,7 @@ import numpy as np
 
 from quadjax import backends as backends_mod
 from quadjax import sim
-from quadjax._pytree import astype, pytree_dataclass
+from quadjax._pytree import pytree_dataclass
 from quadjax.controllers import Backend, Gains
 from quadjax.engines import Engine
 from quadjax.state import State

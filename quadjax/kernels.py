@@ -35,7 +35,6 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from quadjax import linalg
 from quadjax.trajectories import Reference
 
 Array = jax.Array

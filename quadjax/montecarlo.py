@@ -72,7 +72,7 @@ import numpy as np
 from quadjax import batch, metrics, rotations
 from quadjax.batch import Worlds
 from quadjax._pytree import to_jax
-from quadjax.controllers import Backend, StepStatistics
+from quadjax.controllers import Backend
 from quadjax.engines import Engine
 from quadjax.state import State
 from quadjax.vehicle import Vehicle

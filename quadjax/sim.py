@@ -24,7 +24,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from quadjax import linalg, remat, rotations
+from quadjax import linalg, remat
 from quadjax import metrics as metrics_mod
 from quadjax.metrics import Outcome
 from quadjax import wind as wind_process
@@ -36,7 +36,7 @@ from quadjax.scene import Scene
 from quadjax.sensors import Sensors
 from quadjax.state import State
 from quadjax.trajectories import Trajectory
-from quadjax.vehicle import IRIS, HEXACOPTER, Vehicle, safe_sqrt
+from quadjax.vehicle import IRIS, HEXACOPTER, Vehicle
 from quadjax.wind import Wind
 
 Array = jax.Array

@@ -74,7 +74,7 @@ from quadjax.engines import WORLD_AXIS, get_engine
 from quadjax.scene import Scene
 from quadjax.trajectories import Trajectory
 from quadjax.constants import DT
-from quadjax.vehicle import IRIS, Vehicle, equal_share_hover_speed, safe_sqrt
+from quadjax.vehicle import IRIS, Vehicle, equal_share_hover_speed
 
 Array = jax.Array
 

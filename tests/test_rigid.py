@@ -1,4 +1,5 @@
-"""The closed-form rigid-body engine: analytic checks, agreement with MJX, ground, gradients, vmap."""
+"""The closed-form rigid-body engine: RK4 order, agreement with MJX, ground, gradients, vmap (the
+analytic checks every engine must meet are tests/test_engines.py)."""
 
 from __future__ import annotations
 
@@ -10,7 +11,6 @@ import pytest
 import quadjax as qj
 from quadjax import sim
 from quadjax.engines.rigid import RigidEngine, RigidModel, RigidState
-from quadjax.vehicle import allocation_matrix
 from quadjax.wind import Wind
 
 DT = 1.0 / 250.0
@@ -40,45 +40,6 @@ def closed_loop(engine, vehicle, start, num_steps, dtype):
 
 
 # ------------------------------------------------------------------------------ analytic
-def test_hover_holds_position_within_1mm_for_5s():
-    omega = qj.hover_rotor_speeds(qj.IRIS)
-    final, out = fly(qj.IRIS, omega, qj.State.create((2.3, -1.5, 3.0)), 5.0)
-    assert out.states.position.dtype == jnp.float32
-    drift = np.max(np.linalg.norm(np.asarray(out.states.position) - [2.3, -1.5, 3.0], axis=1))
-    assert drift < 1e-3, f"hover drift {drift * 1e3:.3f} mm"
-    assert not bool(out.diverged)
-
-
-def test_hover_float64_is_exact_and_float64_throughout():
-    with jax.enable_x64(True):
-        iris = qj.astype(qj.IRIS, jnp.float64)
-        model = RigidEngine(FREE).build(iris, DT)
-        assert all(x.dtype == jnp.float64 for x in jax.tree_util.tree_leaves(model))
-        final, out = fly(iris, qj.hover_rotor_speeds(iris), qj.State.create((0.0, 0.0, 2.0), dtype=jnp.float64), 5.0)
-        assert all(x.dtype == jnp.float64 for x in jax.tree_util.tree_leaves((final, out.states)))
-        assert np.max(np.abs(np.asarray(out.states.position) - [0, 0, 2.0])) < 1e-9
-
-
-def test_free_fall():
-    z0, seconds = 50.0, 2.0
-    n = int(round(seconds / DT))
-    final, _ = fly(qj.IRIS, jnp.zeros(4), qj.State.create((0.0, 0.0, z0)), seconds)
-    # semi-implicit Euler: v_k = -g k dt, z_k = z0 - g dt^2 k (k + 1) / 2
-    assert float(final.position[2]) == pytest.approx(z0 - G * DT**2 * n * (n + 1) / 2, abs=2e-4)
-    assert abs(float(final.position[2]) - (z0 - G * seconds**2 / 2)) <= G * DT * seconds / 2 + 2e-4
-    assert float(final.linear_velocity[2]) == pytest.approx(-G * seconds, rel=1e-5)
-    np.testing.assert_allclose(final.position[:2], 0.0, atol=1e-6)
-    np.testing.assert_allclose(final.linear_acceleration, [0.0, 0.0, -G], atol=1e-3)
-
-
-def test_free_fall_rk4_matches_continuous_solution():
-    with jax.enable_x64(True):
-        iris = qj.astype(qj.IRIS, jnp.float64)
-        final, _ = fly(iris, jnp.zeros(4), qj.State.create((0.0, 0.0, 50.0), dtype=jnp.float64), 2.0,
-                       qj.Scene(ground=False, integrator="RK4"))
-        assert float(final.position[2]) == pytest.approx(50.0 - G * 2.0**2 / 2, abs=1e-9)
-
-
 def test_rk4_converges_at_fourth_order_while_tumbling():
     with jax.enable_x64(True):
         iris = qj.astype(qj.IRIS, jnp.float64)
@@ -98,57 +59,6 @@ def test_rk4_converges_at_fourth_order_while_tumbling():
         errors = [np.max(np.abs(np.asarray(final_position(n) - ref))) for n in (100, 200)]
         assert errors[0] / errors[1] > 12.0, errors  # 2^4 = 16
         assert errors[1] < 1e-6
-
-
-@pytest.mark.parametrize("tau_z", [0.05, -0.02])
-def test_pure_yaw_spins_up_at_tau_over_izz(tau_z):
-    with jax.enable_x64(True):
-        iris = qj.astype(qj.IRIS, jnp.float64)
-        omega = qj.force_and_torques_to_velocities(iris, 1.5 * G, jnp.array([0.0, 0.0, tau_z]))
-        seconds = 2.0
-        final, _ = fly(iris, omega, qj.State.create((0.0, 0.0, 5.0), dtype=jnp.float64), seconds)
-        rate = tau_z / 0.055225
-        np.testing.assert_allclose(final.angular_velocity, [0.0, 0.0, rate * seconds], rtol=1e-9, atol=1e-9)
-        n = int(round(seconds / DT))
-        q = np.asarray(final.attitude)
-        yaw = 2 * np.arctan2(q[2], q[3])
-        expect = rate * DT**2 * n * (n + 1) / 2
-        assert np.angle(np.exp(1j * (yaw - expect))) == pytest.approx(0.0, abs=1e-6)
-        np.testing.assert_allclose(final.position, [0.0, 0.0, 5.0], atol=1e-9)
-
-
-def test_linear_drag_decelerates_exponentially():
-    with jax.enable_x64(True):
-        iris = qj.astype(qj.IRIS, jnp.float64)
-        v0 = np.array([3.0, -2.0, 0.0])
-        final, _ = fly(iris, qj.hover_rotor_speeds(iris),
-                       qj.State.create((0.0, 0.0, 5.0), linear_velocity=v0, dtype=jnp.float64), 1.0)
-        n = int(round(1.0 / DT))
-        c = np.array([0.50, 0.30, 0.0])
-        discrete = v0 * (1 - c * DT / 1.5) ** n
-        np.testing.assert_allclose(final.linear_velocity, discrete, rtol=1e-9, atol=1e-9)
-        np.testing.assert_allclose(final.linear_velocity, v0 * np.exp(-c / 1.5), rtol=2e-3, atol=1e-9)
-        np.testing.assert_allclose(final.linear_body_velocity, discrete, rtol=1e-9, atol=1e-9)
-
-
-def test_rotor_lag_first_order():
-    iris = qj.IRIS.replace(rotor_time_constant=jnp.float32(0.05))
-    engine = RigidEngine(FREE)
-    model = engine.build(iris, DT)
-    ps = engine.init(model, qj.State.create((0, 0, 5.0)))
-    step = jax.jit(engine.step)
-    speeds = []
-    for _ in range(25):
-        ps = step(model, ps, jnp.full(4, 800.0))
-        speeds.append(np.asarray(ps.rotor_speed))
-    k = np.arange(1, 26)
-    np.testing.assert_allclose(np.array(speeds)[:, 0], 800.0 * (1 - np.exp(-k * DT / 0.05)), rtol=1e-5)
-
-
-def test_hexacopter_hovers():
-    final, _ = fly(qj.HEXACOPTER, qj.hover_rotor_speeds(qj.HEXACOPTER), qj.State.create((0, 0, 2.0)), 2.0)
-    assert np.max(np.abs(np.asarray(final.position) - [0, 0, 2.0])) < 1e-3
-    assert allocation_matrix(qj.HEXACOPTER).shape == (4, 6)
 
 
 # -------------------------------------------------------------------- agreement with MJX

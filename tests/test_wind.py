@@ -6,7 +6,6 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-import quadjax as qj
 from quadjax import wind
 
 

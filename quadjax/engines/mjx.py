@@ -72,9 +72,8 @@ from __future__ import annotations
 
 import contextlib
 import dataclasses
-import functools
 import io
-from typing import Any, Sequence
+from typing import Sequence
 
 import jax
 import jax.numpy as jnp

@@ -12,11 +12,7 @@ composed around it. :func:`mjx_step` picks the loop (``solver_loop``); see
 from __future__ import annotations
 
 import contextlib
-import dataclasses
-import functools
 import io
-from typing import Any, Sequence
-
 import jax
 import jax.numpy as jnp
 import mujoco

@@ -76,6 +76,7 @@ instants). There are no walls: a scene with ``room`` set is refused.
 from __future__ import annotations
 
 import dataclasses
+from typing import Sequence
 
 import jax
 import jax.numpy as jnp
@@ -113,6 +114,8 @@ class RigidModel:
     friction: Coulomb friction coefficient of the ground.
     ground: whether there is a ground (static).
     integrator: ``"Euler"``, ``"implicitfast"`` (same as Euler) or ``"RK4"`` (static).
+    multi: built from a list of vehicles (static): ``vehicle``, ``contact_radius`` and every state
+        carry a leading vehicle axis.
     """
 
     vehicle: Vehicle
@@ -123,6 +126,7 @@ class RigidModel:
     friction: Array
     ground: bool = static_field(default=True)
     integrator: str = static_field(default="Euler")
+    multi: bool = static_field(default=False)
 
 
 @pytree_dataclass
@@ -165,7 +169,7 @@ class RigidEngine:
     friction: float = 1.0
 
     #: closed form on components: the fused loops fly it; a simple ground, no walls
-    capabilities = Capabilities(fusable=True, reverse_mode=True, contacts=True, multi_vehicle=False)
+    capabilities = Capabilities(fusable=True, reverse_mode=True, contacts=True, multi_vehicle=True)
 
     def __post_init__(self):
         if not isinstance(self.scene, Scene):
@@ -184,12 +188,28 @@ class RigidEngine:
             raise ValueError(f"friction must be a finite non-negative number; got {self.friction}")
 
     # ------------------------------------------------------------------------------ build
-    def build(self, vehicle: Vehicle, dt: float = DT) -> RigidModel:
-        """The model of ``vehicle`` with step ``dt``, in the vehicle's precision.
+    def build(self, vehicle: Vehicle | Sequence[Vehicle], dt: float = DT) -> RigidModel:
+        """The model of ``vehicle`` (or of a list of them, one world) with step ``dt``.
 
         The dtype is that of ``vehicle.mass`` as JAX sees it: float32 by default, float64 for a
         float64 vehicle under ``jax.enable_x64`` (``quadjax.astype(vehicle, jnp.float64)``).
+        Several vehicles fly side by side without touching each other: the scene must say so
+        (``Scene(vehicle_contacts=False)``; MjxEngine has contacts between vehicles).
         """
+        multi = not isinstance(vehicle, Vehicle)
+        if multi:
+            vehicles = list(vehicle)
+            if not vehicles:
+                raise ValueError("build needs at least one vehicle")
+            if len(vehicles) > 1 and self.scene.vehicle_contacts:
+                raise ValueError(
+                    "the rigid engine has no contacts between vehicles: build several with "
+                    "Scene(vehicle_contacts=False), or use MjxEngine for colliding vehicles")
+            if len({v.num_rotors for v in vehicles}) != 1:
+                raise ValueError(f"rotor count mismatch: all vehicles of one world need the same rotor count; "
+                                 f"got {sorted({v.num_rotors for v in vehicles})}")
+            dtype = dtype_of(vehicles[0].mass)
+            vehicle = jax.tree_util.tree_map(lambda *xs: jnp.stack(xs), *[astype(v, dtype) for v in vehicles])
         if not isinstance(dt, jax.core.Tracer):
             dt_value = float(np.asarray(dt))
             if not (np.isfinite(dt_value) and dt_value > 0):
@@ -202,11 +222,18 @@ class RigidEngine:
             dt=jnp.asarray(dt, dtype),
             gravity=jnp.asarray([0.0, 0.0, -scene.gravity], dtype),
             landing_height=jnp.asarray(scene.landing_height, dtype),
-            contact_radius=_contact_radius(vehicle),
+            contact_radius=jax.vmap(_contact_radius)(vehicle) if multi else _contact_radius(vehicle),
             friction=jnp.asarray(self.friction, dtype),
             ground=bool(scene.ground),
             integrator=scene.integrator,
+            multi=multi,
         )
+
+    def _each(self, model: RigidModel, fn, *args):
+        """``fn(one_vehicle_model, *args)`` vmapped over the vehicle axis of a multi model."""
+        def one(vehicle, radius, *xs):
+            return fn(model.replace(vehicle=vehicle, contact_radius=radius, multi=False), *xs)
+        return jax.vmap(one)(model.vehicle, model.contact_radius, *args)
 
     def with_vehicle(self, model: RigidModel, vehicle: Vehicle) -> RigidModel:
         """The same world with another vehicle of the same rotor count (traceable: vmap it).
@@ -220,11 +247,19 @@ class RigidEngine:
                 f"the new vehicle has {vehicle.num_rotors}"
             )
         vehicle = astype(vehicle, model.dt.dtype)
-        return model.replace(vehicle=vehicle, contact_radius=_contact_radius(vehicle))
+        radius = jax.vmap(_contact_radius)(vehicle) if model.multi else _contact_radius(vehicle)
+        return model.replace(vehicle=vehicle, contact_radius=radius)
 
     # ------------------------------------------------------------------------------- init
     def init(self, model: RigidModel, state: State) -> RigidState:
-        """The physics state of a :class:`quadjax.State` (rotors at rest, as in MjxEngine)."""
+        """The physics state of a :class:`quadjax.State` (rotors at rest, as in MjxEngine); for a
+        multi-vehicle model, ``state`` carries the vehicle axis."""
+        if model.multi:
+            n = jnp.shape(model.vehicle.mass)[0]
+            if jnp.shape(state.position) != (n, 3):
+                raise ValueError(f"the model has {n} vehicles but the state's position has shape "
+                                 f"{jnp.shape(state.position)}")
+            return self._each(model, self.init, state)
         dtype = model.dt.dtype
         q = jnp.asarray(state.attitude, dtype)
         return RigidState(
@@ -245,6 +280,11 @@ class RigidEngine:
         velocity ``R^T (v - wind)``, as in MjxEngine. The state may be arrays or, in the fused
         loops, component tuples (:mod:`quadjax.linalg`); the result has the same form.
         """
+        if model.multi:
+            if wind is not None:
+                wind = jnp.broadcast_to(jnp.asarray(wind), jnp.shape(pstate.linear_velocity))
+                return self._each(model, self.step, pstate, rotor_ref, wind)
+            return self._each(model, self.step, pstate, rotor_ref)
         components = isinstance(pstate.position, tuple)
         if model.integrator == "RK4":
             if components:
@@ -273,7 +313,8 @@ class RigidEngine:
     def read_state(self, model: RigidModel, pstate: RigidState) -> State:
         """The :class:`quadjax.State` (ENU / FLU, attitude **[x, y, z, w]**), in the form
         (arrays or component tuples) of ``pstate``."""
-        del model
+        if model.multi:
+            return self._each(model, self.read_state, pstate)
         q = pstate.quaternion
         components = isinstance(pstate.position, tuple)
         v_body = linalg.rotate_back(linalg.rotation(linalg.split(q)), linalg.split(pstate.linear_velocity))
@@ -291,6 +332,8 @@ class RigidEngine:
         """None if the fused loops can fly ``model`` (component form), else the reason."""
         if model.integrator not in ("Euler", "implicitfast"):
             return f"the rigid engine's {model.integrator!r} integrator runs on arrays only (Euler / implicitfast fuse)"
+        if model.multi:
+            return "several vehicles in one world run on arrays (one vehicle per world fuses; vmap for batches)"
         return None
 
 

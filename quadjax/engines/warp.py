@@ -11,7 +11,7 @@ import contextlib
 import dataclasses
 import functools
 import io
-from typing import Any, Sequence
+from typing import Any
 
 import jax
 import jax.numpy as jnp
