@@ -1,10 +1,8 @@
 """Every CPU core as a JAX device, so that batched rollouts use the whole processor.
 
 XLA's CPU backend gives a process one device. A vmapped closed loop over a few thousand worlds
-is a long chain of small elementwise kernels, and one device runs them on about one core: on the
-project's 2-core CPU the fused rigid loop flew 4,096 worlds at 1.2e7 steps/s on one device and at
-3.0e7 on two (``benchmarks/throughput.py --shard``; the split also keeps each device's working
-set in its core's cache, hence more than 2x). :func:`quadjax.batch.rollout` already splits a
+is a long chain of small elementwise kernels, and one device runs them on about one core (the
+measured gain of splitting is in ``docs/monte_carlo.md`` and the README). :func:`quadjax.batch.rollout` already splits a
 batch over every device in ``jax.devices()`` (``shard=True``, the default), so making each core a
 device is all it takes, with no change to the rollout call.
 

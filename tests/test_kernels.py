@@ -74,13 +74,37 @@ def test_per_world_trajectories():
     _compare(ref, ker, atol=1e-5)
 
 
+SHARDED_KERNEL = """
+import json, sys
+import jax, numpy as np
+sys.path.insert(0, sys.argv[1])
+import test_kernels as T
+from quadjax import batch
+assert len(jax.devices()) == 2, jax.devices()
+engine, model, backends, worlds = T._setup(True, worlds=7)  # 7 worlds: the split pads one
+_, a = batch.rollout(engine, model, backends, worlds, 100, fused="kernel", block=8, shard=False, **T.KW)
+_, b = batch.rollout(engine, model, backends, worlds, 100, fused="kernel", block=8, shard=True, **T.KW)
+print(json.dumps({"single": np.asarray(a.outcome.rms_position_error).tolist(),
+                  "sharded": np.asarray(b.outcome.rms_position_error).tolist()}))
+"""
+
+
 def test_sharded_kernel_equals_unsharded():
-    # the kernel is mapped over the devices' shards (shard_map); on one CPU device this is the
-    # same program, and tests/test_batch.py's 4-device child covers the partitioned generic loop
-    engine, model, backends, worlds = _setup(True, worlds=8)
-    a = batch.rollout(engine, model, backends, worlds, 100, fused="kernel", block=8, shard=False, **KW)
-    b = batch.rollout(engine, model, backends, worlds, 100, fused="kernel", block=8, shard=True, **KW)
-    _compare(a, b, atol=0.0)
+    """The kernel mapped over two forced host devices' shards (shard_map, one world padded)
+    gives the one-device outcomes: a child interpreter, so the split really happens."""
+    import json
+    import os
+    import subprocess
+    import sys
+
+    env = {**os.environ, "XLA_FLAGS": os.environ.get("XLA_FLAGS", "") + " --xla_force_host_platform_device_count=2",
+           "JAX_PLATFORMS": "cpu"}
+    proc = subprocess.run([sys.executable, "-c", SHARDED_KERNEL, str(Path(__file__).parent)], capture_output=True,
+                          text=True, env=env, timeout=600, cwd=ROOT)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    out = json.loads(proc.stdout.strip().splitlines()[-1])
+    assert len(out["sharded"]) == 7
+    np.testing.assert_allclose(out["sharded"], out["single"], rtol=1e-6)
 
 
 def _loop_inputs(worlds_n=8):
