@@ -149,3 +149,58 @@ def test_uncovered_configurations_say_why():
     # "auto" falls back to the array loop where the fused one does not apply
     _, r = sim.rollout(rk4, m3, backends, s3, 10, fused="auto")
     assert r.states is not None
+
+
+def test_fast_paths_equal_the_array_loop_on_1024_windy_worlds():
+    """1,024 worlds with per-world vehicles, trajectories, gusty wind: the fused loop equals the
+    array loop to 1e-5 m (float32), and so does the kernel on the first 32 (Pallas' interpreter)."""
+    from quadjax import montecarlo as mc
+
+    engine = qj.RigidEngine(qj.Scene())
+    model = engine.build(qj.IRIS, DT)
+    relay, ellipse = qj.load_csv(RELAY), qj.load_csv(ROOT / "trajectories" / "ellipse.csv")
+    backends = (qj.NonlinearController(trajectory=relay, model=qj.IRIS, Ki=0.5, Kr=2.0),)
+    sweep = mc.Sweep(mass=mc.Uniform(0.8, 1.2), drag=mc.Uniform(0.5, 1.5), position=mc.Normal(0.0, 0.1),
+                     wind_speed=mc.Uniform(0.0, 4.0), gust_std=mc.Uniform(0.0, 1.0))
+    worlds = mc.sample(jax.random.PRNGKey(7), 1024, qj.IRIS, qj.State.create(relay.row(0).p), sweep)
+    trajectories = batch.stack_trajectories([relay if i % 2 else ellipse for i in range(1024)])
+    worlds = worlds.replace(trajectory=trajectories)
+    kw = dict(record_states=False, record_statistics=False)
+    fa, ra = batch.rollout(engine, model, backends, worlds, 250, fused=False, **kw)
+    fb, rb = batch.rollout(engine, model, backends, worlds, 250, fused=True, **kw)
+    assert float(jnp.max(jnp.abs(fb.physics.position - fa.physics.position))) <= 1e-5
+    np.testing.assert_allclose(rb.outcome.rms_position_error, ra.outcome.rms_position_error, atol=1e-5)
+    few = jax.tree_util.tree_map(lambda x: x[:32], worlds)
+    fk, rk = batch.rollout(engine, model, backends, few, 250, fused="kernel", block=32, **kw)
+    assert float(jnp.max(jnp.abs(fk.physics.position - fa.physics.position[:32]))) <= 1e-5
+
+
+def test_fused_gradients_equal_the_array_loops_float64():
+    """float64: the gradient of a windy batch loss w.r.t. gains and masses agrees to 1e-5 relative."""
+    with jax.enable_x64(True):
+        engine, model, backends, start = _setup(True, jnp.float64)
+        n = 4
+        keys = jax.random.split(jax.random.PRNGKey(1), n)
+        wind = jax.vmap(lambda k: qj.wind.Wind.create(mean=(1.5, 0.0, 0.0), gust_std=0.5, key=k,
+                                                      dtype=jnp.float64))(keys)
+        states = jax.vmap(lambda d: qj.State.create(start + d, dtype=jnp.float64))(
+            0.2 * jax.random.normal(jax.random.PRNGKey(2), (n, 3), jnp.float64) * jnp.array([1.0, 1.0, 0.0]))
+
+        def loss(kp, mass, f):
+            vehicles = jax.vmap(lambda m: qj.astype(qj.IRIS, jnp.float64).replace(mass=m))(mass)
+            gains = jax.vmap(lambda k: qj.Gains.create(Kp=k, Ki=0.5, Kr=2.0, dtype=jnp.float64))(kp)
+            w = batch.Worlds(state=states, vehicle=vehicles, gains=gains, wind=wind)
+
+            def one(world):
+                m, s0 = batch.init_world(engine, model, backends, world)
+                return sim.rollout(engine, m, backends, s0, 200, record_states=False, record_statistics=False,
+                                   fused=f, checkpoint=True)[1].outcome.rms_position_error
+
+            return jnp.mean(jax.vmap(one)(w))
+
+        kp, mass = jnp.linspace(8.0, 12.0, n), jnp.linspace(1.4, 1.6, n)
+        ga = jax.jit(jax.grad(lambda a, b: loss(a, b, False), argnums=(0, 1)))(kp, mass)
+        gb = jax.jit(jax.grad(lambda a, b: loss(a, b, True), argnums=(0, 1)))(kp, mass)
+        for a, b in zip(ga, gb):
+            assert np.all(np.abs(np.asarray(a)) > 0)
+            np.testing.assert_allclose(np.asarray(b), np.asarray(a), rtol=1e-5)
