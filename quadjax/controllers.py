@@ -19,6 +19,7 @@ from typing import Any, NamedTuple, Sequence
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from quadjax import linalg, trajectories
 from quadjax._pytree import dtype_of, pytree_dataclass, to_jax
@@ -54,12 +55,15 @@ class Gains:
         dtype = dtype or jnp.result_type(float)
         out = {}
         for name, default in DEFAULT_GAINS.items():
-            value = jnp.asarray(gains.get(name, default), dtype)
+            given = gains.get(name, default)
+            host = not any(isinstance(x, jax.core.Tracer) for x in jax.tree_util.tree_leaves(given))
+            xp = np if host else jnp  # concrete gains: numpy, then one device_put (no eager compile)
+            value = xp.asarray(given, dtype)
             if value.ndim == 0:
-                value = jnp.full((3,), value)
+                value = xp.full((3,), value, dtype)
             if value.shape != (3,):
                 raise ValueError(f"gain {name} must be a scalar or 3 values; got shape {value.shape}")
-            out[name] = value
+            out[name] = jax.device_put(value) if host else value
         return cls(**out)
 
 

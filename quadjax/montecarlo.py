@@ -72,6 +72,7 @@ import numpy as np
 from quadjax import batch, metrics, rotations
 from quadjax.batch import Worlds
 from quadjax._pytree import to_jax
+from quadjax.compile_options import FAST_CPU_COMPILE
 from quadjax.controllers import Backend
 from quadjax.engines import Engine
 from quadjax.state import State
@@ -356,11 +357,11 @@ def sample(key: Array, n: int, vehicle: Vehicle, start: State, sweep: Sweep) -> 
         raise TypeError(f"sweep must be a quadjax.montecarlo.Sweep; got {type(sweep).__name__}")
     vehicle = to_jax(vehicle)
     start = to_jax(start)
-    return _sample_jit(key, int(n), vehicle, start, sweep)
+    fn = _sample_cpu if jax.default_backend() == "cpu" else _sample_jit
+    return fn(key, int(n), vehicle, start, sweep)
 
 
-@functools.partial(jax.jit, static_argnums=(1, 4))
-def _sample_jit(key: Array, n: int, vehicle: Vehicle, start: State, sweep: Sweep) -> Worlds:
+def _sample(key: Array, n: int, vehicle: Vehicle, start: State, sweep: Sweep) -> Worlds:
     nominal = jax.tree_util.tree_map(jnp.asarray, vehicle)
     dtype = jnp.asarray(nominal.mass).dtype
     names = list(_FIELDS)
@@ -414,6 +415,13 @@ def _sample_jit(key: Array, n: int, vehicle: Vehicle, start: State, sweep: Sweep
         wind = Wind(mean=mean, gust_std=std, gust_time_constant=tc, gust=gust0, key=wind_keys,
                     count=jnp.zeros((n,), jnp.int32))
     return Worlds(state=states, vehicle=vehicles, wind=wind)
+
+
+_sample_jit = jax.jit(_sample, static_argnums=(1, 4))
+# sampling runs once per sweep: on the CPU its compile is most of its time, so it takes XLA's
+# quick-compile options (quadjax.compile_options; values to float32 rounding, slower code it
+# never needs)
+_sample_cpu = jax.jit(_sample, static_argnums=(1, 4), compiler_options=FAST_CPU_COMPILE)
 
 
 def world_parameters(worlds: Worlds) -> dict[str, np.ndarray]:

@@ -295,8 +295,17 @@ def rollout(
     def block(carry, _):
         if record_every == 1:
             return one_step(carry, None)
-        carry, rows = jax.lax.scan(one_step, carry, None, length=record_every)
-        return carry, jax.tree_util.tree_map(lambda x: x[-1], rows)
+        # the block's row rides in the carry, overwritten each step: one compiled step, and no
+        # per-step rows stacked only to keep the last one
+        rows0 = jax.tree_util.tree_map(lambda x: jnp.zeros(x.shape, x.dtype),
+                                       jax.eval_shape(one_step, carry, None)[1])
+
+        def inner(c, _):
+            new, row = one_step(c[0], None)
+            return (new, row), None
+
+        (carry, rows), _ = jax.lax.scan(inner, (carry, rows0), None, length=record_every)
+        return carry, rows
 
     carry, rows = jax.lax.scan(block, carry, None, length=num_steps // record_every, unroll=int(unroll))
     return loop.finish(model, sim_state, carry, trajectories, num_steps, rows)

@@ -69,7 +69,14 @@ class State:
         angular_velocity=(0.0, 0.0, 0.0),
         dtype=None,
     ) -> "State":
-        """A state from position, attitude (**[x, y, z, w]**), world velocity and body rates."""
+        """A state from position, attitude (**[x, y, z, w]**), world velocity and body rates.
+
+        Traceable; with concrete inputs it is assembled in numpy in the target dtype and put on
+        the device once (no small XLA compilation per operation).
+        """
+        parts = (position, attitude, linear_velocity, angular_velocity)
+        if not any(isinstance(x, jax.core.Tracer) for x in jax.tree_util.tree_leaves(parts)):
+            return cls._create_host(*parts, dtype=dtype)
         p = jnp.asarray(position, dtype=dtype)
         dtype = p.dtype if dtype is None else dtype
         q = jnp.asarray(attitude, dtype=dtype)
@@ -85,6 +92,27 @@ class State:
             angular_velocity=w,
             linear_acceleration=jnp.zeros_like(p),
         )
+
+    @classmethod
+    def _create_host(cls, position, attitude, linear_velocity, angular_velocity, dtype=None) -> "State":
+        p = np.asarray(position)
+        if dtype is None:
+            dtype = p.dtype if isinstance(position, jax.Array) else jnp.result_type(float)
+            if not np.issubdtype(np.dtype(dtype), np.floating):
+                dtype = jnp.result_type(float)
+        dtype = np.dtype(dtype)
+        p = np.asarray(position, dtype)
+        q = np.asarray(attitude, dtype)
+        q = q / np.sqrt(np.sum(q * q))
+        v = np.asarray(linear_velocity, dtype)
+        w = np.asarray(angular_velocity, dtype)
+        x, y, z, s = q
+        R = np.array([[1 - 2 * (y * y + z * z), 2 * (x * y - z * s), 2 * (x * z + y * s)],
+                      [2 * (x * y + z * s), 1 - 2 * (x * x + z * z), 2 * (y * z - x * s)],
+                      [2 * (x * z - y * s), 2 * (y * z + x * s), 1 - 2 * (x * x + y * y)]], dtype)
+        put = jax.device_put
+        return cls(position=put(p), attitude=put(q), linear_velocity=put(v), linear_body_velocity=put(R.T @ v),
+                   angular_velocity=put(w), linear_acceleration=put(np.zeros_like(p)))
 
     # ----------------------------------------------------------------------------- derived
     @property

@@ -125,7 +125,7 @@ def from_array(rows: np.ndarray, *, source: str = "array", dtype=None) -> Trajec
             f"t[{r + 1}] = {rows[r + 1, 0]}"
         )
     dtype = dtype or jnp.result_type(float)
-    a = lambda x: jnp.asarray(x, dtype)  # noqa: E731
+    a = lambda x: jax.device_put(np.asarray(x, dtype))  # noqa: E731  (no eager compile per column)
     return Trajectory(
         t=a(rows[:, 0]), p=a(rows[:, 1:4]), v=a(rows[:, 4:7]), a=a(rows[:, 7:10]),
         j=a(rows[:, 10:13]), yaw=a(rows[:, 13]), yaw_rate=a(rows[:, 14]),

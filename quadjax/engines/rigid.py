@@ -217,13 +217,15 @@ class RigidEngine:
         dtype = dtype_of(vehicle.mass)
         vehicle = astype(vehicle, dtype)
         scene = self.scene
+        host = (lambda x: jax.device_put(np.asarray(x, dtype))) if not isinstance(dt, jax.core.Tracer) else (
+            lambda x: jnp.asarray(x, dtype))
         return RigidModel(
             vehicle=vehicle,
-            dt=jnp.asarray(dt, dtype),
-            gravity=jnp.asarray([0.0, 0.0, -scene.gravity], dtype),
-            landing_height=jnp.asarray(scene.landing_height, dtype),
+            dt=host(dt),
+            gravity=host([0.0, 0.0, -scene.gravity]),
+            landing_height=host(scene.landing_height),
             contact_radius=jax.vmap(_contact_radius)(vehicle) if multi else _contact_radius(vehicle),
-            friction=jnp.asarray(self.friction, dtype),
+            friction=host(self.friction),
             ground=bool(scene.ground),
             integrator=scene.integrator,
             multi=multi,
@@ -470,6 +472,10 @@ def _rk4(model: RigidModel, omega: Array, wind: Array | None, p: Array, q: Array
 # ---------------------------------------------------------------------------------- ground
 def _contact_radius(vehicle: Vehicle) -> Array:
     """Half-width of the landing box that :mod:`quadjax.scene` gives the vehicle."""
+    r = vehicle.rotor_positions
+    if not isinstance(r, jax.core.Tracer):  # concrete: numpy, no eager compile
+        span = max(float(np.max(np.abs(np.asarray(r)[:, :2]))), 0.05)
+        return jax.device_put(np.asarray(0.6 * span, dtype_of(vehicle.mass)))
     span = jnp.maximum(jnp.max(jnp.abs(vehicle.rotor_positions[:, :2])), 0.05)
     return (0.6 * span).astype(dtype_of(vehicle.mass))
 
