@@ -89,7 +89,8 @@ def threefry2x32(k0: Array, k1: Array, x0: Array, x1: Array) -> tuple[Array, Arr
 
 def _uniform(bits: Array, dtype) -> Array:
     """The top 24 bits as a uniform on the open interval (0, 1)."""
-    return ((bits >> jnp.uint32(8)).astype(dtype) + 0.5) * (2.0 ** -24)
+    top = (bits >> jnp.uint32(8)).astype(jnp.int32)  # < 2^24: the same value as a signed integer
+    return (top.astype(dtype) + 0.5) * (2.0 ** -24)
 
 
 def normals(key, count: Array, dtype) -> tuple[Array, Array, Array]:
