@@ -196,7 +196,7 @@ def _kernel_applies(engine: Engine, model: Any, backends: tuple, worlds: Worlds,
         return False
     first = jax.tree_util.tree_map(lambda x: jnp.asarray(x)[0], worlds)
     m, s0 = init_world(engine, model, backends, first)
-    keep = ("record_states", "record_statistics", "record_every")
+    keep = ("record_states", "record_statistics", "record_every", "metrics")
     return kernels.supports(engine, m, backends, s0, **{k: v for k, v in options.items() if k in keep}) is None
 
 

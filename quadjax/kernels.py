@@ -13,7 +13,8 @@ they stay in cache).
 
 :func:`quadjax.batch.rollout` picks it with ``fused="auto"`` on a GPU from
 :data:`quadjax.batch.KERNEL_MIN_WORLDS` worlds per device. It covers what the fused loop covers
-with at most one tabulated trajectory (row sampling) and nothing recorded, wind and gusts
+with exactly one tabulated trajectory (the first backend's, a NonlinearController), backends
+that take components, metrics without per-step rows and nothing recorded; wind and gusts
 included (their noise is counter-based elementwise arithmetic, :mod:`quadjax.wind`):
 :func:`supports` says why not. Values are those of the
 fused loop to rounding (the same step; tests/test_kernels.py compares them in Pallas' interpreter).
@@ -194,7 +195,6 @@ def _zeros_like_int(x):
     return np.zeros(x.shape, dtype=jax.dtypes.float0)
 
 
-@functools.lru_cache(maxsize=64)
 def _differentiable(body, kspec, cspec, num_steps, shared, block, num_warps, interpret):
     static = dict(body=body, kspec=kspec, cspec=cspec, num_steps=num_steps, shared=shared)
 
@@ -292,24 +292,33 @@ def supports(engine: Any, model: Any, backends: Any, sim_state: Any, **options: 
     from quadjax import sim
     from quadjax.controllers import NonlinearControllerState
 
-    reason = sim.fusable(engine, model, sim_state)
+    reason = sim.fusable(engine, model)
     if reason is not None:
         return reason
     if options.get("record_states") or options.get("record_statistics"):
         return "recording states or statistics is not done in the kernel (it keeps no per-step rows)"
     if options.get("record_every", 1) != 1:
         return "record_every is not done in the kernel"
+    metrics = dict(options.get("metrics") or {})
+    with_rows = sorted(k for k, m in metrics.items() if getattr(m, "rows", False))
+    if with_rows:
+        return f"metrics {with_rows} emit per-step rows, which the kernel does not keep"
+    arrays = [b.name for b in backends if not getattr(b, "components", False)]
+    if arrays:
+        return (f"backends {arrays} run on arrays only (Backend.components is False): inside the kernel every "
+                "value is a block of worlds")
     tabulated = [cs for cs in sim_state.ctrl if sim._trajectory_of(cs) is not None]
     if len(tabulated) != 1 or not isinstance(sim_state.ctrl[0], NonlinearControllerState):
-        return "the kernel needs the first backend to be a NonlinearController with the only tabulated trajectory"
+        return ("the kernel needs exactly one tabulated trajectory, that of the first backend, a "
+                "NonlinearController")
     return None
 
 
-def rollout_worlds(loop: Any, engine: Any, model: Any, backends: tuple, worlds: Any, init_world: Any,
+def rollout_worlds(closed_loop: Any, engine: Any, model: Any, backends: tuple, worlds: Any, init_world: Any,
                    num_steps: int, mesh: Any = None, **tuning: Any):
     """``(final SimState, Rollout)`` of every world through the kernel (leading world axis).
 
-    ``loop``: the :class:`quadjax.sim.Loop`; ``init_world(engine, model, backends, world)`` gives
+    ``closed_loop``: the :class:`quadjax.sim.Loop`; ``init_world(engine, model, backends, world)`` gives
     one world's model and initial state (:func:`quadjax.batch.init_world`).
     """
     from jax.sharding import PartitionSpec
@@ -319,7 +328,7 @@ def rollout_worlds(loop: Any, engine: Any, model: Any, backends: tuple, worlds: 
         reason = supports(engine, m, backends, s0)
         if reason is not None:
             raise ValueError(f"fused='kernel', but the kernel does not cover this: {reason}")
-        carry, lm, trajectories = loop.start(m, s0, True)
+        carry, lm, trajectories = closed_loop.start(m, s0, True)
         traj = next(t for t in trajectories if t is not None)
         return m, s0, carry, lm, table(traj, m.dt.dtype), jnp.asarray(traj.length, jnp.int32)
 
@@ -327,15 +336,13 @@ def rollout_worlds(loop: Any, engine: Any, model: Any, backends: tuple, worlds: 
     _, _, _, _, shared_rows, _ = prep(first)
     models, s0, carry, lm, rows, length = jax.vmap(prep)(worlds)
     rows = shared_rows if worlds.trajectory is None else rows
-    from quadjax.sim import _trajectory_of
-
-    slot = [k for k, cs in enumerate(s0.ctrl) if _trajectory_of(cs) is not None][0]
+    slot = 0  # supports(): the first backend holds the only tabulated trajectory
 
     def body(c, model_c, trajectory):
         trajectories = tuple(trajectory if k == slot else None for k in range(len(backends)))
-        return loop.body(c, model_c, trajectories)[0]
+        return closed_loop.body(c, model_c, trajectories)[0]
 
-    run = functools.partial(loop_cached, body, num_steps=num_steps, **tuning)
+    run = functools.partial(loop, body, num_steps=num_steps, **tuning)
     if mesh is None:
         c = run(lm, length, rows, carry)
     else:
@@ -345,9 +352,7 @@ def rollout_worlds(loop: Any, engine: Any, model: Any, backends: tuple, worlds: 
                           out_specs=axis, check_vma=False)(lm, length, rows, carry)
     from quadjax.sim import _trajectory_of
 
-    return jax.vmap(lambda m, s, cc: loop.finish(m, s, cc, tuple(_trajectory_of(cs) for cs in s.ctrl),
+    return jax.vmap(lambda m, s, cc: closed_loop.finish(m, s, cc, tuple(_trajectory_of(cs) for cs in s.ctrl),
                                                  num_steps))(models, s0, c)
 
 
-def loop_cached(body, model, length, rows, carry, *, num_steps, **tuning):
-    return loop(body, model, length, rows, carry, num_steps, **tuning)

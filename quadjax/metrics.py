@@ -60,6 +60,7 @@ class Metric:
     init: Callable[[View], Any]
     update: Callable[[Any, View], tuple[Any, Any]]
     finish: Callable[[Any, Any, int], Any]
+    rows: bool = False  # update emits a per-step row (the Pallas kernel keeps none)
 
 
 # ----------------------------------------------------------------------------- helpers
@@ -242,6 +243,11 @@ def tracking_losses(steps: Array, hover_speed: Any) -> Metric:
         return dict(k=jnp.asarray(0, jnp.int32), ep=z, er=z, u=z, max=z)
 
     def update(acc, view):
+        if view.statistics is None or view.reference is None:
+            raise ValueError("tracking_losses needs a backend that records StepStatistics (its e_p and e_R), "
+                             "e.g. NonlinearController")
+        if not _single(view):
+            raise ValueError("tracking_losses measures one vehicle per world (the tuning loss); this world has several")
         inside = acc["k"] < steps
         err2 = _position_error_sq(view)
         er = vec(view.statistics.er)
@@ -272,7 +278,7 @@ def positions() -> Metric:
     def update(acc, view):
         return acc, view.state.position
 
-    return Metric(lambda view: (), update, lambda acc, final_state, num_steps: None)
+    return Metric(lambda view: (), update, lambda acc, final_state, num_steps: None, rows=True)
 
 
 @functools.lru_cache(maxsize=None)  # one Metric per configuration: compiled once
@@ -294,4 +300,4 @@ def recording(states: bool = True, statistics: bool = True) -> Metric:
     def finish(acc, final_state, num_steps):
         return None
 
-    return Metric(init, update, finish)
+    return Metric(init, update, finish, rows=True)

@@ -59,7 +59,6 @@ floats of device memory per chunk.
 from __future__ import annotations
 
 import dataclasses
-import functools
 import json
 import math
 import os
@@ -670,7 +669,8 @@ def run(
     wanted = {"flags": metrics.monte_carlo_flags(landing, float(ground_margin), float(airborne_clearance))}
     if record:
         wanted["positions"] = metrics.positions()
-    chunk = batch.default_chunk(worlds, num_steps) if chunk_size == "auto" else chunk_size
+    rows = 3 * (num_steps // int(record_every)) if record else 0  # recorded positions per world
+    chunk = batch.default_chunk(worlds, num_steps, rows) if chunk_size == "auto" else chunk_size
     _, out = batch.rollout(engine, model, backends, worlds, num_steps, chunk_size=chunk, shard=shard,
                            progress=progress, record_states=False, record_statistics=False,
                            record_every=int(record_every) if record else 1, unroll=int(unroll),

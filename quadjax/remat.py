@@ -1,6 +1,6 @@
 """Rematerialising a scanned step in the backward pass: ``jax.checkpoint``, or "pinned".
 
-:func:`quadjax.sim.rollout` and :func:`quadjax.fused.rollout` wrap their scanned step with
+:func:`quadjax.sim.rollout` (array and fused loops alike) wraps its scanned step with
 :func:`wrap` when asked to checkpoint. Both modes keep only the loop carry of every step for the
 backward pass and recompute the step's intermediates from it; they differ in what the compiler is
 given for that backward step.

@@ -24,6 +24,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from quadjax import backends as backends_mod
 from quadjax import linalg, remat
 from quadjax import metrics as metrics_mod
 from quadjax.metrics import Outcome
@@ -84,10 +85,6 @@ class Rollout:
         return self.outcome.diverged
 
 
-def _finite(tree: Any) -> Array:
-    return linalg.all_finite(tree)
-
-
 def _statistics(cs: Any) -> StepStatistics | None:
     stats = getattr(cs, "statistics", None)
     return stats if isinstance(stats, StepStatistics) else None
@@ -119,12 +116,15 @@ def _view(engine: Engine, model: Any, backends: Sequence[Backend], sim_state: Si
     arrays = None
     sensors = Sensors() if sensors is None else sensors
     ctrl, refs = [], []
-    for backend, cs in zip(backends, sim_state.ctrl):
+    for i, (backend, cs) in enumerate(zip(backends, sim_state.ctrl)):
         if components and not getattr(backend, "components", False):
-            # a backend on arrays: its inputs and its own state joined, its outputs split again
-            arrays = _join_state(state) if arrays is None else arrays
-            rotor_ref, cs = backend.update(arrays, sensors, linalg.join_tree(cs), dt)
-            rotor_ref, cs = linalg.split(rotor_ref), split_tree(cs)
+            # a backend on arrays (its own state stays arrays in the carry, Loop.start): the state
+            # joined for it, and the driver's command split for the engine
+            if arrays is None:
+                arrays = State(**{f.name: linalg.join(getattr(state, f.name)) for f in dataclasses.fields(State)})
+            rotor_ref, cs = backend.update(arrays, sensors, cs, dt)
+            if i == 0:
+                rotor_ref = linalg.split(rotor_ref)
         else:
             rotor_ref, cs = backend.update(state, sensors, cs, dt)
         ctrl.append(cs)
@@ -143,10 +143,6 @@ def _view(engine: Engine, model: Any, backends: Sequence[Backend], sim_state: Si
     return new, view
 
 
-def _join_state(state: State) -> State:
-    return linalg.join_tree(state)
-
-
 def step(
     engine: Engine, model: Any, backends: Sequence[Backend], sim_state: SimState,
     sensors: Any = None,
@@ -160,8 +156,8 @@ def init(engine: Engine, model: Any, backends: Sequence[Backend], state: State,
          wind: Wind | None = None) -> SimState:
     """The initial :class:`SimState` for ``state`` (every backend's ``init`` with the vehicle)."""
     vehicle = model.vehicle
-    if wind is not None and wind.count is None:
-        wind = wind.replace(count=jnp.zeros(jnp.shape(wind.gust_time_constant), jnp.int32))
+    if wind is not None:
+        wind = _prepared_wind(wind, model.dt.dtype)
     return SimState(
         physics=engine.init(model, state),
         ctrl=tuple(b.init(vehicle) for b in backends),
@@ -170,22 +166,49 @@ def init(engine: Engine, model: Any, backends: Sequence[Backend], state: State,
     )
 
 
+def _prepared_wind(wind: Wind, dtype: Any) -> Wind:
+    """The wind in the model's float dtype, with its noise counter and a raw key (a float64
+    default wind must not leak into a float32 run, nor the reverse)."""
+    floats = {k: jnp.asarray(getattr(wind, k)).astype(dtype) for k in ("mean", "gust_std", "gust_time_constant", "gust")}
+    count = wind.count
+    if count is None:
+        count = jnp.zeros(jnp.shape(wind.gust_time_constant), jnp.int32)
+    key = wind.key
+    if jax.dtypes.issubdtype(jnp.result_type(key), jax.dtypes.prng_key):
+        key = jax.random.key_data(key)  # a typed key rides the loop as its raw uint32 words
+    return wind.replace(count=count, key=key, **floats)
+
+
+def _stages(cs: Any) -> tuple | None:
+    """The stage states of a chain / observe state (None for a plain backend state)."""
+    return cs.stages if isinstance(cs, (backends_mod.ChainState, backends_mod.ObserveState)) else None
+
+
 def _trajectory_of(cs: Any) -> Any:
-    """The tabulated trajectory parameter of a backend state (None if it has none)."""
+    """The tabulated trajectory parameter of a backend state (None if it has none); for a chain
+    or observe state, the tuple of its stages' (nested the same way)."""
+    stages = _stages(cs)
+    if stages is not None:
+        return tuple(_trajectory_of(s) for s in stages)
     traj = getattr(getattr(cs, "params", None), "trajectory", None)
     return traj if isinstance(traj, Trajectory) else None
 
 
+def _with_trajectory(cs: Any, traj: Any) -> Any:
+    stages = _stages(cs)
+    if stages is not None:
+        parts = traj if isinstance(traj, tuple) else (None,) * len(stages)
+        return cs.replace(stages=tuple(_with_trajectory(s, t) for s, t in zip(stages, parts)))
+    params = getattr(cs, "params", None)
+    tabulated = hasattr(getattr(params, "trajectory", None), "time_at")  # a Trajectory or a kernel's table
+    if tabulated or traj is not None:
+        cs = cs.replace(params=params.replace(trajectory=traj))
+    return cs
+
+
 def _with_trajectories(ctrl: tuple, trajectories: tuple) -> tuple:
-    """``ctrl`` with each backend state's tabulated trajectory set (or removed, with None)."""
-    out = []
-    for cs, traj in zip(ctrl, trajectories):
-        params = getattr(cs, "params", None)
-        tabulated = hasattr(getattr(params, "trajectory", None), "time_at")  # a Trajectory or a kernel's table
-        if tabulated or traj is not None:
-            cs = cs.replace(params=params.replace(trajectory=traj))
-        out.append(cs)
-    return tuple(out)
+    """``ctrl`` with each backend state's tabulated trajectories set (or removed, with None)."""
+    return tuple(_with_trajectory(cs, t) for cs, t in zip(ctrl, trajectories))
 
 
 def _checkpoint_mode(engine: Engine, checkpoint: bool | str) -> bool | str:
@@ -195,26 +218,31 @@ def _checkpoint_mode(engine: Engine, checkpoint: bool | str) -> bool | str:
 
 
 def split_tree(tree: Any) -> Any:
-    """Every array leaf of ``tree`` (floats, and integer ones such as PRNG keys) as component
-    tuples of scalars (:func:`quadjax.linalg.split`); trajectories stay tables."""
+    """Every small array leaf of ``tree`` (floats, and integer ones such as PRNG keys; at most
+    :data:`quadjax.linalg.MAX_UNROLL` elements) as component tuples of scalars
+    (:func:`quadjax.linalg.split`); trajectories stay tables."""
     def go(x):
-        if isinstance(x, (jax.Array, np.ndarray)) and x.ndim:
+        if isinstance(x, (jax.Array, np.ndarray)) and x.ndim and x.size <= linalg.MAX_UNROLL:
             return linalg.split(x)
-        return x  # a scalar, or a tabulated trajectory: tables are looked up by row, not split
+        return x  # a scalar, a large array, or a tabulated trajectory (looked up by row)
     return jax.tree_util.tree_map(go, tree, is_leaf=lambda x: isinstance(x, Trajectory))
 
 
 def join_like(reference: Any, tree: Any) -> Any:
     """``tree`` (component form) back in the arrays of ``reference``'s structure and dtypes."""
-    return jax.tree_util.tree_map(lambda r, c: linalg.join(c).astype(jnp.result_type(r)), reference, tree)
+    return jax.tree_util.tree_map(lambda r, c: jnp.asarray(linalg.join(c)).astype(jnp.result_type(r)),
+                                  reference, tree)
 
 
-def fusable(engine: Engine, model: Any, sim_state: SimState) -> str | None:
-    """None if the fused loop (component form) can fly this, else the reason."""
-    check = getattr(engine, "fusable", None)
-    if check is None:
-        return f"the {type(engine).__name__} engine steps arrays (MuJoCo's pipeline), it is not fused"
-    reason = check(model)
+def fusable(engine: Engine, model: Any, sim_state: SimState | None = None) -> str | None:
+    """None if the fused loop (component form) can fly this, else the reason (the engine's
+    :class:`quadjax.engines.Capabilities` first, then its ``fusable(model)``)."""
+    del sim_state  # what the loop fuses depends on the engine and its model only
+    from quadjax.engines.base import capabilities
+
+    if not capabilities(engine).fusable:
+        return f"the {type(engine).__name__} engine steps arrays only (its capabilities: not fusable)"
+    reason = engine.fusable(model)
     if reason is not None:
         return reason
     if jnp.ndim(model.vehicle.mass) != 0:
@@ -255,7 +283,8 @@ def rollout(
         VJP (each shared intermediate of the backward step computed once; no forward-mode
         derivatives); ``"auto"``: :func:`quadjax.remat.resolve`; ``False``: none.
     unroll:
-        Steps per iteration of the compiled loop (``lax.scan``'s ``unroll``); same values.
+        Iterations of the compiled loop unrolled together (``lax.scan``'s ``unroll``: steps, or
+        blocks of ``record_every`` steps when recording); same values.
     fused:
         ``True``: fly the same step on the carry split into scalar components
         (:mod:`quadjax.linalg`), which XLA compiles into a few loop fusions per step (raises if
@@ -274,6 +303,9 @@ def rollout(
         raise ValueError(f"unroll must be a positive number of steps; got {unroll}")
     checkpoint = _checkpoint_mode(engine, checkpoint)
     extra = dict(metrics or {})
+    reserved = sorted(set(extra) & {"outcome", "_recording"})
+    if reserved:
+        raise ValueError(f"metric name(s) {reserved} are taken by the loop's own (Rollout.outcome, recordings)")
     for name, m in extra.items():
         if not isinstance(m, metrics_mod.Metric):
             raise TypeError(f"metric {name!r} must be a quadjax.metrics.Metric; got {type(m).__name__}")
@@ -341,9 +373,15 @@ class Loop:
         checkpointed backward pass would otherwise save a copy of each at every step)."""
         trajectories = tuple(_trajectory_of(cs) for cs in sim_state.ctrl)
         s = sim_state.replace(ctrl=_with_trajectories(sim_state.ctrl, (None,) * len(trajectories)))
+        if s.wind is not None:
+            s = s.replace(wind=_prepared_wind(s.wind, model.dt.dtype))
         loop_model = model
         if components:
-            s, loop_model = split_tree(s), split_tree(model)
+            # array backends keep their own state as arrays (they are called on arrays)
+            ctrl = tuple(split_tree(cs) if getattr(b, "components", False) else cs
+                         for b, cs in zip(self.backends, s.ctrl))
+            s = split_tree(s.replace(ctrl=())).replace(ctrl=ctrl)
+            loop_model = split_tree(model)
         state0 = self.engine.read_state(loop_model, s.physics)
         view0 = metrics_mod.View(state=state0, command=None, reference=None, statistics=None, model=loop_model)
         accs = {k: m.init(view0) for k, m in self.all_metrics().items()}
@@ -358,21 +396,23 @@ class Loop:
         metrics = self.all_metrics()
         updated = {k: metrics[k].update(accs[k], view) for k in metrics}
         accs = {k: u[0] for k, u in updated.items()}
-        rows = {k: linalg.join_tree(u[1]) for k, u in updated.items() if u[1] is not None}
+        rows = {k: u[1] for k, u in updated.items() if u[1] is not None}
         if self.records:
-            rows["_recording"] = linalg.join_tree(
-                metrics_mod.recording(self.record_states, self.record_statistics).update((), view)[1])
+            rows["_recording"] = metrics_mod.recording(self.record_states, self.record_statistics).update((), view)[1]
+        if rows and isinstance(view.state.position, tuple):  # rows in the arrays users read
+            rows = linalg.join_tree(rows)
         return (new, accs), (rows or None)
 
     def finish(self, model: Any, sim_state: SimState, carry, trajectories: tuple, num_steps: int, rows=None):
         """``(final SimState, Rollout)`` from the loop's final carry (arrays again)."""
         final, accs = carry
         reference = sim_state.replace(ctrl=_with_trajectories(sim_state.ctrl, (None,) * len(trajectories)))
+        if reference.wind is not None:  # as Loop.start carries it
+            reference = reference.replace(wind=_prepared_wind(reference.wind, model.dt.dtype))
         final = join_like(reference, final)
         final = final.replace(ctrl=_with_trajectories(final.ctrl, trajectories))
         final_state = self.engine.read_state(model, final.physics)
-        values = {k: m.finish(linalg.join_tree(accs[k]), final_state, num_steps)
-                  for k, m in self.all_metrics().items()}
+        values = {k: m.finish(accs[k], final_state, num_steps) for k, m in self.all_metrics().items()}
         outcome = values.pop("outcome")
         nothing = tuple(None for _ in self.backends)
         rows = dict(rows or {})

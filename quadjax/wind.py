@@ -95,6 +95,8 @@ def _uniform(bits: Array, dtype) -> Array:
 
 def normals(key, count: Array, dtype) -> tuple[Array, Array, Array]:
     """Three independent standard normals for step ``count`` of ``key`` (Box–Muller)."""
+    if hasattr(key, "dtype") and jax.dtypes.issubdtype(key.dtype, jax.dtypes.prng_key):
+        key = jax.random.key_data(key)  # a typed key: its raw uint32 words
     k = linalg.split(key)
     c = jnp.asarray(count).astype(jnp.uint32)
     out = []

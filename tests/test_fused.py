@@ -136,7 +136,7 @@ def test_uncovered_configurations_say_why():
     mjx = qj.MjxEngine(qj.Scene(ground=False))
     m2 = mjx.build(qj.IRIS, DT)
     reason = fused.supports(mjx, m2, backends, sim.init(mjx, m2, backends, qj.State.create(start)))
-    assert "MjxEngine" in reason and "not fused" in reason
+    assert "MjxEngine" in reason and "not fusable" in reason
     rk4 = qj.RigidEngine(qj.Scene(integrator="RK4"))
     m3 = rk4.build(qj.IRIS, DT)
     s3 = sim.init(rk4, m3, backends, qj.State.create(start))

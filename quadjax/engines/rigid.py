@@ -1,8 +1,9 @@
 """A closed-form Newton–Euler engine: the vehicle as one free rigid body, no MuJoCo.
 
 :class:`RigidEngine` has the interface of :class:`quadjax.MjxEngine`
-(``build / init / step / read_state``, see :mod:`quadjax.engines.mjx`), and the same vehicle model: the
-rotor lag is :func:`quadjax.vehicle.rotor_lag` and the wrench is :func:`quadjax.vehicle.body_wrench`.
+(``build / init / step / read_state``, :mod:`quadjax.engines.base`), and the same vehicle model: the
+rotor lag is :func:`quadjax.vehicle.lag` and the wrench :func:`quadjax.vehicle.wrench`, the
+component-form stages every loop runs (:func:`euler_step`).
 What it drops is everything MuJoCo does for a general scene (kinematic tree, mass matrix
 factorisation, collision detection, constraint solver), so a step is a few dozen fused arithmetic
 operations: it compiles in about a second with the controller in the loop, and a closed-loop
