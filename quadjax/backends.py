@@ -69,7 +69,7 @@ def with_params(ctrl_state: Any, **changes: Any) -> Any:
     A :func:`chain` or :func:`observe` state passes each change to every stage that has that
     parameter. Raises ``ValueError`` naming the parameter when no stage has it.
     """
-    if isinstance(ctrl_state, (ChainState, ObserveState)):
+    if isinstance(ctrl_state, StagesState):
         stages = ctrl_state.stages
         done = set()
         new = []
@@ -91,7 +91,7 @@ def with_params(ctrl_state: Any, **changes: Any) -> Any:
 
 
 def _has_param(ctrl_state: Any, name: str) -> bool:
-    if isinstance(ctrl_state, (ChainState, ObserveState)):
+    if isinstance(ctrl_state, StagesState):
         return any(_has_param(s, name) for s in ctrl_state.stages)
     return hasattr(getattr(ctrl_state, "params", None), name)
 
@@ -103,7 +103,7 @@ def has_param(ctrl_state: Any, name: str) -> bool:
 
 def get_param(ctrl_state: Any, name: str, default: Any = None) -> Any:
     """The first stage's parameter ``name`` (``default`` when no stage has it)."""
-    if isinstance(ctrl_state, (ChainState, ObserveState)):
+    if isinstance(ctrl_state, StagesState):
         for s in ctrl_state.stages:
             if _has_param(s, name):
                 return get_param(s, name)
@@ -121,8 +121,9 @@ def _first_statistics(stages: tuple) -> Any:
 
 
 @pytree_dataclass
-class ChainState:
-    """The states of a :func:`chain`'s stages, in order."""
+class StagesState:
+    """The states of a :func:`chain`'s stages in order, or of an :func:`observe`'s driver and
+    then its observers."""
 
     stages: tuple
 
@@ -132,15 +133,8 @@ class ChainState:
         return _first_statistics(self.stages)
 
 
-@pytree_dataclass
-class ObserveState:
-    """The driver's state first, then each observer's."""
-
-    stages: tuple
-
-    @property
-    def statistics(self) -> Any:
-        return _first_statistics(self.stages)
+#: The state of a :func:`chain` and of an :func:`observe` (one kind: both are stages in order).
+ChainState = ObserveState = StagesState
 
 
 def chain(*stages: Backend, name: str = "chain") -> Backend:
@@ -157,14 +151,14 @@ def chain(*stages: Backend, name: str = "chain") -> Backend:
             raise TypeError(f"chain stage {i} must be a quadjax Backend; got {type(s).__name__}")
 
     def init(vehicle):
-        return ChainState(tuple(s.init(vehicle) for s in stages))
+        return StagesState(tuple(s.init(vehicle) for s in stages))
 
-    def update(state, sensors, cs: ChainState, dt):
+    def update(state, sensors, cs: StagesState, dt):
         x, new = state, []
         for s, st in zip(stages, cs.stages):
             x, st = s.update(x, sensors, st, dt)
             new.append(st)
-        return x, ChainState(tuple(new))
+        return x, StagesState(tuple(new))
 
     files = [s.results_file for s in stages if s.results_file is not None]
     return Backend(init=init, update=update, name=name, results_file=files[0] if files else None,
@@ -179,12 +173,12 @@ def observe(driver: Backend, *observers: Backend, name: str | None = None) -> Ba
             raise TypeError(f"observe's backend {i} must be a quadjax Backend; got {type(s).__name__}")
 
     def init(vehicle):
-        return ObserveState(tuple(s.init(vehicle) for s in (driver,) + observers))
+        return StagesState(tuple(s.init(vehicle) for s in (driver,) + observers))
 
-    def update(state, sensors, cs: ObserveState, dt):
+    def update(state, sensors, cs: StagesState, dt):
         out, first = driver.update(state, sensors, cs.stages[0], dt)
         rest = tuple(o.update(state, sensors, st, dt)[1] for o, st in zip(observers, cs.stages[1:]))
-        return out, ObserveState((first,) + rest)
+        return out, StagesState((first,) + rest)
 
     return Backend(init=init, update=update, name=name or driver.name, results_file=driver.results_file,
                    components=all(s.components for s in (driver,) + observers))

@@ -84,16 +84,6 @@ def normalize(v: Array, eps: float = 1e-12) -> Array:
     return v / jnp.sqrt(jnp.maximum(dot(v, v), eps * eps))
 
 
-def matvec(M: Array, v: Array) -> Array:
-    """``M @ v`` for a small matrix ``M`` (rows x len(v))."""
-    return jnp.stack([dot(M[i], v) for i in range(M.shape[0])])
-
-
-def rmatvec(M: Array, v: Array) -> Array:
-    """``M.T @ v`` for a small matrix ``M``."""
-    return jnp.stack([dot(M[:, i], v) for i in range(M.shape[1])])
-
-
 def all_finite(tree) -> Array:
     """Whether every floating-point leaf of ``tree`` is finite (one fused test, no reductions).
 

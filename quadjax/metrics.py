@@ -119,6 +119,15 @@ def _position_error_sq(view: View) -> Array:
     return _worst(linalg.vdot(e, e), view)
 
 
+def _saturated(view: View) -> Array:
+    """Whether some rotor is commanded at its speed limit (any vehicle's, with several)."""
+    if _single(view):  # one vehicle: n rotors, on components
+        c, limit = linalg.split(view.command), linalg.split(view.model.vehicle.max_rotor_speed)
+        return linalg.vany(tuple(c[i] >= limit[i] * (1.0 - 1e-6) for i in range(len(c))))
+    # several vehicles: (N, n) commands against (N, n) limits
+    return linalg.any_true(jnp.asarray(view.command) >= jnp.asarray(view.model.vehicle.max_rotor_speed) * (1.0 - 1e-6))
+
+
 # ----------------------------------------------------------------------------- outcome
 @pytree_dataclass
 class Outcome:
@@ -150,12 +159,7 @@ def outcome() -> Metric:
         err2 = _position_error_sq(view)
         err = linalg.safe_sqrt(err2)  # finite gradient at zero error
         cmd = view.command
-        if _single(view):  # one vehicle: n rotors
-            limit = linalg.split(view.model.vehicle.max_rotor_speed)
-            c = linalg.split(cmd)
-            saturated = linalg.vany(tuple(c[i] >= limit[i] * (1.0 - 1e-6) for i in range(len(c))))
-        else:  # several vehicles: (N, n) commands against (N, n) limits
-            saturated = linalg.any_true(jnp.asarray(cmd) >= jnp.asarray(view.model.vehicle.max_rotor_speed) * (1.0 - 1e-6))
+        saturated = _saturated(view)
         dt = acc["sq"].dtype
         new = dict(
             sq=acc["sq"] + err2.astype(dt), max=jnp.maximum(acc["max"], err.astype(dt)), last=err.astype(dt),
@@ -205,12 +209,7 @@ def monte_carlo_flags(ground_height: float, ground_margin: float = 0.02,
         z = _lowest(vec(view.state.position)[2], view)
         ref_z = jnp.asarray(jnp.inf, z.dtype) if view.reference is None else _lowest(vec(view.reference)[2], view)
         hit = acc["airborne"] & (z <= ground_height + ground_margin) & (ref_z > ground_height + airborne_clearance)
-        if _single(view):  # one vehicle: n rotors
-            c, lim = linalg.split(view.command), linalg.split(view.model.vehicle.max_rotor_speed)
-            saturated = linalg.vany(tuple(c[i] >= lim[i] * (1.0 - 1e-6) for i in range(len(c))))
-        else:
-            saturated = linalg.any_true(jnp.asarray(view.command)
-                                        >= jnp.asarray(view.model.vehicle.max_rotor_speed) * (1.0 - 1e-6))
+        saturated = _saturated(view)
         bad = ~finite((view.state, view.command), _components(view))
         k = acc["step"]
 

@@ -181,7 +181,7 @@ def _prepared_wind(wind: Wind, dtype: Any) -> Wind:
 
 def _stages(cs: Any) -> tuple | None:
     """The stage states of a chain / observe state (None for a plain backend state)."""
-    return cs.stages if isinstance(cs, (backends_mod.ChainState, backends_mod.ObserveState)) else None
+    return cs.stages if isinstance(cs, backends_mod.StagesState) else None
 
 
 def _trajectory_of(cs: Any) -> Any:
