@@ -10,6 +10,9 @@ Cases, each timed warm (best of ``--repeats``, compile reported apart), results 
   default arguments (``chunk_size="auto"``, the ``Outcome`` and flags of every world, summary);
 * ``batch.rollout``: the same worlds without wind, default arguments and outputs (final state and
   ``Rollout`` with every world's ``Outcome``), copied to the host;
+* ``batch-wind``: ``batch.rollout`` on the windy worlds (the cost of wind and gusts on the loop);
+* ``check``: first, the kernel against the XLA fused loop on 1,024 windy worlds (largest RMS
+  difference);
 * ``hand-written``: a plain vmapped JAX hover loop written without quadjax (rigid body, PD
   attitude and altitude control, allocation matrix, semi-implicit Euler; ``lax.scan``), its final
   states copied to the host: the code a user would write instead;
@@ -221,6 +224,8 @@ def main(argv=None) -> int:
              lambda: mc.run(engine, model, backends, worlds, steps, progress=False, fused=True))
     if "batch" in args.cases:
         case("batch.rollout (no wind)", lambda: jax.device_get(batch.rollout(engine, model, backends, calm, steps)))
+    if "batch-wind" in args.cases:
+        case("batch.rollout (wind, gusts)", lambda: jax.device_get(batch.rollout(engine, model, backends, worlds, steps)))
     if "hand" in args.cases:
         case("hand-written vmapped hover", hand_written_hover(n, steps))
     if "crazyflow" in args.cases and not args.no_crazyflow and _CrazyflowSim is not None:
@@ -231,6 +236,7 @@ def main(argv=None) -> int:
     c = {k: v["steps_per_s"] for k, v in record["cases"].items()}
     for a, b in (("mc.run (wind, gusts)", "hand-written vmapped hover"),
                  ("mc.run (wind, gusts)", "batch.rollout (no wind)"),
+                 ("batch.rollout (wind, gusts)", "batch.rollout (no wind)"),
                  ("batch.rollout (no wind)", "crazyflow " + CRAZYFLOW),
                  ("mc.run (wind, gusts)", "crazyflow " + CRAZYFLOW)):
         if a in c and b in c:
