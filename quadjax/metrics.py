@@ -41,7 +41,9 @@ class View(NamedTuple):
     applied (None in ``init``); reference: the desired position of the first backend that records
     statistics (None if no backend does); statistics: that backend's :class:`StepStatistics`
     after the step (None if none); model: the engine's model (its ``vehicle``, ``dt``);
-    backend_statistics: every backend's ``statistics`` (None where it records none).
+    backend_statistics: every backend's ``statistics`` (None where it records none);
+    ctrl: every backend's state after the step (an estimator's estimate is there); sensors: the
+    :class:`quadjax.sensors.Sensors` the backends got (None in ``init``).
     """
 
     state: Any
@@ -50,6 +52,8 @@ class View(NamedTuple):
     statistics: Any
     model: Any
     backend_statistics: tuple = ()
+    ctrl: tuple = ()
+    sensors: Any = None
 
 
 @dataclasses.dataclass(frozen=True)

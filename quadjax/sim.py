@@ -34,6 +34,7 @@ from quadjax.constants import DT, LANDING_HEIGHT
 from quadjax.controllers import Backend, StepStatistics
 from quadjax.engines import Engine, get_engine
 from quadjax.scene import Scene
+from quadjax import sensors as sensors_mod
 from quadjax.sensors import Sensors
 from quadjax.state import State
 from quadjax.trajectories import Trajectory
@@ -50,13 +51,15 @@ STATISTICS_KEYS = ("time", "p", "desired_p", "ep", "ev", "er", "ew")
 
 @pytree_dataclass
 class SimState:
-    """Everything that changes during a flight: physics state, backend states, step count and
-    (optionally) the wind process with its PRNG key."""
+    """Everything that changes during a flight: physics state, backend states, step count,
+    (optionally) the wind process with its PRNG key and the sensor stage
+    (:class:`quadjax.sensors.SensorsState`: parameters, key, biases, last samples)."""
 
     physics: Any
     ctrl: tuple
     step: Array
     wind: Wind | None = None
+    sensors: sensors_mod.SensorsState | None = None
 
 
 @pytree_dataclass
@@ -102,18 +105,23 @@ def _view(engine: Engine, model: Any, backends: Sequence[Backend], sim_state: Si
           sensors: Any = None) -> tuple[SimState, metrics_mod.View]:
     """One step of the closed loop: the new state and what the metrics see of it.
 
-    The stages, in Pegasus' order: the engine's state is read as a :class:`State`; every
-    backend's ``update(state, sensors, ctrl_state, dt)`` runs (the **first** backend's rotor
-    references drive the rotors, the others observe); the engine advances one ``dt`` with them
-    and the wind in effect; the wind process advances. Arrays or component tuples: the loop
-    decides (:func:`rollout`'s ``fused``), the stages keep the form they are given.
+    The stages, in Pegasus' order: the engine's state is read as a :class:`State`; the sensors
+    sample it (if the world carries any, :func:`quadjax.sensors.step`; else ``sensors`` as given,
+    by default an empty :class:`Sensors`); every backend's ``update(state, sensors, ctrl_state,
+    dt)`` runs (the **first** backend's rotor references drive the rotors, the others observe);
+    the engine advances one ``dt`` with them and the wind in effect; the wind process advances.
+    Arrays or component tuples: the loop decides (:func:`rollout`'s ``fused``), the stages keep
+    the form they are given.
     """
     if not backends:
         raise ValueError("at least one backend is needed to drive the rotors")
     dt = model.dt
     state = engine.read_state(model, sim_state.physics)
     components = isinstance(state.position, tuple)
-    arrays = None
+    arrays = array_sensors = None
+    sensor_state = sim_state.sensors
+    if sensor_state is not None and sensors is None:
+        sensors, sensor_state = sensors_mod.step(sensor_state, state, dt)
     sensors = Sensors() if sensors is None else sensors
     ctrl, refs = [], []
     for i, (backend, cs) in enumerate(zip(backends, sim_state.ctrl)):
@@ -122,7 +130,8 @@ def _view(engine: Engine, model: Any, backends: Sequence[Backend], sim_state: Si
             # joined for it, and the driver's command split for the engine
             if arrays is None:
                 arrays = State(**{f.name: linalg.join(getattr(state, f.name)) for f in dataclasses.fields(State)})
-            rotor_ref, cs = backend.update(arrays, sensors, cs, dt)
+                array_sensors = linalg.join_tree(sensors)
+            rotor_ref, cs = backend.update(arrays, array_sensors, cs, dt)
             if i == 0:
                 rotor_ref = linalg.split(rotor_ref)
         else:
@@ -135,11 +144,12 @@ def _view(engine: Engine, model: Any, backends: Sequence[Backend], sim_state: Si
     else:
         physics = engine.step(model, sim_state.physics, refs[0], wind=wind.velocity)
         wind = wind_process.step(wind, dt)
-    new = SimState(physics=physics, ctrl=tuple(ctrl), step=sim_state.step + 1, wind=wind)
+    new = SimState(physics=physics, ctrl=tuple(ctrl), step=sim_state.step + 1, wind=wind, sensors=sensor_state)
     stats = _first_statistics(new.ctrl)
     view = metrics_mod.View(state=state, command=refs[0], reference=None if stats is None else stats.desired_p,
                             statistics=stats, model=model,
-                            backend_statistics=tuple(_statistics(cs) for cs in new.ctrl))
+                            backend_statistics=tuple(_statistics(cs) for cs in new.ctrl),
+                            ctrl=new.ctrl, sensors=sensors)
     return new, view
 
 
@@ -153,16 +163,31 @@ def step(
 
 
 def init(engine: Engine, model: Any, backends: Sequence[Backend], state: State,
-         wind: Wind | None = None) -> SimState:
-    """The initial :class:`SimState` for ``state`` (every backend's ``init`` with the vehicle)."""
+         wind: Wind | None = None, sensors: Any = None, key: Array | None = None) -> SimState:
+    """The initial :class:`SimState` for ``state`` (every backend's ``init`` with the vehicle).
+
+    ``sensors``: a :class:`quadjax.sensors.SensorSuite` (with ``key``, the noise's PRNG key) or
+    an initialised :class:`quadjax.sensors.SensorsState`; the world then carries the sensor stage
+    and backends receive its samples.
+    """
     vehicle = model.vehicle
     if wind is not None:
         wind = _prepared_wind(wind, model.dt.dtype)
+    physics = engine.init(model, state)
+    if isinstance(sensors, sensors_mod.SensorSuite):
+        if key is None:
+            raise ValueError("sensors=SensorSuite(...) needs key= (the PRNG key of the sensor noise)")
+        sensors = sensors_mod.init(sensors, key, engine.read_state(model, physics), model.dt.dtype)
+    elif sensors is not None and not isinstance(sensors, sensors_mod.SensorsState):
+        raise TypeError(f"sensors must be a quadjax.sensors.SensorSuite or SensorsState; got {type(sensors).__name__}")
+    elif key is not None:
+        raise ValueError("key= is the sensor noise's key: give it with sensors=SensorSuite(...)")
     return SimState(
-        physics=engine.init(model, state),
+        physics=physics,
         ctrl=tuple(b.init(vehicle) for b in backends),
         step=jnp.zeros((), jnp.int32),
         wind=wind,
+        sensors=sensors,
     )
 
 

@@ -10,27 +10,21 @@ The wind acts through the vehicle's linear drag, which uses the air-relative vel
 ``R^T (v - wind)`` (see :func:`quadjax.vehicle.body_wrench`): with the Iris' drag coefficients a
 5 m/s wind pushes with about 2.5 N along body x.
 
-Noise: counter-based, from the world's PRNG key. ``n_k`` is the Box–Muller transform of
-Threefry-2x32 (20 rounds, Salmon et al. 2011; the generator behind ``jax.random``) of the key and
-the step counter ``k``, written in elementwise ``uint32`` arithmetic (:func:`threefry2x32`). The
-same function therefore runs in the array loop, the fused loop and inside the Pallas kernel, where
-``jax.random`` does not lower, and every path draws the same numbers; the key itself never
-changes and no key is split per step.
+Noise: counter-based, from the world's PRNG key and the step counter ``k``
+(:func:`quadjax.noise.normals`, stream 0): the same numbers in the array loop, the fused loop and
+the Pallas kernel; the key itself never changes and no key is split per step.
 """
 
 from __future__ import annotations
 
-import math
-
 import jax
 import jax.numpy as jnp
 
-from quadjax import linalg
+from quadjax import linalg, noise
+from quadjax.noise import threefry2x32  # noqa: F401  (re-exported: the wind's generator)
 from quadjax._pytree import pytree_dataclass
 
 Array = jax.Array
-
-_ROTATIONS = ((13, 15, 26, 6), (17, 29, 16, 24))
 
 
 @pytree_dataclass
@@ -67,45 +61,10 @@ class Wind:
         return form(linalg.vadd(linalg.split(self.mean), linalg.split(self.gust)))
 
 
-def _rotl(x: Array, s: int) -> Array:
-    return (x << jnp.uint32(s)) | (x >> jnp.uint32(32 - s))
-
-
-def threefry2x32(k0: Array, k1: Array, x0: Array, x1: Array) -> tuple[Array, Array]:
-    """Threefry-2x32 with 20 rounds of the key ``(k0, k1)`` and counter ``(x0, x1)``, elementwise
-    on ``uint32`` (the block cipher of ``jax.random``'s default generator)."""
-    u = jnp.uint32
-    k0, k1, x0, x1 = (jnp.asarray(v).astype(u) for v in (k0, k1, x0, x1))
-    ks = (k0, k1, k0 ^ k1 ^ u(0x1BD11BDA))
-    x0, x1 = x0 + ks[0], x1 + ks[1]
-    for r in range(5):
-        for s in _ROTATIONS[r % 2]:
-            x0 = x0 + x1
-            x1 = _rotl(x1, s) ^ x0
-        x0 = x0 + ks[(r + 1) % 3]
-        x1 = x1 + ks[(r + 2) % 3] + u(r + 1)
-    return x0, x1
-
-
-def _uniform(bits: Array, dtype) -> Array:
-    """The top 24 bits as a uniform on the open interval (0, 1)."""
-    top = (bits >> jnp.uint32(8)).astype(jnp.int32)  # < 2^24: the same value as a signed integer
-    return (top.astype(dtype) + 0.5) * (2.0 ** -24)
-
-
 def normals(key, count: Array, dtype) -> tuple[Array, Array, Array]:
-    """Three independent standard normals for step ``count`` of ``key`` (Box–Muller)."""
-    if hasattr(key, "dtype") and jax.dtypes.issubdtype(key.dtype, jax.dtypes.prng_key):
-        key = jax.random.key_data(key)  # a typed key: its raw uint32 words
-    k = linalg.split(key)
-    c = jnp.asarray(count).astype(jnp.uint32)
-    out = []
-    for block in range(2):
-        a, b = threefry2x32(k[0], k[1], c, jnp.uint32(block))
-        r = jnp.sqrt(-2.0 * jnp.log(_uniform(a, dtype)))
-        angle = (2.0 * math.pi) * _uniform(b, dtype)
-        out += [r * jnp.cos(angle), r * jnp.sin(angle)]
-    return tuple(out[:3])
+    """Three independent standard normals for step ``count`` of ``key`` (stream 0 of
+    :func:`quadjax.noise.normals`)."""
+    return noise.normals(key, count, dtype, n=3, stream=0)
 
 
 def step(wind: Wind, dt: Array) -> Wind:
