@@ -3,12 +3,14 @@
 :func:`enu_to_geodetic` maps a local ENU offset (m) about ``(lat0, lon0, h0)`` to latitude,
 longitude (degrees) and height (m) with the ellipsoid's radii of curvature at the origin::
 
-    lat = lat0 + n / (M + h0),    lon = lon0 + e / ((N + h0) cos lat0),
+    lat = lat0 + (n - e^2 tan(lat0) / (2 (N + h0))) / (M + h0)
+    lon = lon0 + e / ((N + h0) cos lat)
     h   = h0 + u + (e^2 + n^2) / (2 sqrt(M N))        (the tangent plane rising off the ellipsoid)
 
-``M`` and ``N`` are the meridian and prime-vertical radii. Against the exact ECEF route (pymap3d's
-``enu2geodetic``), the error is below 1e-9 degrees at 100 m and a few millimetres at 5 km; it
-grows as (distance)^2 / R, so the map is meant for flights within ~10 km of the origin. (Pegasus
+``M`` and ``N`` are the meridian and prime-vertical radii; the ``e^2`` term and the cosine at the
+new latitude are the second-order terms of the tangent plane's curvature. Against the exact ECEF
+route (pymap3d's ``enu2geodetic``), the error is below 1e-5 m at 100 m, ~2 cm at 5 km and ~15 cm at
+10 km (``tests/test_sensors.py``), so the map is meant for flights within ~10 km of the origin. (Pegasus
 uses PX4's azimuthal-equidistant projection on a 6,353 km sphere, 0.2 % off in latitude.)
 Elementwise: arrays or component scalars. In float32, degrees near 40 deg resolve ~4e-6 degrees
 (~0.4 m); estimators should use the local ENU position the GPS sample also carries.
@@ -40,7 +42,7 @@ def enu_to_geodetic(east, north, up, lat0, lon0, h0):
     w = jnp.sqrt(1.0 - WGS84_E2 * s * s)
     m = WGS84_A * (1.0 - WGS84_E2) / (w * w * w)
     n = WGS84_A / w
-    lat = lat0 + jnp.rad2deg(north / (m + h0))
-    lon = lon0 + jnp.rad2deg(east / ((n + h0) * jnp.cos(lat0r)))
+    lat = lat0 + jnp.rad2deg((north - 0.5 * east * east * jnp.tan(lat0r) / (n + h0)) / (m + h0))
+    lon = lon0 + jnp.rad2deg(east / ((n + h0) * jnp.cos(jnp.deg2rad(lat))))
     h = h0 + up + (east * east + north * north) / (2.0 * jnp.sqrt(m * n))
     return lat, lon, h
