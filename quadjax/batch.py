@@ -60,6 +60,8 @@ class Worlds:
     trajectory: :class:`quadjax.Trajectory` for the first backend (which must have been built with a
         tabulated trajectory, any one: it is replaced).
     wind: :class:`quadjax.wind.Wind` processes (their keys make the gusts differ per world).
+    sensors: a :class:`quadjax.sensors.SensorSuite` per world (batched parameters; sweep them) and
+    sensor_key: each world's sensor-noise PRNG key, ``(B, 2)`` (:func:`with_sensors` sets both).
     """
 
     state: State
@@ -67,6 +69,8 @@ class Worlds:
     gains: Any | None = None
     trajectory: Trajectory | None = None
     wind: Wind | None = None
+    sensors: Any | None = None
+    sensor_key: Array | None = None
 
     @property
     def size(self) -> int:
@@ -93,6 +97,23 @@ def broadcast(tree: Any, size: int) -> Any:
     return jax.tree_util.tree_map(lambda x: jnp.broadcast_to(jnp.asarray(x), (size,) + jnp.shape(x)), tree)
 
 
+def with_sensors(worlds: Worlds, suite: Any, key: Array) -> Worlds:
+    """``worlds`` carrying ``suite`` (one :class:`quadjax.sensors.SensorSuite` for all, or one
+    already batched) and an independent noise key per world, split from ``key``."""
+    from quadjax.sensors import SensorSuite
+
+    if not isinstance(suite, SensorSuite):
+        raise TypeError(f"suite must be a quadjax.sensors.SensorSuite; got {type(suite).__name__}")
+    n = worlds.size
+    leaves = jax.tree_util.tree_leaves(suite)
+    if not all(jnp.ndim(x) and jnp.shape(x)[0] == n for x in leaves):
+        suite = broadcast(suite, n)
+    keys = jax.random.split(key, n)
+    if jax.dtypes.issubdtype(keys.dtype, jax.dtypes.prng_key):
+        keys = jax.random.key_data(keys)
+    return worlds.replace(sensors=suite, sensor_key=keys)
+
+
 def _customize_controller(cs: Any, world: Worlds) -> Any:
     """The first backend's state with the world's parameters (:func:`quadjax.backends.with_params`)."""
     if world.gains is not None:
@@ -113,7 +134,10 @@ def init_world(engine: Engine, model: Any, backends: Sequence[Backend], world: W
     """Model and initial :class:`quadjax.SimState` of one world (unbatched ``world``)."""
     if world.vehicle is not None:
         model = engine.with_vehicle(model, world.vehicle)
-    s0 = sim.init(engine, model, backends, world.state, wind=world.wind)
+    if (world.sensors is None) != (world.sensor_key is None):
+        raise ValueError("Worlds.sensors and Worlds.sensor_key go together (batch.with_sensors sets both)")
+    s0 = sim.init(engine, model, backends, world.state, wind=world.wind, sensors=world.sensors,
+                  key=world.sensor_key)
     ctrl = (_customize_controller(s0.ctrl[0], world),) + tuple(s0.ctrl[1:])
     return model, s0.replace(ctrl=ctrl)
 

@@ -304,3 +304,48 @@ def recording(states: bool = True, statistics: bool = True) -> Metric:
         return None
 
     return Metric(init, update, finish, rows=True)
+
+
+def _estimate_in(ctrl: tuple) -> Any:
+    """The first ``.estimate`` among the backend states (and their stages), or None."""
+    for cs in ctrl:
+        est = getattr(cs, "estimate", None)
+        if est is not None:
+            return est
+        found = _estimate_in(getattr(cs, "stages", ()) or ())
+        if found is not None:
+            return found
+    return None
+
+
+def estimation_errors() -> Metric:
+    """An estimator's errors against the truth over the flight: ``rms_position`` (m),
+    ``max_position`` (m) and ``rms_attitude`` (rad, the angle of ``q_true^-1 q_estimate``).
+
+    Reads the first backend state (or chain stage) with an ``estimate`` (a :class:`quadjax.State`
+    for the step's true state, e.g. :func:`quadjax.estimators.ekf`'s).
+    """
+
+    def init(view):
+        z = jnp.zeros((), _dtype(view))
+        return (z, z, z)
+
+    def update(acc, view):
+        est = _estimate_in(view.ctrl)
+        if est is None:
+            raise ValueError("estimation_errors: no backend state has an 'estimate' (chain an estimator)")
+        L = linalg
+        e = L.vsub(L.split(est.position), L.split(view.state.position))
+        e2 = L.vdot(e, e)
+        qt, qe = L.split(view.state.attitude), L.split(est.attitude)
+        conj = (-qt[0], -qt[1], -qt[2], qt[3])
+        d = L.quat_multiply(conj, qe)
+        angle = 2.0 * jnp.arctan2(jnp.sqrt(L.vdot(d[:3], d[:3])), jnp.abs(d[3]))
+        return (acc[0] + e2, acc[1] + angle * angle, jnp.maximum(acc[2], jnp.sqrt(e2))), None
+
+    def finish(acc, final_state, num_steps):
+        del final_state
+        return dict(rms_position=jnp.sqrt(acc[0] / num_steps), rms_attitude=jnp.sqrt(acc[1] / num_steps),
+                    max_position=acc[2])
+
+    return Metric(init, update, finish)

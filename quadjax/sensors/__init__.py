@@ -121,7 +121,7 @@ def init(suite: SensorSuite, key: Array, truth, dtype=None) -> SensorsState:
     if not isinstance(suite, SensorSuite):
         raise TypeError(f"sensors must be a quadjax.sensors.SensorSuite; got {type(suite).__name__}")
     dtype = dtype or dtype_of(truth.position)
-    suite = _cast(suite, dtype)
+    suite = to_jax(suite, dtype)  # floats in dtype, integers (fix_type) kept
     key = jnp.asarray(noise.raw_key(key)).astype(jnp.uint32)
     if jnp.shape(key) != (2,):
         raise ValueError(f"sensors key must be a PRNG key (two uint32 words); got shape {jnp.shape(key)}")
@@ -135,19 +135,6 @@ def init(suite: SensorSuite, key: Array, truth, dtype=None) -> SensorsState:
     dt = jnp.asarray(1.0, dtype)  # any dt: only the samples' shapes and values at the start matter
     first, _ = step(s, truth, dt)
     return s.replace(last=jax.tree_util.tree_map(lambda x: jnp.asarray(x), _not_new(linalg.join_tree(first))))
-
-
-def _cast(suite: SensorSuite, dtype) -> SensorSuite:
-    """Float leaves in ``dtype`` (integers such as ``fix_type`` kept), copied from the host."""
-    def go(x):
-        x = jnp.asarray(x) if isinstance(x, jax.core.Tracer) else x
-        kind = jnp.result_type(x)
-        return jnp.asarray(x, dtype) if jnp.issubdtype(kind, jnp.floating) or isinstance(x, float) else jnp.asarray(x)
-    return jax.tree_util.tree_map(go, to_jax(suite, dtype) if not _traced(suite) else suite)
-
-
-def _traced(tree) -> bool:
-    return any(isinstance(x, jax.core.Tracer) for x in jax.tree_util.tree_leaves(tree))
 
 
 def _not_new(sensors: Sensors) -> Sensors:
