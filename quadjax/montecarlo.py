@@ -247,6 +247,20 @@ _FIELDS: dict[str, tuple[str, Any, float | None, bool]] = {
     "wind_vertical": ("m/s", 1, None, False),
     "gust_std": ("m/s", "shared", 0.0, False),
     "gust_time_constant": ("s", 1, 0.0, True),
+    "imu_noise": ("scale", 1, 0.0, False),
+    "gps_noise": ("scale", 1, 0.0, False),
+    "barometer_noise": ("scale", 1, 0.0, False),
+    "magnetometer_noise": ("scale", 1, 0.0, False),
+}
+
+#: The noise parameters each sensor-noise sweep field scales.
+_NOISE_FIELDS = {
+    "imu": ("imu_noise", ("gyro_noise_density", "gyro_random_walk", "gyro_turn_on_bias", "accel_noise_density",
+                          "accel_random_walk", "accel_turn_on_bias")),
+    "gps": ("gps_noise", ("xy_noise_density", "z_noise_density", "xy_random_walk", "z_random_walk",
+                          "vxy_noise_density", "vz_noise_density")),
+    "barometer": ("barometer_noise", ("noise_std", "drift_random_walk")),
+    "magnetometer": ("magnetometer_noise", ("noise_density", "random_walk")),
 }
 
 
@@ -268,6 +282,9 @@ class Sweep:
         x, default uniform over the circle); wind_vertical: mean vertical wind, m/s.
     gust_std: stationary standard deviation of the gust per axis, m/s;
     gust_time_constant: its correlation time, s.
+    imu_noise, gps_noise, barometer_noise, magnetometer_noise: scale factors of each sensor's
+        noise (white-noise densities, bias random walks, turn-on biases) about the suite given to
+        :func:`sample` (``sensors=``; ignored without one). Each world also gets its own noise seed.
 
     Distributions whose support is certainly unphysical (a Fixed or Uniform mass scale <= 0, a
     negative drag scale, rotor lag or gust std, a gust time constant <= 0) are rejected here;
@@ -289,6 +306,10 @@ class Sweep:
     wind_vertical: Any = 0.0
     gust_std: Any = 0.0
     gust_time_constant: Any = 2.0
+    imu_noise: Any = 1.0
+    gps_noise: Any = 1.0
+    barometer_noise: Any = 1.0
+    magnetometer_noise: Any = 1.0
 
     def __post_init__(self):
         for name, (_, axes, bound, strict) in _FIELDS.items():
@@ -344,9 +365,11 @@ class Sweep:
         return {name: repr(getattr(self, name)) for name in _FIELDS}
 
 
-def sample(key: Array, n: int, vehicle: Vehicle, start: State, sweep: Sweep) -> Worlds:
+def sample(key: Array, n: int, vehicle: Vehicle, start: State, sweep: Sweep, sensors: Any = None) -> Worlds:
     """``n`` worlds drawn from ``sweep`` around ``vehicle`` and the ``start`` state.
 
+    ``sensors`` (a :class:`quadjax.sensors.SensorSuite`): every world carries it, its noise scaled
+    by the sweep's ``*_noise`` fields, with its own noise key (``Worlds.sensor_key``).
     Pure; compiled once per (``n``, ``sweep``) (one compiled call instead of dozens of eager ops,
     which would cost seconds of per-op compilation).
     """
@@ -356,14 +379,21 @@ def sample(key: Array, n: int, vehicle: Vehicle, start: State, sweep: Sweep) -> 
         raise TypeError(f"sweep must be a quadjax.montecarlo.Sweep; got {type(sweep).__name__}")
     vehicle = to_jax(vehicle)
     start = to_jax(start)
+    if sensors is not None:
+        from quadjax.sensors import SensorSuite
+
+        if not isinstance(sensors, SensorSuite):
+            raise TypeError(f"sensors must be a quadjax.sensors.SensorSuite; got {type(sensors).__name__}")
+        sensors = to_jax(sensors, jnp.asarray(vehicle.mass).dtype)
     fn = _sample_cpu if jax.default_backend() == "cpu" else _sample_jit
-    return fn(key, int(n), vehicle, start, sweep)
+    return fn(key, int(n), vehicle, start, sweep, sensors)
 
 
-def _sample(key: Array, n: int, vehicle: Vehicle, start: State, sweep: Sweep) -> Worlds:
+def _sample(key: Array, n: int, vehicle: Vehicle, start: State, sweep: Sweep, sensors: Any = None) -> Worlds:
     nominal = jax.tree_util.tree_map(jnp.asarray, vehicle)
     dtype = jnp.asarray(nominal.mass).dtype
-    names = list(_FIELDS)
+    noise_names = [f for f, _ in _NOISE_FIELDS.values()]
+    names = [f for f in _FIELDS if f not in noise_names]  # the sensor-noise scales draw apart (below)
 
     # One uniform block for every field (3 columns each, in _FIELDS order, plus 4 for the second
     # tilt angle and the initial gust), each column mapped through its distribution's inverse
@@ -375,6 +405,9 @@ def _sample(key: Array, n: int, vehicle: Vehicle, start: State, sweep: Sweep) ->
         """(n,) for scalar fields, (n, 3) for three-axis fields."""
         axes = _FIELDS[name][1]
         d = getattr(sweep, name)
+        if name in noise_names:  # their own block: adding them left every other draw as it was
+            return d.transform(_uniform01(jax.random.fold_in(key, 3), (n, len(noise_names)), dtype)[
+                :, noise_names.index(name)])
         c = 3 * names.index(name)
         if isinstance(d, tuple):
             return jnp.stack([di.transform(u[:, c + i]) for i, di in enumerate(d)], axis=-1)
@@ -413,7 +446,18 @@ def _sample(key: Array, n: int, vehicle: Vehicle, start: State, sweep: Sweep) ->
         wind_keys = jax.random.split(jax.random.fold_in(key, 1), n)
         wind = Wind(mean=mean, gust_std=std, gust_time_constant=tc, gust=gust0, key=wind_keys,
                     count=jnp.zeros((n,), jnp.int32))
-    return Worlds(state=states, vehicle=vehicles, wind=wind)
+    suite = sensor_keys = None
+    if sensors is not None:
+        changes = {}
+        for part, (field, params) in _NOISE_FIELDS.items():
+            p = getattr(sensors, part)
+            if p is None:
+                continue
+            scale = draw(field)
+            changes[part] = jax.vmap(lambda sc: p.replace(**{k: getattr(p, k) * sc for k in params}))(scale)
+        suite = batch.broadcast(sensors, n).replace(**changes)
+        sensor_keys = jax.random.split(jax.random.fold_in(key, 2), n)
+    return Worlds(state=states, vehicle=vehicles, wind=wind, sensors=suite, sensor_key=sensor_keys)
 
 
 _sample_jit = jax.jit(_sample, static_argnums=(1, 4))

@@ -52,7 +52,7 @@ def test_imu_white_noise_matches_density_over_root_dt():
 def test_imu_at_rest_reads_plus_g_in_flu_and_minus_g_in_frd():
     out, _ = fly_sensors(sensors.SensorSuite(imu=QUIET_IMU), REST, 1, 3)
     np.testing.assert_allclose(out.imu.linear_acceleration[0, -1], [0.0, 0.0, 9.81], atol=1e-6)
-    np.testing.assert_allclose(out.imu.linear_acceleration_frd()[0, -1], [0.0, 0.0, -9.81], atol=1e-6)
+    np.testing.assert_allclose(out.imu.get_linear_acceleration_frd()[0, -1], [0.0, 0.0, -9.81], atol=1e-6)
     # tilted 90 degrees about body x (roll): gravity's reaction along body +y in FLU
     roll = qj.State.create([0.0, 0.0, 1.0], attitude=[np.sin(np.pi / 4), 0.0, 0.0, np.cos(np.pi / 4)])
     out, _ = fly_sensors(sensors.SensorSuite(imu=QUIET_IMU), roll, 1, 1)

@@ -11,7 +11,7 @@ At each sample (``dt_s = 1 / rate`` apart), per axis (``xy`` horizontal, ``z`` v
 (:func:`quadjax.geodesy.enu_to_geodetic`, WGS84). Pegasus' defects, fixed here and checked in
 ``tests/test_sensors.py``: its velocity noise is commented out; its bias decay ``- b / tau`` lacks
 the ``dt_s`` factor (inherited from PX4 SITL: the bias then decays by 1/tau per sample, whatever
-the rate); ``cog`` is computed and reported as 0 (here :meth:`GpsSample.course`); its
+the rate); ``cog`` is computed and reported as 0 (here :meth:`GpsSample.get_course`); its
 ``latitude_gt`` is in radians while ``latitude`` is in degrees (here both in degrees).
 """
 
@@ -87,12 +87,12 @@ class GpsSample:
     altitude_gt: Array
     new: Array
 
-    def velocity_ned(self) -> Array:
+    def get_velocity_ned(self) -> Array:
         """``(north, east, down)`` velocity, m/s."""
         v = self.velocity
         return jnp.stack([v[..., 1], v[..., 0], -v[..., 2]], -1)
 
-    def course(self) -> Array:
+    def get_course(self) -> Array:
         """Course over ground, degrees clockwise from north in [0, 360) (Pegasus reports 0)."""
         v = self.velocity
         return jnp.mod(jnp.rad2deg(jnp.arctan2(v[..., 0], v[..., 1])), 360.0)

@@ -23,8 +23,9 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
-from quadjax import linalg, noise
+from quadjax import linalg, noise, rotations
 from quadjax._pytree import pytree_dataclass
+from quadjax.state import ENU_TO_NED, FLU_TO_FRD
 
 Array = jax.Array
 
@@ -70,11 +71,16 @@ class ImuSample:
     attitude: Array
     new: Array
 
-    def angular_velocity_frd(self) -> Array:
+    def get_attitude_ned_frd(self) -> Array:
+        """Quaternion **[x, y, z, w]** of FRD w.r.t. NED (Pegasus' ``orientation``)."""
+        R = rotations.quat_xyzw_to_matrix(self.attitude)
+        return rotations.matrix_to_quat_xyzw(jnp.asarray(ENU_TO_NED, R.dtype) @ R @ jnp.asarray(FLU_TO_FRD, R.dtype))
+
+    def get_angular_velocity_frd(self) -> Array:
         w = self.angular_velocity
         return jnp.stack([w[..., 0], -w[..., 1], -w[..., 2]], -1)
 
-    def linear_acceleration_frd(self) -> Array:
+    def get_linear_acceleration_frd(self) -> Array:
         a = self.linear_acceleration
         return jnp.stack([a[..., 0], -a[..., 1], -a[..., 2]], -1)
 

@@ -61,7 +61,7 @@ class MagnetometerSample:
     magnetic_field: Array
     new: Array
 
-    def magnetic_field_frd(self) -> Array:
+    def get_magnetic_field_frd(self) -> Array:
         m = self.magnetic_field
         return jnp.stack([m[..., 0], -m[..., 1], -m[..., 2]], -1)
 
