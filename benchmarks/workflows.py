@@ -11,6 +11,10 @@ Cases, each timed warm (best of ``--repeats``, compile reported apart), results 
 * ``batch.rollout``: the same worlds without wind, default arguments and outputs (final state and
   ``Rollout`` with every world's ``Outcome``), copied to the host;
 * ``batch-wind``: ``batch.rollout`` on the windy worlds (the cost of wind and gusts on the loop);
+* ``sensors``: ``batch.rollout`` on the calm worlds carrying all four sensors (IMU, GPS,
+  barometer, magnetometer; the controller on the truth): the cost of the sensor stage;
+* ``ekf``: the same with the error-state EKF chained before the controller (it flies on the
+  estimate);
 * ``check``: first, the kernel against the XLA fused loop on 1,024 windy worlds (largest RMS
   difference);
 * ``hand-written``: a plain vmapped JAX hover loop written without quadjax (rigid body, PD
@@ -226,6 +230,20 @@ def main(argv=None) -> int:
         case("batch.rollout (no wind)", lambda: jax.device_get(batch.rollout(engine, model, backends, calm, steps)))
     if "batch-wind" in args.cases:
         case("batch.rollout (wind, gusts)", lambda: jax.device_get(batch.rollout(engine, model, backends, worlds, steps)))
+    if "sensors" in args.cases or "ekf" in args.cases:
+        from quadjax import backends as backends_mod
+        from quadjax import sensors as sensors_mod
+        from quadjax.estimators import ekf
+
+        suite = sensors_mod.SensorSuite.create()
+        sensed = batch.with_sensors(calm, suite, jax.random.PRNGKey(1))
+        if "sensors" in args.cases:
+            case("batch.rollout (4 sensors)",
+                 lambda: jax.device_get(batch.rollout(engine, model, backends, sensed, steps)))
+        if "ekf" in args.cases:
+            flier = (backends_mod.chain(ekf(suite), backends[0]),)
+            case("batch.rollout (4 sensors + EKF)",
+                 lambda: jax.device_get(batch.rollout(engine, model, flier, sensed, steps)))
     if "hand" in args.cases:
         case("hand-written vmapped hover", hand_written_hover(n, steps))
     if "crazyflow" in args.cases and not args.no_crazyflow and _CrazyflowSim is not None:
@@ -237,6 +255,8 @@ def main(argv=None) -> int:
     for a, b in (("mc.run (wind, gusts)", "hand-written vmapped hover"),
                  ("mc.run (wind, gusts)", "batch.rollout (no wind)"),
                  ("batch.rollout (wind, gusts)", "batch.rollout (no wind)"),
+                 ("batch.rollout (4 sensors)", "batch.rollout (no wind)"),
+                 ("batch.rollout (4 sensors + EKF)", "batch.rollout (no wind)"),
                  ("batch.rollout (no wind)", "crazyflow " + CRAZYFLOW),
                  ("mc.run (wind, gusts)", "crazyflow " + CRAZYFLOW)):
         if a in c and b in c:

@@ -349,3 +349,28 @@ def estimation_errors() -> Metric:
                     max_position=acc[2])
 
     return Metric(init, update, finish)
+
+
+@functools.lru_cache(maxsize=None)  # one Metric per configuration: compiled once
+def estimates() -> Metric:
+    """The estimator's estimate after every step as a per-step row (``(position, attitude)``, see
+    :func:`estimation_errors` for where it is read)."""
+
+    def update(acc, view):
+        est = _estimate_in(view.ctrl)
+        if est is None:
+            raise ValueError("estimates: no backend state has an 'estimate' (chain an estimator)")
+        return acc, (est.position, est.attitude)
+
+    return Metric(lambda view: (), update, lambda acc, final_state, num_steps: None, rows=True)
+
+
+@functools.lru_cache(maxsize=None)  # one Metric per configuration: compiled once
+def sensor_readings() -> Metric:
+    """The :class:`quadjax.sensors.Sensors` the backends got, every step, as a per-step row
+    (held samples included; their ``new`` flags say which were fresh)."""
+
+    def update(acc, view):
+        return acc, view.sensors
+
+    return Metric(lambda view: (), update, lambda acc, final_state, num_steps: None, rows=True)

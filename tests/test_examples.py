@@ -72,3 +72,19 @@ def test_notebook_cells_run(tmp_path, monkeypatch):
         if cell["cell_type"] == "code":
             exec(compile("".join(cell["source"]), "quickstart.ipynb", "exec"), scope)
     assert "result2" in scope and (tmp_path / "results" / "notebook_statistics.npz").is_file()
+
+
+def test_sensors_estimation_example(tmp_path):
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("sensors_estimation", PROJECT_DIR / "examples" / "sensors_estimation.py")
+    example = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(example)
+    summary = example.main(["--seeds", "8", "--no-gps-walk", "--out", str(tmp_path / "est.npz"),
+                            "--plot", str(tmp_path / "est.png")])
+    assert summary["diverged"] == 0 and summary["ratio"] < 1.5
+    assert summary["estimator_rms_position_m"] < 0.1
+    with np.load(tmp_path / "est.npz") as data:
+        assert data["estimated_position"].shape == data["true_position"].shape
+        assert data["gps_new"].sum() == data["gps_new"].size // 25 + 1  # 10 Hz fixes of 250 Hz steps
+    assert (tmp_path / "est.png").stat().st_size > 20_000
