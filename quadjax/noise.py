@@ -4,7 +4,8 @@ Every stochastic stage (the wind's gusts, each sensor's noise and bias) draws it
 from a world's PRNG key (two ``uint32`` words), a *stream* number (one per consumer, so they never
 share numbers) and the step counter. ``n_k`` is the Box–Muller transform of Threefry-2x32 (20
 rounds, Salmon et al. 2011; the block cipher behind ``jax.random``) of the key and the counter
-``(k, 64 * stream + block)``, written in elementwise ``uint32`` arithmetic. The same function
+``(k, 64 * stream + block)``, written in elementwise ``uint32`` arithmetic; the angle's sine and
+cosine are polynomials (:func:`unit_circle`). The same function
 therefore runs in the array loop, the fused loop and inside the Pallas kernel (where
 ``jax.random`` does not lower), and every path draws the same numbers; no key is split per step.
 
@@ -76,9 +77,32 @@ def normals(key, count: Array, dtype, n: int = 3, stream: int = 0) -> tuple[Arra
     for block in range((n + 1) // 2):
         a, b = threefry2x32(k[0], k[1], c, jnp.uint32(BLOCKS_PER_STREAM * stream + block))
         r = jnp.sqrt(-2.0 * jnp.log(uniform(a, dtype)))
-        angle = (2.0 * math.pi) * uniform(b, dtype)
-        out += [r * jnp.cos(angle), r * jnp.sin(angle)]
+        cos, sin = unit_circle(b, dtype)
+        out += [r * cos, r * sin]
     return tuple(out[:n])
+
+
+def unit_circle(bits: Array, dtype) -> tuple[Array, Array]:
+    """``(cos, sin)`` of the angle ``2 pi u``, ``u`` the uniform of ``bits`` (:func:`uniform`).
+
+    The top two bits pick the quadrant, the next 22 an angle ``phi`` in ``[-pi/4, pi/4)`` about its
+    middle, whose sine and cosine are Taylor polynomials (to ``phi^11`` / ``phi^12``: within
+    3e-11 of the exact values, below float32's resolution); the quadrant's rotation is exact. Cheaper
+    than ``jnp.cos`` and ``jnp.sin`` (each with its own range reduction) on every backend.
+    """
+    quadrant = (bits >> jnp.uint32(30)).astype(jnp.int32)
+    frac = ((bits >> jnp.uint32(8)) & jnp.uint32(0x3FFFFF)).astype(jnp.int32)
+    phi = ((frac.astype(dtype) + 0.5) * (2.0 ** -22) - 0.5) * (0.5 * math.pi)
+    x2 = phi * phi
+    s = phi * (1.0 + x2 * (-1.0 / 6 + x2 * (1.0 / 120 + x2 * (-1.0 / 5040 + x2 * (1.0 / 362880
+                                                                                  - x2 / 39916800)))))
+    c = 1.0 + x2 * (-0.5 + x2 * (1.0 / 24 + x2 * (-1.0 / 720 + x2 * (1.0 / 40320 + x2 * (-1.0 / 3628800
+                                                                                       + x2 / 479001600)))))
+    # angle = (quadrant + 1/2) pi/2 + phi: rotate (c, s) by the quadrant's middle
+    h = math.sqrt(0.5)
+    c0 = jnp.where((quadrant == 0) | (quadrant == 3), h, -h).astype(dtype)
+    s0 = jnp.where(quadrant < 2, h, -h).astype(dtype)
+    return c0 * c - s0 * s, s0 * c + c0 * s
 
 
 def gauss_markov(bias, random_walk, correlation_time, dt, n):

@@ -174,6 +174,11 @@ def init(engine: Engine, model: Any, backends: Sequence[Backend], state: State,
     if wind is not None:
         wind = _prepared_wind(wind, model.dt.dtype)
     physics = engine.init(model, state)
+    if isinstance(sensors, (sensors_mod.SensorSuite, sensors_mod.SensorsState)) and not isinstance(
+            model.dt, jax.core.Tracer):
+        suite = sensors if isinstance(sensors, sensors_mod.SensorSuite) else sensors.params
+        if not any(isinstance(x, jax.core.Tracer) for x in jax.tree_util.tree_leaves(suite)):
+            sensors_mod.check_rates(suite, float(model.dt))
     if isinstance(sensors, sensors_mod.SensorSuite):
         if key is None:
             raise ValueError("sensors=SensorSuite(...) needs key= (the PRNG key of the sensor noise)")

@@ -269,3 +269,23 @@ def test_sensor_suite_errors_name_the_field():
     model = engine.build(qj.IRIS)
     with pytest.raises(ValueError, match="needs key="):
         sim.init(engine, model, (qj.NonlinearController(),), REST, sensors=sensors.SensorSuite.create())
+
+
+def test_rates_must_divide_the_physics_rate_and_idle_sensors_cost_nothing():
+    engine = qj.RigidEngine(qj.Scene())
+    model = engine.build(qj.IRIS)
+    ctrl = qj.NonlinearController(model=qj.IRIS)
+    with pytest.raises(ValueError, match=r"gps.rate 100.0 Hz is not the physics rate 250 Hz divided"):
+        sim.init(engine, model, (ctrl,), REST, sensors=sensors.SensorSuite(gps=sensors.GpsParams(rate=100.0)),
+                 key=jax.random.PRNGKey(0))
+    # the schedule is one scalar for the batch: the 10 Hz GPS is a lax.cond, not a select per world
+    from quadjax import batch
+
+    suite = sensors.SensorSuite(gps=sensors.GpsParams())
+    worlds = batch.with_sensors(batch.Worlds(state=batch.broadcast(REST, 4)), suite, jax.random.PRNGKey(0))
+
+    def one(world):
+        m, s0 = batch.init_world(engine, model, (ctrl,), world)
+        return sim.rollout(engine, m, (ctrl,), s0, 5, fused=True)[1].outcome.rms_position_error
+
+    assert "cond[" in str(jax.make_jaxpr(jax.vmap(one))(worlds))

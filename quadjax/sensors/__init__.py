@@ -25,6 +25,7 @@ from typing import Any
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from quadjax import linalg, noise
 from quadjax._pytree import dtype_of, pytree_dataclass, to_jax
@@ -34,7 +35,7 @@ from quadjax.sensors import gps as _gps
 from quadjax.sensors import imu as _imu
 from quadjax.sensors import magnetometer as _mag
 from quadjax.sensors.barometer import BarometerParams, BarometerSample, BarometerState
-from quadjax.sensors.base import due, hold, same_form
+from quadjax.sensors.base import due, same_form, when
 from quadjax.sensors.gps import GpsParams, GpsSample, GpsState, Origin
 from quadjax.sensors.imu import ImuParams, ImuSample, ImuState
 from quadjax.sensors.magnetometer import MagnetometerParams, MagnetometerSample, MagnetometerState
@@ -144,44 +145,72 @@ def _not_new(sensors: Sensors) -> Sensors:
                    magnetometer=off(sensors.magnetometer))
 
 
+#: (name, sample class, unit normals per sample, noise stream) of each sensor, in sampling order
+_SENSORS = (("imu", ImuSample, 12, _imu.STREAM), ("gps", GpsSample, 9, _gps.STREAM),
+            ("barometer", BarometerSample, 2, _baro.STREAM), ("magnetometer", MagnetometerSample, 6, _mag.STREAM))
+
+
+def _measure(name: str, suite: SensorSuite, state: Any, truth, sample_dt: Array, n: tuple):
+    params = getattr(suite, name)
+    if name == "imu":
+        return _imu.measure(params, state, truth, suite.gravity, sample_dt, n)
+    if name == "gps":
+        return _gps.measure(params, suite.origin, state, truth, sample_dt, n)
+    if name == "barometer":
+        return _baro.measure(params, suite.origin, state, truth, sample_dt, n)
+    return _mag.measure(params, state, truth, sample_dt, n)
+
+
 def step(s: SensorsState, truth, dt: Array) -> tuple[Sensors, SensorsState]:
     """The sensor stage: ``(samples, new state)`` from the true :class:`quadjax.State` at the start
     of a physics step. A sensor samples when its rate is due (:mod:`quadjax.sensors.base`), else
-    its last sample is held with ``new`` False. Arrays or components, in the form of ``truth``."""
+    its last sample is held with ``new`` False. Arrays or components, in the form of ``truth``.
+
+    The schedule is the same in every world, so where the step counter is one scalar for the whole
+    batch (``vmap`` keeps it unbatched) a sensor that is not due costs nothing (``lax.cond``); in
+    the Pallas kernel, where every value is a block of worlds, both branches run and one is kept.
+    """
     p = s.params
     dtype = jnp.result_type(linalg.split(truth.position)[0])
-    form = (lambda tree: same_form(truth.position, tree))
+
+    def form(tree):
+        return same_form(truth.position, tree)
+
     out, new_state = {}, {}
-    if p.imu is not None:
-        new, sdt = due(s.count, p.imu.rate, dt)
-        n = noise.normals(s.key, s.count, dtype, n=12, stream=_imu.STREAM)
-        fields, st = _imu.measure(p.imu, s.imu, truth, p.gravity, sdt, n)
-        out["imu"] = _sample(ImuSample, fields, new, s.last.imu, form)
-        new_state["imu"] = hold(new, form(st), s.imu)
-    if p.gps is not None:
-        new, sdt = due(s.count, p.gps.rate, dt)
-        n = noise.normals(s.key, s.count, dtype, n=9, stream=_gps.STREAM)
-        fields, st = _gps.measure(p.gps, p.origin, s.gps, truth, sdt, n)
-        out["gps"] = _sample(GpsSample, fields, new, s.last.gps, form)
-        new_state["gps"] = hold(new, form(st), s.gps)
-    if p.barometer is not None:
-        new, sdt = due(s.count, p.barometer.rate, dt)
-        n = noise.normals(s.key, s.count, dtype, n=2, stream=_baro.STREAM)
-        fields, st = _baro.measure(p.barometer, p.origin, s.barometer, truth, sdt, n)
-        out["barometer"] = _sample(BarometerSample, fields, new, s.last.barometer, form)
-        new_state["barometer"] = hold(new, st, s.barometer)
-    if p.magnetometer is not None:
-        new, sdt = due(s.count, p.magnetometer.rate, dt)
-        n = noise.normals(s.key, s.count, dtype, n=6, stream=_mag.STREAM)
-        fields, st = _mag.measure(p.magnetometer, s.magnetometer, truth, sdt, n)
-        out["magnetometer"] = _sample(MagnetometerSample, fields, new, s.last.magnetometer, form)
-        new_state["magnetometer"] = hold(new, form(st), s.magnetometer)
+    for name, cls, count, stream in _SENSORS:
+        if getattr(p, name) is None:
+            continue
+        new, sample_dt = due(s.count, getattr(p, name).rate, dt)
+        state, last = getattr(s, name), getattr(s.last, name)
+
+        def fresh(name=name, cls=cls, count=count, stream=stream, state=state, sample_dt=sample_dt):
+            n = noise.normals(s.key, s.count, dtype, n=count, stream=stream)
+            fields, st = _measure(name, p, state, truth, sample_dt, n)
+            return form(cls(new=jnp.ones((), bool), **fields)), form(st)
+
+        if last is None:  # the first call (init): nothing to hold yet
+            sample, st = fresh()
+        else:
+            sample, st = when(new, fresh, lambda state=state, last=last: (last.replace(new=jnp.zeros((), bool)), state))
+        out[name] = sample.replace(new=new)
+        new_state[name] = st
     samples = Sensors(**out)
     return samples, s.replace(count=s.count + 1, last=samples, **new_state)
 
 
-def _sample(cls, fields: dict, new: Array, last: Any, form):
-    fresh = form(cls(new=new, **fields))
-    if last is None:  # the first call (init): nothing to hold yet
-        return fresh
-    return hold(new, fresh, last).replace(new=new)
+def check_rates(suite: SensorSuite, dt: float) -> None:
+    """Raise ``ValueError`` (naming the sensor) unless each sensor's rate divides the physics rate
+    (``1 / (rate dt)`` a whole number of steps: a 100 Hz sensor cannot sample every 2.5 steps)."""
+    for name, *_ in _SENSORS:
+        params = getattr(suite, name)
+        if params is None:
+            continue
+        rate = np.asarray(params.rate, float)
+        if not np.all(np.isfinite(rate) & (rate > 0)):
+            raise ValueError(f"sensors: {name}.rate must be a positive number of Hz; got {rate}")
+        steps = 1.0 / (rate * dt)
+        # (to 1e-4: a float32 dt of 1/250 s is 0.0039999998 s)
+        if np.any(np.abs(steps - np.round(steps)) > 1e-4 * np.maximum(steps, 1.0)) or np.any(steps < 1 - 1e-4):
+            raise ValueError(f"sensors: {name}.rate {rate} Hz is not the physics rate {1 / dt:g} Hz divided by a "
+                             f"whole number of steps (1 / (rate dt) = {steps}); e.g. {1 / dt:g}, {0.5 / dt:g}, "
+                             f"{0.1 / dt:g} Hz")

@@ -19,7 +19,7 @@ import jax
 import jax.numpy as jnp
 
 from quadjax import linalg
-from quadjax._pytree import pytree_dataclass
+from quadjax._pytree import pytree_dataclass, static_field
 
 Array = jax.Array
 
@@ -54,7 +54,7 @@ class BarometerParams:
     noise_std: Array = 1.0
     drift_rate: Array = 0.0
     drift_random_walk: Array = 0.0
-    rate: Array = 250.0
+    rate: float = static_field(default=250.0)
 
 
 @pytree_dataclass

@@ -38,3 +38,15 @@ def same_form(template, tree):
     """``tree``'s component tuples joined into arrays when ``template`` is an array (the form of
     the stage's input state), else kept as components."""
     return tree if isinstance(template, tuple) else linalg.join_tree(tree)
+
+
+def when(new: Array, fresh, stale):
+    """``fresh()`` where ``new``, else ``stale()`` (two thunks of one result structure).
+
+    A scalar ``new`` (the schedule of a whole batch under ``vmap``) is a ``lax.cond``: only the
+    taken branch runs (``vmap`` turns it into a select if ``new`` is batched after all). A block of
+    flags (inside a Pallas kernel) runs both and selects per world.
+    """
+    if jnp.ndim(new) == 0:
+        return jax.lax.cond(new, fresh, stale)
+    return hold(new, fresh(), stale())

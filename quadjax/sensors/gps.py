@@ -21,7 +21,7 @@ import jax
 import jax.numpy as jnp
 
 from quadjax import geodesy, linalg
-from quadjax._pytree import pytree_dataclass
+from quadjax._pytree import pytree_dataclass, static_field
 
 Array = jax.Array
 
@@ -55,7 +55,7 @@ class GpsParams:
     epv: Array = 1.0
     fix_type: Array = 3
     satellites_visible: Array = 10
-    rate: Array = 10.0
+    rate: float = static_field(default=10.0)
 
 
 @pytree_dataclass

@@ -24,7 +24,7 @@ import jax
 import jax.numpy as jnp
 
 from quadjax import linalg, noise, rotations
-from quadjax._pytree import pytree_dataclass
+from quadjax._pytree import pytree_dataclass, static_field
 from quadjax.state import ENU_TO_NED, FLU_TO_FRD
 
 Array = jax.Array
@@ -37,7 +37,7 @@ STREAM, TURN_ON_STREAM = 1, 2
 class ImuParams:
     """IMU parameters (Pegasus' / PX4 SITL's defaults). Noise densities in unit/sqrt(Hz), random
     walks in unit/s/sqrt(Hz), correlation times in s, turn-on biases (standard deviations) in
-    rad/s and m/s^2, ``rate`` in Hz."""
+    rad/s and m/s^2, ``rate`` in Hz (static: the sampling schedule is the same in every world)."""
 
     gyro_noise_density: Array = 3.3937e-4
     gyro_random_walk: Array = 3.8785e-5
@@ -47,7 +47,7 @@ class ImuParams:
     accel_random_walk: Array = 0.006
     accel_bias_correlation_time: Array = 300.0
     accel_turn_on_bias: Array = 0.196
-    rate: Array = 250.0
+    rate: float = static_field(default=250.0)
 
 
 @pytree_dataclass

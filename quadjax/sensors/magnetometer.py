@@ -22,7 +22,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from quadjax import geodesy, linalg, noise
-from quadjax._pytree import pytree_dataclass
+from quadjax._pytree import pytree_dataclass, static_field
 
 Array = jax.Array
 
@@ -44,7 +44,7 @@ class MagnetometerParams:
     noise_density: Array = 0.4e-3
     random_walk: Array = 6.4e-6
     bias_correlation_time: Array = 600.0
-    rate: Array = 250.0
+    rate: float = static_field(default=250.0)
 
 
 @pytree_dataclass
