@@ -250,3 +250,23 @@ def form_of(template):
     if isinstance(template, tuple):
         return lambda t: t
     return join
+
+
+def quat_from_rotation(R):
+    """The unit quaternion ``(x, y, z, w)``, ``w >= 0``, of a rotation matrix given by its rows
+    (Shepperd's method: the best-conditioned of four formulas, picked with ``where``)."""
+    m00, m11, m22 = R[0][0], R[1][1], R[2][2]
+    cands = (
+        ((R[2][1] - R[1][2], R[0][2] - R[2][0], R[1][0] - R[0][1], 1 + m00 + m11 + m22), 1 + m00 + m11 + m22),
+        ((1 + m00 - m11 - m22, R[0][1] + R[1][0], R[0][2] + R[2][0], R[2][1] - R[1][2]), 1 + m00 - m11 - m22),
+        ((R[0][1] + R[1][0], 1 - m00 + m11 - m22, R[1][2] + R[2][1], R[0][2] - R[2][0]), 1 - m00 + m11 - m22),
+        ((R[0][2] + R[2][0], R[1][2] + R[2][1], 1 - m00 - m11 + m22, R[1][0] - R[0][1]), 1 - m00 - m11 + m22),
+    )
+    best, pivot = cands[0]
+    for q, p in cands[1:]:
+        take = p > pivot
+        best = tuple(jnp.where(take, a, b) for a, b in zip(q, best))
+        pivot = jnp.where(take, p, pivot)
+    q = vnormalize(best)
+    sign = jnp.where(q[3] < 0, -1.0, 1.0).astype(jnp.result_type(q[3]))
+    return tuple(sign * x for x in q)

@@ -6,17 +6,17 @@ Nominal state: position ``p`` and velocity ``v`` (ENU), attitude ``q`` (FLU w.r.
 ``q_true = q * Exp(dtheta)`` (Sola, "Quaternion kinematics for the error-state Kalman filter",
 2017, sections 5-7, local-frame variant).
 
-Every physics step, with the latest IMU sample (specific force ``f_m``, rate ``w_m``):
+Every physics step, with this step's IMU sample (specific force ``f_m``, rate ``w_m``):
 
-* **predict**: ``f = f_m - b_a``, ``w = w_m - b_g``, ``a = R f + g``;
-  ``p += v dt + a dt^2 / 2``, ``v += a dt``, ``q = q * Exp(w dt)``;
+* **predict** from the last step's time to this one's: ``f = f_m - b_a``, ``w = w_m - b_g``,
+  ``a = R f + g``; ``p += v dt + a dt^2 / 2``, ``v += a dt``, ``q = q * Exp(w dt)``;
   ``P = F P F^T + Q`` with ``F = I + dt A`` (``A``: ``dp/dv = I``, ``dv/dtheta = -R [f]x``,
   ``dv/db_a = -R``, ``dtheta/dtheta = -[w]x``, ``dtheta/db_g = -I``) and ``Q`` from the IMU's noise
   densities and bias random walks (``sigma^2 dt`` per axis);
 * **update**, on each sensor's new samples, one scalar measurement at a time (``R`` diagonal):
   GPS position and velocity (local ENU, ``H`` picks ``dp`` / ``dv``), barometer height
   (``pressure_altitude - origin.altitude``; the ISA is the atmosphere, so no offset is estimated),
-  magnetometer field direction (``m = R^T B``, ``H = [m]x`` on ``dtheta``; its bias is left to the
+  magnetometer field (``m = R^T B``, ``H = [m]x`` on ``dtheta``; its bias is left to the
   measurement noise);
 * the accumulated correction is injected into the nominal state once per step
   (``q = q * Exp(dtheta)``) and the error reset (the reset Jacobian is taken as ``I``).
@@ -24,10 +24,12 @@ Every physics step, with the latest IMU sample (specific force ``f_m``, rate ``w
 The filter starts on the first step: position and velocity from the GPS, attitude from the
 accelerometer's gravity direction and the magnetometer's field (TRIAD), biases zero.
 
-Pure and jittable, on arrays (a 15x15 covariance): it runs in the array loop and, vmapped, in the
-fused loop, with gradients; the Pallas kernel does not take it (a backend on arrays). Its
-parameters (:class:`EkfParams`, in the backend state's ``params``) are differentiable: with the
-noise keys fixed, ``grad`` reaches the filter's noise parameters.
+Written on components (:mod:`quadjax.linalg`), as every stage of the loop: the covariance is its
+120 upper-triangle scalars, and ``F P F^T`` and the updates skip ``F``'s and ``H``'s structural
+zeros at trace time (about 1,000 multiply-adds for the prediction, 150-200 per scalar update), so
+the filter is elementwise arithmetic: it runs in the array loop, the fused loop and the Pallas
+kernel, with gradients. Its parameters (:class:`EkfParams`, in the backend state's ``params``)
+are differentiable: with the noise keys fixed, ``grad`` reaches the filter's noise parameters.
 """
 
 from __future__ import annotations
@@ -38,13 +40,17 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from quadjax import rotations
+from quadjax import linalg
 from quadjax._pytree import dtype_of, pytree_dataclass, to_jax
 from quadjax.backends import Backend
 from quadjax.constants import GRAVITY
+from quadjax.sensors.base import when
 from quadjax.state import State
 
 Array = jax.Array
+
+#: size of the error state: (dp, dv, dtheta, db_a, db_g)
+N = 15
 
 
 @pytree_dataclass
@@ -77,17 +83,18 @@ class EkfParams:
 
 @pytree_dataclass
 class EkfMemory:
-    """Nominal state, covariance, and whether the filter has started."""
+    """Nominal state, covariance (``covariance[i]`` holds row ``i`` from the diagonal on:
+    ``P[i, i:]``), whether the filter has started, and the bias-corrected rate and acceleration."""
 
-    position: Array
-    velocity: Array
-    attitude: Array
-    accel_bias: Array
-    gyro_bias: Array
-    covariance: Array
+    position: Any
+    velocity: Any
+    attitude: Any
+    accel_bias: Any
+    gyro_bias: Any
+    covariance: tuple
     started: Array
-    angular_velocity: Array
-    acceleration: Array
+    angular_velocity: Any
+    acceleration: Any
 
 
 @pytree_dataclass
@@ -102,130 +109,213 @@ class EkfState:
         """The estimated :class:`quadjax.State` (what the next stage flies on)."""
         return _estimate(self.memory)
 
+    @property
+    def covariance(self) -> Array:
+        """The full ``(15, 15)`` error covariance (arrays; for analysis)."""
+        return covariance_matrix(self.memory.covariance)
+
+
+def covariance_matrix(rows: tuple) -> Array:
+    """The symmetric ``(..., 15, 15)`` matrix of upper-triangle rows (arrays or components)."""
+    rows = [jnp.stack([jnp.asarray(x) for x in r], -1) if isinstance(r, tuple) else jnp.asarray(r) for r in rows]
+    full = [[None] * N for _ in range(N)]
+    for i in range(N):
+        for j in range(i, N):
+            full[i][j] = full[j][i] = rows[i][..., j - i]
+    return jnp.stack([jnp.stack(r, -1) for r in full], -2)
+
 
 def _estimate(m: EkfMemory) -> State:
-    R = rotations.quat_xyzw_to_matrix(m.attitude)
+    L = linalg
+    form = L.form_of(m.position)
+    q = L.split(m.attitude)
+    body = L.rotate_back(L.rotation(q), L.split(m.velocity))
     return State(position=m.position, attitude=m.attitude, linear_velocity=m.velocity,
-                 linear_body_velocity=R.T @ m.velocity, angular_velocity=m.angular_velocity,
+                 linear_body_velocity=form(body), angular_velocity=m.angular_velocity,
                  linear_acceleration=m.acceleration)
 
 
-def _exp(theta: Array) -> Array:
-    """The unit quaternion ``Exp(theta)`` ([x, y, z, w]; exact, finite gradient at 0)."""
-    n2 = jnp.sum(theta * theta)
+# ------------------------------------------------------------------ structured algebra
+def _mul(a, b):
+    """``a * b`` with a Python ``1.0`` as the static identity (no multiply traced)."""
+    if isinstance(a, float) and a == 1.0:
+        return b
+    return a * b
+
+
+def _total(terms):
+    terms = list(terms)
+    out = terms[0]
+    for t in terms[1:]:
+        out = out + t
+    return out
+
+
+def _get(P: tuple, i: int, j: int):
+    return P[i][j - i] if j >= i else P[j][i - j]
+
+
+def _propagate(P: tuple, F: list, q_diag: list) -> tuple:
+    """``F P F^T + diag(q)`` (upper triangle) for ``F`` given as rows ``{column: value}``."""
+    FP = [[_total(_mul(v, _get(P, k, j)) for k, v in F[i].items()) for j in range(N)] for i in range(N)]
+    out = []
+    for i in range(N):
+        row = []
+        for j in range(i, N):
+            x = _total(_mul(v, FP[i][k]) for k, v in F[j].items())
+            if i == j and q_diag[i] is not None:
+                x = x + q_diag[i]
+            row.append(x)
+        out.append(tuple(row))
+    return tuple(out)
+
+
+def _scalar_update(P: tuple, dx: list, h: dict, residual, variance):
+    """One scalar Kalman update (``H`` a row ``{column: value}``) of ``P`` and the accumulated
+    correction ``dx`` (``residual`` is against the nominal state, ``H dx`` is taken off)."""
+    Ph = [_total(_mul(v, _get(P, i, c)) for c, v in h.items()) for i in range(N)]
+    s = _total(_mul(v, Ph[c]) for c, v in h.items()) + variance
+    inv = 1.0 / s
+    innovation = residual - _total(_mul(v, dx[c]) for c, v in h.items())
+    k = [Ph[i] * inv for i in range(N)]
+    dx = [dx[i] + k[i] * innovation for i in range(N)]
+    P = tuple(tuple(_get(P, i, j) - k[i] * Ph[j] for j in range(i, N)) for i in range(N))
+    return P, dx
+
+
+def _times_exp(q, theta):
+    """``normalize(q * Exp(theta))`` (components; exact, finite gradient at ``theta = 0``)."""
+    n2 = linalg.vdot(theta, theta)
     nonzero = n2 > 0
     n = jnp.sqrt(jnp.where(nonzero, n2, 1.0))
     s = jnp.where(nonzero, jnp.sin(0.5 * n) / n, 0.5)
     c = jnp.where(nonzero, jnp.cos(0.5 * n), 1.0)
-    return jnp.concatenate([s * theta, c[None]])
+    q1 = linalg.quat_multiply(q, (s * theta[0], s * theta[1], s * theta[2], c))
+    inv = jax.lax.rsqrt(linalg.vdot(q1, q1))
+    return tuple(x * inv for x in q1)
 
 
-def _times_exp(q: Array, theta: Array) -> Array:
-    q1 = rotations.quat_multiply_xyzw(q, _exp(theta))
-    return q1 / jnp.sqrt(jnp.sum(q1 * q1))
+def triad(accel, mag, field):
+    """Attitude (x, y, z, w) of FLU w.r.t. ENU from a specific force (at rest: up in the body)
+    and a magnetometer reading, given the Earth's field ``field`` (ENU); components."""
+    L = linalg
+    t1 = L.vnormalize(L.split(accel))
+    t2 = L.vnormalize(L.vcross(t1, L.split(mag)))
+    t3 = L.vcross(t1, t2)
+    b = L.split(field)
+    zero = jnp.zeros_like(t1[0])
+    r1 = (zero, zero, zero + 1.0)
+    r2 = L.vnormalize((-b[1] + zero, b[0] + zero, zero))
+    r3 = L.vcross(r1, r2)
+    R = tuple(tuple(r1[i] * t1[j] + r2[i] * t2[j] + r3[i] * t3[j] for j in range(3)) for i in range(3))
+    return L.quat_from_rotation(R)
 
 
-def _unit(v: Array) -> Array:
-    return v / jnp.sqrt(jnp.maximum(jnp.sum(v * v), 1e-30))
+def _skew(v):
+    """Rows of ``[v]x`` as ``{column: value}`` (its zeros left out)."""
+    return ({1: -v[2], 2: v[1]}, {0: v[2], 2: -v[0]}, {0: -v[1], 1: v[0]})
 
 
-def triad(accel: Array, mag: Array, field: Array) -> Array:
-    """Attitude [x, y, z, w] of FLU w.r.t. ENU from a specific force (at rest: up in the body)
-    and a magnetometer reading, given the Earth's field ``field`` (ENU)."""
-    t1 = _unit(accel)
-    t2 = _unit(jnp.cross(t1, mag))
-    t3 = jnp.cross(t1, t2)
-    up = jnp.array([0.0, 0.0, 1.0], accel.dtype)
-    r1 = up
-    r2 = _unit(jnp.cross(up, field))
-    r3 = jnp.cross(r1, r2)
-    R = jnp.stack([r1, r2, r3], 1) @ jnp.stack([t1, t2, t3], 1).T
-    return rotations.matrix_to_quat_xyzw(R)
-
-
-def _scalar_update(P, dx, h, residual, variance, new):
-    """One scalar Kalman update of the accumulated correction ``dx`` (off where not ``new``)."""
-    Ph = P @ h
-    s = h @ Ph + variance
-    k = jnp.where(new, Ph / s, 0.0)
-    dx = dx + k * (residual - h @ dx)
-    P = P - jnp.outer(k, Ph)
-    return P, dx
-
-
+# ------------------------------------------------------------------------------- the step
 def _step(params: EkfParams, m: EkfMemory, sensors: Any, dt: Array) -> EkfMemory:
+    L = linalg
     imu, gps, baro, mag = sensors.imu, sensors.gps, sensors.barometer, sensors.magnetometer
-    dtype = m.position.dtype
-    eye3 = jnp.eye(3, dtype=dtype)
-    g = jnp.array([0.0, 0.0, -1.0], dtype) * params.gravity
+    p, v, q = L.split(m.position), L.split(m.velocity), L.split(m.attitude)
+    ba, bg = L.split(m.accel_bias), L.split(m.gyro_bias)
+    P = tuple(L.split(r) for r in m.covariance)
+    f_m, w_m = L.split(imu.linear_acceleration), L.split(imu.angular_velocity)
+    started = m.started
 
     # start: position and velocity from the GPS, attitude from gravity and the field
     if gps is not None and mag is not None:
-        q0 = triad(imu.linear_acceleration, mag.magnetic_field, params.field)
-        p0, v0 = gps.position, gps.velocity
-    else:
-        q0, p0, v0 = m.attitude, m.position, m.velocity
-    s = jnp.asarray(params.initial_std, dtype)
-    P0 = jnp.diag(jnp.repeat(s * s, 3))
-    started = m.started
-    pick = lambda a, b: jnp.where(started, a, b)  # noqa: E731
-    p, v, q = pick(m.position, p0), pick(m.velocity, v0), pick(m.attitude, q0)
-    P = pick(m.covariance, P0)
+        q0 = triad(f_m, mag.magnetic_field, params.field)
+        pick = lambda a, b: tuple(jnp.where(started, x, y) for x, y in zip(a, b))  # noqa: E731
+        p, v, q = pick(p, L.split(gps.position)), pick(v, L.split(gps.velocity)), pick(q, q0)
+    s0 = L.split(params.initial_std)
+    P = tuple(tuple(jnp.where(started, P[i][j - i], (s0[i // 3] * s0[i // 3]) if i == j else 0.0)
+                    for j in range(i, N)) for i in range(N))
     dt = jnp.where(started, dt, 0.0)  # the first step starts at the fix: nothing to predict
 
-    # predict from the last step's time to this one's with this step's IMU sample (its specific
-    # force is the acceleration over the last step, its rate the body rate now)
-    f = imu.linear_acceleration - m.accel_bias
-    w = imu.angular_velocity - m.gyro_bias
-    R = rotations.quat_xyzw_to_matrix(q)
-    a = R @ f + g
-    p = p + v * dt + 0.5 * a * dt * dt
-    v = v + a * dt
-    q = _times_exp(q, w * dt)
-    A = jnp.zeros((15, 15), dtype)
-    A = A.at[0:3, 3:6].set(eye3)
-    A = A.at[3:6, 6:9].set(-R @ rotations.hat(f))
-    A = A.at[3:6, 9:12].set(-R)
-    A = A.at[6:9, 6:9].set(-rotations.hat(w))
-    A = A.at[6:9, 12:15].set(-eye3)
-    F = jnp.eye(15, dtype=dtype) + dt * A
-    q_diag = jnp.concatenate([jnp.zeros(3, dtype), jnp.full(3, params.accel_noise**2),
-                              jnp.full(3, params.gyro_noise**2), jnp.full(3, params.accel_bias_walk**2),
-                              jnp.full(3, params.gyro_bias_walk**2)]) * dt
-    P = F @ P @ F.T + jnp.diag(q_diag)
+    # predict: this step's IMU sample (its specific force is the acceleration over the last
+    # step, its rate the body rate now) carries the state from the last step's time to this one's
+    g = (0.0, 0.0, -params.gravity)
+    f = L.vsub(f_m, ba)
+    w = L.vsub(w_m, bg)
+    R = L.rotation(q)
+    a = tuple(L.vdot(R[i], f) + g[i] for i in range(3))
+    p = tuple(p[i] + v[i] * dt + 0.5 * a[i] * dt * dt for i in range(3))
+    v = tuple(v[i] + a[i] * dt for i in range(3))
+    q = _times_exp(q, L.vscale(dt, w))
+    fx = (L.vcross(f, (1.0, 0.0, 0.0)), L.vcross(f, (0.0, 1.0, 0.0)), L.vcross(f, (0.0, 0.0, 1.0)))
+    M1 = [[-dt * L.vdot(R[r], fx[j]) for j in range(3)] for r in range(3)]  # dt * (-R [f]x)
+    skew_w = _skew(w)
+    F = []
+    for i in range(3):
+        F.append({i: 1.0, 3 + i: dt})
+    for r in range(3):
+        F.append({3 + r: 1.0, **{6 + j: M1[r][j] for j in range(3)}, **{9 + j: -dt * R[r][j] for j in range(3)}})
+    for r in range(3):
+        F.append({6 + r: 1.0, **{6 + j: -dt * x for j, x in skew_w[r].items()}, 12 + r: -dt})
+    for i in range(9, N):
+        F.append({i: 1.0})
+    qv = (params.accel_noise ** 2 * dt, params.gyro_noise ** 2 * dt, params.accel_bias_walk ** 2 * dt,
+          params.gyro_bias_walk ** 2 * dt)
+    P = _propagate(P, F, [None] * 3 + [qv[(i - 3) // 3] for i in range(3, N)])
 
-    # updates: one scalar measurement at a time, corrections accumulated in dx
-    dx = jnp.zeros(15, dtype)
-    basis = jnp.eye(15, dtype=dtype)
+    # updates, one scalar at a time; the correction accumulates in dx
+    dx = [jnp.zeros_like(p[0])] * N
     if gps is not None:
-        sp = jnp.asarray(params.gps_position_std, dtype)
-        sv = jnp.asarray(params.gps_velocity_std, dtype)
-        for i in range(3):
-            std = sp[0] if i < 2 else sp[1]
-            P, dx = _scalar_update(P, dx, basis[i], gps.position[i] - p[i], std * std, gps.new)
-        for i in range(3):
-            std = sv[0] if i < 2 else sv[1]
-            P, dx = _scalar_update(P, dx, basis[3 + i], gps.velocity[i] - v[i], std * std, gps.new)
+        sp, sv = L.split(params.gps_position_std), L.split(params.gps_velocity_std)
+
+        def fuse_gps(P=P, dx=dx):
+            gp, gv = L.split(gps.position), L.split(gps.velocity)
+            for i in range(3):
+                std = sp[0] if i < 2 else sp[1]
+                P, dx = _scalar_update(P, dx, {i: 1.0}, gp[i] - p[i], std * std)
+            for i in range(3):
+                std = sv[0] if i < 2 else sv[1]
+                P, dx = _scalar_update(P, dx, {3 + i: 1.0}, gv[i] - v[i], std * std)
+            return P, dx
+
+        P, dx = when(gps.new, fuse_gps, lambda P=P, dx=dx: (P, dx))
     if baro is not None:
-        height = baro.pressure_altitude - params.origin_altitude
-        P, dx = _scalar_update(P, dx, basis[2], height - p[2], params.baro_std**2, baro.new)
+        def fuse_baro(P=P, dx=dx):
+            height = baro.pressure_altitude - params.origin_altitude
+            return _scalar_update(P, dx, {2: 1.0}, height - p[2], params.baro_std ** 2)
+
+        P, dx = when(baro.new, fuse_baro, lambda P=P, dx=dx: (P, dx))
     if mag is not None:
-        R = rotations.quat_xyzw_to_matrix(q)
-        predicted = R.T @ params.field
-        H = rotations.hat(predicted)  # dm / dtheta
-        for i in range(3):
-            h = jnp.zeros(15, dtype).at[6:9].set(H[i])
-            P, dx = _scalar_update(P, dx, h, mag.magnetic_field[i] - predicted[i], params.mag_std**2, mag.new)
+        def fuse_mag(P=P, dx=dx):
+            predicted = L.rotate_back(L.rotation(q), L.split(params.field))
+            m_b = L.split(mag.magnetic_field)
+            for i, row in enumerate(_skew(predicted)):  # dm / dtheta = [m]x
+                P, dx = _scalar_update(P, dx, {6 + c: x for c, x in row.items()}, m_b[i] - predicted[i],
+                                       params.mag_std ** 2)
+            return P, dx
+
+        P, dx = when(mag.new, fuse_mag, lambda P=P, dx=dx: (P, dx))
 
     # inject the correction
-    p, v = p + dx[0:3], v + dx[3:6]
-    q = _times_exp(q, dx[6:9])
-    ba, bg = m.accel_bias + dx[9:12], m.gyro_bias + dx[12:15]
-    P = 0.5 * (P + P.T)
-    R = rotations.quat_xyzw_to_matrix(q)
+    p = L.vadd(p, dx[0:3])
+    v = L.vadd(v, dx[3:6])
+    q = _times_exp(q, tuple(dx[6:9]))
+    ba, bg = L.vadd(ba, dx[9:12]), L.vadd(bg, dx[12:15])
+    R = L.rotation(q)
+    f = L.vsub(f_m, ba)
+    acc = tuple(L.vdot(R[i], f) + g[i] for i in range(3))
     return EkfMemory(position=p, velocity=v, attitude=q, accel_bias=ba, gyro_bias=bg, covariance=P,
-                     started=jnp.ones((), bool), angular_velocity=imu.angular_velocity - bg,
-                     acceleration=R @ (imu.linear_acceleration - ba) + g)
+                     started=jnp.ones_like(started), angular_velocity=L.vsub(w_m, bg), acceleration=acc)
+
+
+def _in_form(template: EkfMemory, m: EkfMemory) -> EkfMemory:
+    """``m`` (components) in the form of ``template``: arrays where it holds arrays."""
+    if isinstance(template.position, tuple):
+        return m
+    join = linalg.join
+    return m.replace(position=join(m.position), velocity=join(m.velocity), attitude=join(m.attitude),
+                     accel_bias=join(m.accel_bias), gyro_bias=join(m.gyro_bias),
+                     covariance=tuple(join(r) for r in m.covariance),
+                     angular_velocity=join(m.angular_velocity), acceleration=join(m.acceleration))
 
 
 def ekf(suite: Any = None, name: str = "ekf", **params: Any) -> Backend:
@@ -255,9 +345,10 @@ def ekf(suite: Any = None, name: str = "ekf", **params: Any) -> Backend:
         dtype = dtype_of(vehicle.mass)
         p = to_jax(base, dtype)
         z3 = jnp.zeros(3, dtype)
+        rows = tuple(jnp.asarray(np.eye(N)[i, i:], dtype) for i in range(N))
         memory = EkfMemory(position=z3, velocity=z3, attitude=jnp.array([0.0, 0.0, 0.0, 1.0], dtype),
-                           accel_bias=z3, gyro_bias=z3, covariance=jnp.eye(15, dtype=dtype),
-                           started=jnp.zeros((), bool), angular_velocity=z3, acceleration=z3)
+                           accel_bias=z3, gyro_bias=z3, covariance=rows, started=jnp.zeros((), bool),
+                           angular_velocity=z3, acceleration=z3)
         return EkfState(params=p, memory=memory)
 
     def update(state, sensors, cs: EkfState, dt):
@@ -265,7 +356,7 @@ def ekf(suite: Any = None, name: str = "ekf", **params: Any) -> Backend:
         if getattr(sensors, "imu", None) is None:
             raise ValueError(f"the {name} stage needs an IMU: give the world a SensorSuite with imu "
                              "(sim.init(..., sensors=SensorSuite.create(), key=...))")
-        memory = _step(cs.params, cs.memory, sensors, jnp.asarray(dt, cs.memory.position.dtype))
+        memory = _in_form(cs.memory, _step(cs.params, cs.memory, sensors, dt))
         return _estimate(memory), cs.replace(memory=memory)
 
-    return Backend(init=init, update=update, name=name)
+    return Backend(init=init, update=update, name=name, components=True)
