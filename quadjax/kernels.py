@@ -13,7 +13,8 @@ they stay in cache).
 
 :func:`quadjax.batch.rollout` picks it with ``fused="auto"`` on a GPU from
 :data:`quadjax.batch.KERNEL_MIN_WORLDS` worlds per device. It covers what the fused loop covers
-with exactly one tabulated trajectory (the first backend's, a NonlinearController), backends
+with exactly one tabulated trajectory (a NonlinearController's: the first backend, alone or a stage
+of its chain, e.g. after the EKF), backends
 that take components, metrics without per-step rows and nothing recorded; wind and gusts
 included (their noise is counter-based elementwise arithmetic, :mod:`quadjax.wind`):
 :func:`supports` says why not. Values are those of the
@@ -307,11 +308,40 @@ def supports(engine: Any, model: Any, backends: Any, sim_state: Any, **options: 
     if arrays:
         return (f"backends {arrays} run on arrays only (Backend.components is False): inside the kernel every "
                 "value is a block of worlds")
-    tabulated = [cs for cs in sim_state.ctrl if sim._trajectory_of(cs) is not None]
-    if len(tabulated) != 1 or not isinstance(sim_state.ctrl[0], NonlinearControllerState):
-        return ("the kernel needs exactly one tabulated trajectory, that of the first backend, a "
-                "NonlinearController")
+    paths = _trajectory_paths(tuple(sim._trajectory_of(cs) for cs in sim_state.ctrl))
+    holder = _at(sim_state.ctrl, paths[0], stages=True) if len(paths) == 1 else None
+    if len(paths) != 1 or paths[0][0] != 0 or not isinstance(holder, NonlinearControllerState):
+        return ("the kernel needs exactly one tabulated trajectory, that of a NonlinearController in the "
+                "first backend (alone or a stage of its chain)")
     return None
+
+
+def _trajectory_paths(trajectories: tuple, prefix: tuple = ()) -> list:
+    """Where the tabulated trajectories sit in the nested tuple of backends' (and stages') ones."""
+    out = []
+    for i, t in enumerate(trajectories):
+        if isinstance(t, tuple):
+            out += _trajectory_paths(t, prefix + (i,))
+        elif t is not None:
+            out.append(prefix + (i,))
+    return out
+
+
+def _at(tree: tuple, path: tuple, stages: bool = False) -> Any:
+    """The entry of nested tuples at ``path`` (through ``StagesState.stages`` if ``stages``)."""
+    for i in path:
+        tree = tree.stages if stages and hasattr(tree, "stages") else tree
+        tree = tree[i]
+    return tree
+
+
+def _with_only(template: tuple, path: tuple, value: Any) -> tuple:
+    """``template``'s nesting with ``value`` at ``path`` and None everywhere else."""
+    def nothing(t):
+        return tuple(nothing(x) for x in t) if isinstance(t, tuple) else None
+
+    return tuple((value if len(path) == 1 else _with_only(t, path[1:], value)) if i == path[0] else nothing(t)
+                 for i, t in enumerate(template))
 
 
 def rollout_worlds(closed_loop: Any, engine: Any, model: Any, backends: tuple, worlds: Any, init_world: Any,
@@ -329,18 +359,21 @@ def rollout_worlds(closed_loop: Any, engine: Any, model: Any, backends: tuple, w
         if reason is not None:
             raise ValueError(f"fused='kernel', but the kernel does not cover this: {reason}")
         carry, lm, trajectories = closed_loop.start(m, s0, True)
-        traj = next(t for t in trajectories if t is not None)
+        traj = _at(trajectories, _trajectory_paths(trajectories)[0])
         return m, s0, carry, lm, table(traj, m.dt.dtype), jnp.asarray(traj.length, jnp.int32)
 
     first = jax.tree_util.tree_map(lambda x: x[0], worlds)
-    _, _, _, _, shared_rows, _ = prep(first)
+    _, s_first, _, _, shared_rows, _ = prep(first)
     models, s0, carry, lm, rows, length = jax.vmap(prep)(worlds)
     rows = shared_rows if worlds.trajectory is None else rows
-    slot = 0  # supports(): the first backend holds the only tabulated trajectory
+    from quadjax.sim import _trajectory_of
+
+    # supports(): one tabulated trajectory, in the first backend (or a stage of its chain)
+    template = tuple(_trajectory_of(cs) for cs in s_first.ctrl)
+    path = _trajectory_paths(template)[0]
 
     def body(c, model_c, trajectory):
-        trajectories = tuple(trajectory if k == slot else None for k in range(len(backends)))
-        return closed_loop.body(c, model_c, trajectories)[0]
+        return closed_loop.body(c, model_c, _with_only(template, path, trajectory))[0]
 
     run = functools.partial(loop, body, num_steps=num_steps, **tuning)
     if mesh is None:
@@ -350,8 +383,6 @@ def rollout_worlds(closed_loop: Any, engine: Any, model: Any, backends: tuple, w
         c = jax.shard_map(lambda a, b, r, d: run(a, b, r, d), mesh=mesh,
                           in_specs=(axis, axis, PartitionSpec() if worlds.trajectory is None else axis, axis),
                           out_specs=axis, check_vma=False)(lm, length, rows, carry)
-    from quadjax.sim import _trajectory_of
-
     return jax.vmap(lambda m, s, cc: closed_loop.finish(m, s, cc, tuple(_trajectory_of(cs) for cs in s.ctrl),
                                                  num_steps))(models, s0, c)
 

@@ -198,3 +198,37 @@ def test_kernel_flies_wind_and_gusts_and_monte_carlo_metrics():
     for k in ("hit_ground_step", "saturated_step", "diverged_step"):
         np.testing.assert_array_equal(getattr(ker[1].metrics["flags"], k), getattr(ref[1].metrics["flags"], k))
     assert float(np.std(np.asarray(ker[0].wind.gust))) > 0.1  # the gusts blew
+
+
+def test_kernel_flies_the_sensor_stage():
+    """The four sensors' counter-based noise, schedules and biases lower into the kernel: the same
+    samples and the same flight as the XLA fused loop (every value a block of worlds there, so the
+    sensors' ``lax.cond`` becomes a select)."""
+    from quadjax import sensors
+
+    engine, model, backends, worlds = _setup(True, worlds=8)
+    worlds = batch.with_sensors(worlds, sensors.SensorSuite.create(), jax.random.PRNGKey(2))
+    ref = batch.rollout(engine, model, backends, worlds, 60, fused=True, **KW)
+    ker = batch.rollout(engine, model, backends, worlds, 60, fused="kernel", block=8, **KW)
+    _compare(ref, ker, atol=1e-5)
+    for a, b in zip(jax.tree_util.tree_leaves(ref[0].sensors), jax.tree_util.tree_leaves(ker[0].sensors)):
+        np.testing.assert_allclose(np.asarray(b, float), np.asarray(a, float), rtol=1e-6, atol=1e-6)
+    np.testing.assert_array_equal(ker[0].sensors.count, 60)
+
+
+@pytest.mark.slow
+def test_kernel_flies_the_ekf_chain():
+    """chain(ekf, NonlinearController) in the kernel: the filter's estimates are the fused loop's."""
+    from quadjax import backends as backends_mod
+    from quadjax import sensors
+    from quadjax.estimators import ekf
+
+    engine, model, backends, worlds = _setup(True, worlds=8)
+    suite = sensors.SensorSuite.create()
+    flier = (backends_mod.chain(ekf(suite), backends[0]),)
+    worlds = batch.with_sensors(worlds.replace(gains=None), suite, jax.random.PRNGKey(2))
+    ref = batch.rollout(engine, model, flier, worlds, 20, fused=True, **KW)
+    ker = batch.rollout(engine, model, flier, worlds, 20, fused="kernel", block=8, **KW)
+    np.testing.assert_allclose(ker[0].ctrl[0].stages[0].memory.position, ref[0].ctrl[0].stages[0].memory.position,
+                               atol=1e-5)
+    np.testing.assert_allclose(ker[1].outcome.rms_position_error, ref[1].outcome.rms_position_error, atol=1e-5)
