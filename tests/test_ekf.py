@@ -25,12 +25,17 @@ def relay():
     return ctrl, qj.State.create(np.asarray(traj.p[0])), int(round(float(traj.t[-1] - traj.t[0]) / 0.004))
 
 
-def fly(suite, worlds, seed=0, **ekf_params):
-    ctrl, start, steps = relay()
+CTRL = relay()[0]
+#: one backend object for the whole module: batch.rollout compiles once per backend tuple (the
+#: suites differ only in the GPS parameters, which ride in the worlds)
+FLIER = backends.chain(ekf(SUITE), CTRL)
+
+
+def fly(suite, worlds, seed=0):
+    _, start, steps = relay()
     w = batch.with_sensors(batch.Worlds(state=batch.broadcast(start, worlds)), suite, jax.random.PRNGKey(seed))
-    _, truth = batch.rollout(ENGINE, MODEL, (ctrl,), w, steps, host=True)
-    flier = backends.chain(ekf(suite, **ekf_params), ctrl)
-    final, out = batch.rollout(ENGINE, MODEL, (flier,), w, steps, host=True,
+    _, truth = batch.rollout(ENGINE, MODEL, (CTRL,), w, steps, host=True)
+    final, out = batch.rollout(ENGINE, MODEL, (FLIER,), w, steps, host=True,
                                metrics=dict(estimation=metrics.estimation_errors()))
     return truth, out, final
 
@@ -125,8 +130,7 @@ def test_monte_carlo_draws_sensor_noise_and_seeds():
     assert 0.5 <= scale.min() and scale.max() <= 2.0 and scale.std() > 0.3
     assert np.all(np.asarray(worlds.sensors.gps.xy_random_walk) == 0.0)
     assert len({tuple(k) for k in np.asarray(worlds.sensor_key)}) == 64
-    flier = backends.chain(ekf(SUITE), ctrl)
-    result = mc.run(ENGINE, MODEL, (flier,), worlds, 250, progress=False)
+    result = mc.run(ENGINE, MODEL, (ctrl,), worlds, 250, progress=False)
     assert result.summary["worlds"] == 64 and result.summary["diverged"] == 0
 
 
