@@ -287,8 +287,13 @@ def make_problem(
     dt: float = DT,
     settle: float = 1.0,
     landing_height: float = Scene().landing_height,
+    sensors: Any = None,
 ) -> Problem:
     """Sample ``samples`` worlds per trajectory from ``sweep`` (explicit PRNG ``key``).
+
+    ``sensors`` (a :class:`quadjax.sensors.SensorSuite`): every world carries it, with its own
+    noise seed (and the sweep's sensor-noise scales), for tuning a controller that flies on an
+    estimator.
 
     Each world starts at rest at its trajectory's first point plus the sweep's offsets (the height
     is kept at or above ``landing_height``, so nobody starts inside the ground) and counts
@@ -306,7 +311,7 @@ def make_problem(
     parts, steps = [], []
     for i, t in enumerate(trajs):
         start = State.create(np.asarray(t.p[0]), dtype=dtype)
-        w = mc_sample(jax.random.fold_in(key, i), samples, vehicle, start, sweep)
+        w = mc_sample(jax.random.fold_in(key, i), samples, vehicle, start, sweep, sensors=sensors)
         pos = w.state.position
         pos = pos.at[:, 2].set(jnp.maximum(pos[:, 2], landing_height))
         parts.append(w.replace(state=w.state.replace(position=pos)))
@@ -425,17 +430,24 @@ class _ByValue:
         return isinstance(other, _ByValue) and self._key == other._key
 
 
-def _controller(vehicle: Vehicle, sampling: str) -> tuple:
-    # a nominal controller; its placeholder trajectory is replaced by each world's own
+def _controller(vehicle: Vehicle, sampling: str, sensors: Any = None) -> tuple:
+    # a nominal controller; its placeholder trajectory is replaced by each world's own; with
+    # sensors, it flies on the EKF's estimate
     placeholder = traj_mod.from_array(np.array([[0.0] * 15, [1.0] + [0.0] * 14]), source="placeholder")
-    return (NonlinearController(trajectory=placeholder, model=vehicle, sampling=sampling),)
+    controller = NonlinearController(trajectory=placeholder, model=vehicle, sampling=sampling)
+    if sensors is None:
+        return (controller,)
+    from quadjax.backends import chain
+    from quadjax.estimators import ekf
+
+    return (chain(ekf(sensors), controller),)
 
 
 @functools.lru_cache(maxsize=16)
 def _compiled(kind: str, engine: Any, vehicle: _ByValue, weights: LossWeights, checkpoint: bool | str,
-              sampling: str):
+              sampling: str, sensors: _ByValue | None = None):
     """Jitted ``f(log_gains or gains, problem, model)``, cached so repeated calls compile once."""
-    backends = _controller(vehicle.value, sampling)
+    backends = _controller(vehicle.value, sampling, None if sensors is None else sensors.value)
     if kind == "value_and_grad":
         return jax.jit(lambda lg, problem, model: _value_and_grad_impl(
             engine, model, backends, weights, checkpoint)(lg, problem))
@@ -576,6 +588,7 @@ def tune(
     validation_statistic: str = "mean",
     checkpoint: bool | str = "auto",
     progress: bool = True,
+    sensors: Any = None,
 ) -> TuneResult:
     """Tune the geometric controller's gains by gradient descent on :func:`make_loss`.
 
@@ -611,6 +624,9 @@ def tune(
         (``jax.checkpoint``) or ``"pinned"`` (:func:`quadjax.sim.rollout`; the module docstring
         and ``docs/gradients.md`` have the costs).
     progress: show a tqdm progress bar.
+    sensors: a :class:`quadjax.sensors.SensorSuite`: every world carries it (a noise seed each) and
+        the controller flies on the EKF's estimate (``chain(ekf(sensors), controller)``); the
+        gains are tuned for flight on the estimate.
     """
     t_start = time.perf_counter()
     if int(iterations) < 0:
@@ -627,14 +643,16 @@ def tune(
     dtype = dtype_of(vehicle.mass)
     gains0 = as_gains(gains, dtype)
     key = jax.random.PRNGKey(0) if key is None else key
-    problem = make_problem(trajectories, key, samples, sweep=sweep, vehicle=vehicle, dt=dt, settle=settle)
+    problem = make_problem(trajectories, key, samples, sweep=sweep, vehicle=vehicle, dt=dt, settle=settle,
+                           sensors=sensors)
     if validation is not None and not isinstance(validation, Problem):
         validation = make_problem(trajectories, jax.random.fold_in(key, 2**30), validation, sweep=sweep,
-                                  vehicle=vehicle, dt=dt, settle=settle)
+                                  vehicle=vehicle, dt=dt, settle=settle, sensors=sensors)
     engine, model = _setup(engine, scene, vehicle, dt)
+    suite = None if sensors is None else _ByValue(sensors)
     compiled = _compiled("value_and_grad", engine, _ByValue(vehicle), weights, _checkpoint(engine, checkpoint),
-                         sampling)
-    forward = _compiled("metrics", engine, _ByValue(vehicle), LossWeights(), False, sampling)
+                         sampling, suite)
+    forward = _compiled("metrics", engine, _ByValue(vehicle), LossWeights(), False, sampling, suite)
 
     percentile = _percentile(validation_statistic)
 

@@ -8,6 +8,7 @@ examples/tune_gains.py (and the slow test at the end).
 from __future__ import annotations
 
 import json
+from pathlib import Path
 
 import jax
 import jax.numpy as jnp
@@ -382,3 +383,16 @@ def test_example_script(tmp_path):
                                  "back_and_forth_fast"}
     qj.Gains.create(**json.loads((tmp_path / "tuned_gains.json").read_text())["gains"])
     assert (tmp_path / "tune_gains.png").stat().st_size > 10_000
+
+
+@pytest.mark.slow
+def test_tune_on_the_ekf_estimate_with_sensor_noise():
+    """tune(sensors=suite): every world carries the sensors (its own noise seed) and the controller
+    flies on the EKF's estimate; the gradient through sensors, filter and flight lowers the loss."""
+    from quadjax import sensors
+
+    relay = Path(__file__).resolve().parents[1] / "trajectories" / "relay_90deg.csv"
+    r = qt.tune([relay], samples=2, iterations=2, sensors=sensors.SensorSuite.create(), progress=False,
+                  settle=0.0)
+    assert all(np.isfinite(r.loss_history)) and r.loss_history[-1] < r.loss_history[0]
+    assert all(i["grad_norm"] > 0 and i["diverged"] == 0 for i in r.info)
