@@ -61,6 +61,7 @@ def test_relay_on_the_ekf_over_100_noise_seeds():
     assert np.mean(out.metrics["estimation"]["rms_position"]) < bias
 
 
+@pytest.mark.slow
 def test_ekf_at_rest_estimates_the_gyro_bias():
     imu = sensors.ImuParams(gyro_turn_on_bias=0.02, accel_turn_on_bias=0.0)
     suite = SUITE.replace(imu=imu)
@@ -75,6 +76,7 @@ def test_ekf_at_rest_estimates_the_gyro_bias():
     assert np.mean(err) < 0.25 * np.mean(np.abs(true_bias)), (err.mean(), np.abs(true_bias).mean())
 
 
+@pytest.mark.slow
 def test_fused_and_array_loops_agree_with_sensors_and_ekf():
     """The same stages on arrays and on components: float64 agrees to rounding (float32 agrees
     to ~5e-5 m after 300 steps: the filter's matrix products round in another order)."""
@@ -90,36 +92,47 @@ def test_fused_and_array_loops_agree_with_sensors_and_ekf():
     np.testing.assert_allclose(a, b, atol=1e-11)
 
 
+@pytest.mark.slow
 def test_gradients_reach_gains_and_ekf_noise_parameters():
-    """float64, noise keys fixed: d loss / d (Kp, EKF GPS std) against central differences."""
+    """float64, noise keys fixed: d loss / d (Kp, EKF GPS std) through sensors, filter, controller
+    and flight, against central differences (slow: the backward pass compiles in ~40 s)."""
     with jax.enable_x64(True):
         model = ENGINE.build(qj.astype(qj.IRIS, jnp.float64))
         ctrl, start, _ = relay()
         start = qj.astype(start, jnp.float64)
         suite = sensors.SensorSuite.create()
+        flier = backends.chain(ekf(suite), ctrl)
 
-        def loss(kp, gps_std):
-            est = ekf(suite)
-            flier = backends.chain(est, ctrl)
+        def loss(x):
             s0 = sim.init(ENGINE, model, (flier,), start, sensors=suite, key=jax.random.PRNGKey(0))
-            cs = backends.with_params(s0.ctrl[0], gains=backends.get_param(s0.ctrl[0], "gains").replace(
-                Kp=jnp.full(3, kp)), gps_position_std=jnp.stack([gps_std, 1.0]))
-            s0 = s0.replace(ctrl=(cs,))
-            _, r = sim.rollout(ENGINE, model, (flier,), s0, 150, record_states=False, record_statistics=False)
+            gains = backends.get_param(s0.ctrl[0], "gains").replace(Kp=jnp.full(3, x[0]))
+            cs = backends.with_params(s0.ctrl[0], gains=gains, gps_position_std=jnp.stack([x[1], 1.0]))
+            _, r = sim.rollout(ENGINE, model, (flier,), s0.replace(ctrl=(cs,)), 150, record_states=False,
+                               record_statistics=False)
             return r.outcome.rms_position_error
 
-        x = (jnp.float64(10.0), jnp.float64(0.5))
-        g = jax.jit(jax.grad(loss, argnums=(0, 1)))(*x)
-        f = jax.jit(loss)
+        value_and_grad = jax.jit(jax.value_and_grad(loss))  # one compile: FD reads its values
+        x = jnp.array([10.0, 0.5])
+        _, g = value_and_grad(x)
+        assert g.dtype == jnp.float64
         for i, h in ((0, 1e-4), (1, 1e-5)):
-            up = list(x)
-            dn = list(x)
-            up[i] = up[i] + h
-            dn[i] = dn[i] - h
-            fd = (f(*up) - f(*dn)) / (2 * h)
+            e = jnp.zeros(2).at[i].set(h)
+            fd = (value_and_grad(x + e)[0] - value_and_grad(x - e)[0]) / (2 * h)
             assert float(g[i]) != 0.0
             np.testing.assert_allclose(float(g[i]), float(fd), rtol=1e-4)
-        assert all(x.dtype == jnp.float64 for x in jax.tree_util.tree_leaves(g))
+
+
+def test_sensor_noise_is_reparametrised():
+    """With the key fixed, a sample is linear in its noise density: grad = the unit normal drawn."""
+    def gyro_x(density):
+        imu = sensors.ImuParams(gyro_noise_density=density, gyro_random_walk=0.0, gyro_turn_on_bias=0.0)
+        s0 = sensors.init(sensors.SensorSuite(imu=imu), jax.random.PRNGKey(4), qj.State.create([0.0, 0.0, 1.0]))
+        out, _ = sensors.step(s0, qj.State.create([0.0, 0.0, 1.0]), jnp.float32(0.004))
+        return out.imu.angular_velocity[0]
+
+    value, grad = jax.value_and_grad(gyro_x)(jnp.float32(3e-4))
+    np.testing.assert_allclose(float(grad), float(value) / 3e-4, rtol=1e-5)
+    assert abs(float(grad)) > 0.1
 
 
 def test_monte_carlo_draws_sensor_noise_and_seeds():

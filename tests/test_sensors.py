@@ -4,6 +4,8 @@ Each of Pegasus' known sensor defects has a test that fails on Pegasus' formula 
 test). Statistics are over many worlds and samples, with bounds that catch a wrong factor.
 """
 
+import functools
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -18,11 +20,8 @@ QUIET_IMU = sensors.ImuParams(gyro_noise_density=0.0, gyro_random_walk=0.0, gyro
                               accel_noise_density=0.0, accel_random_walk=0.0, accel_turn_on_bias=0.0)
 
 
-def fly_sensors(suite, truth, worlds, steps, seed=0, dt=DT):
-    """The sensor stage alone over ``steps`` steps of a fixed true state, for ``worlds`` keys:
-    the per-step samples and sensor states, each with axes (worlds, steps, ...)."""
-    keys = jax.random.split(jax.random.PRNGKey(seed), worlds)
-
+@functools.partial(jax.jit, static_argnums=(3, 4))
+def _fly(suite, truth, keys, steps, dt):
     def one(key):
         s0 = sensors.init(suite, key, truth)
 
@@ -32,7 +31,15 @@ def fly_sensors(suite, truth, worlds, steps, seed=0, dt=DT):
 
         return jax.lax.scan(body, s0, None, length=steps)[1]
 
-    return jax.jit(jax.vmap(one))(keys)
+    return jax.vmap(one)(keys)
+
+
+def fly_sensors(suite, truth, worlds, steps, seed=0, dt=DT):
+    """The sensor stage alone over ``steps`` steps of a fixed true state, for ``worlds`` keys:
+    the per-step samples and sensor states, each with axes (worlds, steps, ...) (compiled once
+    per suite structure and size: parameter values are arguments)."""
+    keys = jax.random.split(jax.random.PRNGKey(seed), worlds)
+    return _fly(suite, truth, keys, steps, dt)
 
 
 REST = qj.State.create([0.0, 0.0, 0.07])
