@@ -483,6 +483,11 @@ def world_parameters(worlds: Worlds) -> dict[str, np.ndarray]:
     if worlds.wind is not None:
         out.update(wind_mean=np.asarray(worlds.wind.mean), gust_std=np.asarray(worlds.wind.gust_std),
                    gust_time_constant=np.asarray(worlds.wind.gust_time_constant))
+    if worlds.sensors is not None:  # the noise parameters the sweep's *_noise fields scale
+        for part, (_, names) in _NOISE_FIELDS.items():
+            params = getattr(worlds.sensors, part)
+            if params is not None:
+                out.update({f"{part}_{k}": np.asarray(getattr(params, k)) for k in names})
     return out
 
 
@@ -513,6 +518,10 @@ def invalid_worlds(worlds: Worlds, landing_height: float | None = None) -> dict[
         with np.errstate(invalid="ignore"):
             reasons["gust_std"] = ~np.all(p["gust_std"] >= 0, axis=1)
             reasons["gust_time_constant"] = ~(p["gust_time_constant"] > 0)
+    noise = [k for k in p if any(k.startswith(part + "_") for part in _NOISE_FIELDS)]
+    if noise:
+        with np.errstate(invalid="ignore"):
+            reasons["sensor_noise"] = ~np.all(np.stack([p[k].reshape(n) >= 0 for k in noise]), axis=0)
     if landing_height is not None:
         reasons["underground"] = ~(p["position"][:, 2] >= landing_height - 1e-3)
     return reasons

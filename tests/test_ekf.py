@@ -145,6 +145,13 @@ def test_monte_carlo_draws_sensor_noise_and_seeds():
     assert len({tuple(k) for k in np.asarray(worlds.sensor_key)}) == 64
     result = mc.run(ENGINE, MODEL, (ctrl,), worlds, 250, progress=False)
     assert result.summary["worlds"] == 64 and result.summary["diverged"] == 0
+    params = mc.world_parameters(worlds)
+    np.testing.assert_allclose(params["imu_gyro_noise_density"] / 3.3937e-4, scale, rtol=1e-6)
+    # a negative noise scale (an unbounded Normal) is flagged, not flown as if it were noise
+    odd = mc.sample(jax.random.PRNGKey(1), 64, qj.IRIS, start, mc.Sweep(gps_noise=mc.Normal(0.0, 1.0)), sensors=SUITE)
+    flags = mc.invalid_worlds(odd)["sensor_noise"]
+    np.testing.assert_array_equal(flags, np.asarray(odd.sensors.gps.xy_random_walk) < 0)
+    assert 10 < flags.sum() < 54
 
 
 def test_pegasus_adapter_calls_update_sensor_with_pegasus_keys_on_new_samples():
