@@ -105,9 +105,21 @@ def with_sensors(worlds: Worlds, suite: Any, key: Array) -> Worlds:
     if not isinstance(suite, SensorSuite):
         raise TypeError(f"suite must be a quadjax.sensors.SensorSuite; got {type(suite).__name__}")
     n = worlds.size
-    leaves = jax.tree_util.tree_leaves(suite)
-    if not all(jnp.ndim(x) and jnp.shape(x)[0] == n for x in leaves):
+    # every parameter of one world's suite is a scalar except the magnetometer's field (3,) and
+    # gradient (3, 3); a batched suite has one more leading axis of n on each
+    def single_ndim(path):
+        names = [getattr(k, "name", "") for k in path]
+        return {"field": 1, "gradient": 2}.get(names[-1], 0) if "magnetometer" in names else 0
+
+    flat = jax.tree_util.tree_flatten_with_path(suite)[0]
+    batched = [jnp.ndim(x) == single_ndim(path) + 1 and jnp.shape(x)[0] == n for path, x in flat]
+    single = [jnp.ndim(x) == single_ndim(path) for path, x in flat]
+    if all(single):
         suite = broadcast(suite, n)
+    elif not all(batched):
+        raise ValueError(f"with_sensors: the suite is neither one world's nor batched over {n} worlds (some parameters have a leading axis of "
+                         f"{n}, others not); give one suite for all worlds, or batch every parameter "
+                         "(batch.broadcast(suite, n) then replace the ones that vary)")
     keys = jax.random.split(key, n)
     if jax.dtypes.issubdtype(keys.dtype, jax.dtypes.prng_key):
         keys = jax.random.key_data(keys)
@@ -283,6 +295,10 @@ def rollout(
     """
     backends = tuple(backends)
     n = worlds.size
+    if worlds.sensors is not None and not isinstance(model.dt, jax.core.Tracer):
+        from quadjax.sensors import check_rates
+
+        check_rates(worlds.sensors, float(np.asarray(model.dt)))  # static rates: one check for all worlds
     fused = rollout_kwargs.pop("fused", "auto")
     rollout_kwargs.setdefault("record_states", False)  # a batch records nothing unless asked
     rollout_kwargs.setdefault("record_statistics", False)

@@ -16,8 +16,9 @@ callbacks written as pure functions of an explicit ``memory`` (what the Pegasus 
 
     backend = quadjax.pegasus.from_pegasus(init, update, update_sensor)
 
-``update_sensor`` is called once per sensor and step, and its result kept only where the sample
-is new (Pegasus calls it only for new samples); the branch on ``sensor_type`` is a Python ``if``:
+``update_sensor`` runs for new samples only (a ``lax.cond`` on the batch's schedule, as Pegasus
+calls it only for new samples; inside the Pallas kernel both branches run and one is kept); the
+branch on ``sensor_type`` is a Python ``if``:
 it is resolved when the step is traced, so the backend stays jittable and vmappable.
 :func:`sensor_data` gives Pegasus' dictionaries (keys, units and frames: FRD / NED, hPa, degrees)
 from a :class:`quadjax.sensors.Sensors`.
@@ -32,7 +33,7 @@ import jax.numpy as jnp
 
 from quadjax.backends import Backend
 from quadjax.sensors import Sensors
-from quadjax.sensors.base import hold
+from quadjax.sensors.base import when
 
 Array = jax.Array
 
@@ -92,11 +93,14 @@ def from_pegasus(init: Callable[[Any], Any], update: Callable[[Any, Any, Array],
     def _update(state, sensors, memory, dt):
         if update_sensor is not None and isinstance(sensors, Sensors):
             for sensor_type, (new, data) in sensor_data(sensors).items():
-                updated = update_sensor(memory, sensor_type, data)
-                if jax.tree_util.tree_structure(updated) != jax.tree_util.tree_structure(memory):
-                    raise TypeError(f"{name}: update_sensor(memory, {sensor_type!r}, data) must return the memory "
-                                    "with the same structure it was given")
-                memory = hold(jnp.asarray(new), updated, memory)
+                def fresh(memory=memory, sensor_type=sensor_type, data=data):
+                    updated = update_sensor(memory, sensor_type, data)
+                    if jax.tree_util.tree_structure(updated) != jax.tree_util.tree_structure(memory):
+                        raise TypeError(f"{name}: update_sensor(memory, {sensor_type!r}, data) must return the "
+                                        "memory with the same structure it was given")
+                    return jax.tree_util.tree_map(lambda u, m: jnp.asarray(u, jnp.result_type(m)), updated, memory)
+
+                memory = when(jnp.asarray(new), fresh, lambda memory=memory: memory)
         return update(memory, state, dt)
 
     return Backend(init=init, update=_update, name=name, results_file=results_file)

@@ -182,7 +182,7 @@ def init(engine: Engine, model: Any, backends: Sequence[Backend], state: State,
     if isinstance(sensors, sensors_mod.SensorSuite):
         if key is None:
             raise ValueError("sensors=SensorSuite(...) needs key= (the PRNG key of the sensor noise)")
-        sensors = sensors_mod.init(sensors, key, engine.read_state(model, physics), model.dt.dtype)
+        sensors = sensors_mod.init(sensors, key, engine.read_state(model, physics), model.dt.dtype, dt=model.dt)
     elif sensors is not None and not isinstance(sensors, sensors_mod.SensorsState):
         raise TypeError(f"sensors must be a quadjax.sensors.SensorSuite or SensorsState; got {type(sensors).__name__}")
     elif key is not None:

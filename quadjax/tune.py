@@ -643,6 +643,10 @@ def tune(
     dtype = dtype_of(vehicle.mass)
     gains0 = as_gains(gains, dtype)
     key = jax.random.PRNGKey(0) if key is None else key
+    if sensors is not None:
+        from quadjax.sensors import check_rates
+
+        check_rates(sensors, dt)
     problem = make_problem(trajectories, key, samples, sweep=sweep, vehicle=vehicle, dt=dt, settle=settle,
                            sensors=sensors)
     if validation is not None and not isinstance(validation, Problem):

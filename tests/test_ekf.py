@@ -179,9 +179,10 @@ def test_pegasus_adapter_calls_update_sensor_with_pegasus_keys_on_new_samples():
     def update(memory, state, dt):
         return jnp.zeros(4), memory
 
-    quiet = sensors.SensorSuite.create(imu=sensors.ImuParams(gyro_noise_density=0.0, gyro_random_walk=0.0,
-                                                              gyro_turn_on_bias=0.0, accel_noise_density=0.0,
-                                                              accel_random_walk=0.0, accel_turn_on_bias=0.0))
+    quiet = sensors.SensorSuite.create(
+        imu=sensors.ImuParams(gyro_noise_density=0.0, gyro_random_walk=0.0, gyro_turn_on_bias=0.0,
+                              accel_noise_density=0.0, accel_random_walk=0.0, accel_turn_on_bias=0.0),
+        magnetometer=sensors.magnetometer.from_wmm(noise_density=0.0, random_walk=0.0))
     b = pegasus.from_pegasus(init, update, update_sensor)
     s0 = sim.init(ENGINE, MODEL, (b,), qj.State.create([0.0, 0.0, 0.07]), sensors=quiet, key=jax.random.PRNGKey(0))
     final, _ = jax.jit(lambda s: sim.rollout(ENGINE, MODEL, (b,), s, 100))(s0)
@@ -189,11 +190,15 @@ def test_pegasus_adapter_calls_update_sensor_with_pegasus_keys_on_new_samples():
     np.testing.assert_array_equal(m["counts"], [100, 4, 100, 100])  # GPS at 10 Hz of 250 Hz
     np.testing.assert_allclose(m["accel"], [0.0, 0.0, -9.81], atol=1e-5)  # FRD at rest
     # level, facing east: in NED a yaw of +90 degrees
-    np.testing.assert_allclose(np.abs(m["orientation"]), [0.0, 0.0, np.sqrt(0.5), np.sqrt(0.5)], atol=1e-6)
-    assert 1000.0 < float(m["hpa"]) < 1013.25  # hPa, 90 m up
+    q = np.asarray(m["orientation"]) * np.sign(m["orientation"][3])
+    np.testing.assert_allclose(q, [0.0, 0.0, np.sqrt(0.5), np.sqrt(0.5)], atol=1e-6)
+    from quadjax.sensors import barometer
+
+    expected_hpa = float(barometer.isa_pressure(90.07)) / 100  # the origin's 90 m + standing height
+    assert abs(float(m["hpa"]) - expected_hpa) < 0.06  # hPa; noise 1 Pa
     assert abs(float(m["lat"]) - 38.736832) < 1e-4
     field = np.asarray(quiet.magnetometer.field)  # ENU; FRD of a level vehicle facing east
-    np.testing.assert_allclose(m["mag"], [field[0], -field[1], -field[2]], atol=0.02)
+    np.testing.assert_allclose(m["mag"], [field[0], -field[1], -field[2]], atol=2e-5)
 
 
 def test_estimation_errors_needs_an_estimator():
@@ -205,3 +210,130 @@ def test_estimation_errors_needs_an_estimator():
         flier = backends.chain(ekf(SUITE), ctrl)
         s0 = sim.init(ENGINE, MODEL, (flier,), start)
         sim.rollout(ENGINE, MODEL, (flier,), s0, 10)
+
+
+def test_quaternion_from_rotation_and_triad():
+    from quadjax import linalg, rotations
+    from quadjax.estimators.ekf import triad
+
+    rng = np.random.default_rng(0)
+    qs = rng.normal(size=(400, 4))
+    qs /= np.linalg.norm(qs, axis=1, keepdims=True)
+    # rotations near each of Shepperd's four branches (w, x, y, z largest) among the random ones
+    qs[:4] = np.array([[0.1, 0.05, 0.0, 0.99], [0.99, 0.1, 0.05, 0.02], [0.05, 0.99, 0.1, 0.03], [0.0, 0.1, 0.99, 0.05]])
+    qs[:4] /= np.linalg.norm(qs[:4], axis=1, keepdims=True)
+    with jax.enable_x64(True):
+        for q in qs:
+            R = np.asarray(rotations.quat_xyzw_to_matrix(jnp.asarray(q)))
+            out = np.asarray(linalg.join(linalg.quat_from_rotation(tuple(tuple(jnp.asarray(x) for x in r) for r in R))))
+            np.testing.assert_allclose(out, q * (1 if q[3] >= 0 else -1), atol=1e-12)
+        # TRIAD: gravity's reaction and the field seen in the body give back the attitude
+        field = np.array([-0.0069, 0.263, -0.35])
+        for q in qs[:50]:
+            R = np.asarray(rotations.quat_xyzw_to_matrix(jnp.asarray(q)))
+            accel, mag = R.T @ np.array([0.0, 0.0, 9.81]), R.T @ field
+            out = np.asarray(linalg.join(triad(jnp.asarray(accel), jnp.asarray(mag), jnp.asarray(field))))
+            np.testing.assert_allclose(out, q * (1 if q[3] >= 0 else -1), atol=1e-10)
+
+
+def _numpy_eskf_step(params, m, imu, gps, baro, mag, dt):
+    """The ESKF's step as a dense float64 numpy transcription of the module docstring's equations
+    (predict, sequential scalar updates, injection): the reference for the component code."""
+    def hat(v):
+        return np.array([[0, -v[2], v[1]], [v[2], 0, -v[0]], [-v[1], v[0], 0]])
+
+    def rot(q):
+        x, y, z, w = q
+        return np.array([[1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
+                         [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
+                         [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)]])
+
+    def qmul(a, b):
+        x1, y1, z1, w1 = a
+        x2, y2, z2, w2 = b
+        return np.array([w1 * x2 + x1 * w2 + y1 * z2 - z1 * y2, w1 * y2 - x1 * z2 + y1 * w2 + z1 * x2,
+                         w1 * z2 + x1 * y2 - y1 * x2 + z1 * w2, w1 * w2 - x1 * x2 - y1 * y2 - z1 * z2])
+
+    def times_exp(q, th):
+        n = np.linalg.norm(th)
+        e = np.concatenate([th * (np.sin(n / 2) / n if n > 0 else 0.5), [np.cos(n / 2)]])
+        q1 = qmul(q, e)
+        return q1 / np.linalg.norm(q1)
+
+    p, v, q, ba, bg, P = (m[k].copy() for k in ("p", "v", "q", "ba", "bg", "P"))
+    g = np.array([0.0, 0.0, -params["gravity"]])
+    f, w = imu["f"] - ba, imu["w"] - bg
+    R = rot(q)
+    a = R @ f + g
+    p, v, q = p + v * dt + 0.5 * a * dt * dt, v + a * dt, times_exp(q, w * dt)
+    A = np.zeros((15, 15))
+    A[0:3, 3:6] = np.eye(3)
+    A[3:6, 6:9] = -R @ hat(f)
+    A[3:6, 9:12] = -R
+    A[6:9, 6:9] = -hat(w)
+    A[6:9, 12:15] = -np.eye(3)
+    F = np.eye(15) + dt * A
+    Q = np.diag(np.concatenate([np.zeros(3), np.full(3, params["accel_noise"] ** 2), np.full(3, params["gyro_noise"] ** 2),
+                                np.full(3, params["accel_bias_walk"] ** 2), np.full(3, params["gyro_bias_walk"] ** 2)]) * dt)
+    P = F @ P @ F.T + Q
+    dx = np.zeros(15)
+
+    def update(P, dx, h, r, var):
+        Ph = P @ h
+        k = Ph / (h @ Ph + var)
+        return P - np.outer(k, Ph), dx + k * (r - h @ dx)
+
+    if gps["new"]:
+        stds = [params["gps_position_std"][0]] * 2 + [params["gps_position_std"][1]] + \
+               [params["gps_velocity_std"][0]] * 2 + [params["gps_velocity_std"][1]]
+        for i in range(6):
+            z, x = (gps["p"], p) if i < 3 else (gps["v"], v)
+            P, dx = update(P, dx, np.eye(15)[i], z[i % 3] - x[i % 3], stds[i] ** 2)
+    P, dx = update(P, dx, np.eye(15)[2], baro - params["origin_altitude"] - p[2], params["baro_std"] ** 2)
+    predicted = rot(q).T @ params["field"]
+    H = hat(predicted)
+    for i in range(3):
+        h = np.zeros(15)
+        h[6:9] = H[i]
+        P, dx = update(P, dx, h, mag[i] - predicted[i], params["mag_std"] ** 2)
+    q = times_exp(q, dx[6:9])
+    return dict(p=p + dx[0:3], v=v + dx[3:6], q=q, ba=ba + dx[9:12], bg=bg + dx[12:15], P=P)
+
+
+def test_ekf_step_matches_a_dense_numpy_transcription():
+    """float64: 60 steps of the component EKF (structured F P F^T, skipped zeros, lax.cond on the
+    sensors' schedules) against the dense numpy equations, on the samples of a real flight."""
+    from quadjax.estimators.ekf import EkfState, triad
+
+    with jax.enable_x64(True):
+        model = ENGINE.build(qj.astype(qj.IRIS, jnp.float64))
+        ctrl, start, _ = relay()
+        flier = backends.chain(ekf(SUITE), ctrl)
+        s0 = sim.init(ENGINE, model, (flier,), qj.astype(start, jnp.float64), sensors=SUITE, key=jax.random.PRNGKey(7))
+        final, out = jax.jit(lambda s: sim.rollout(ENGINE, model, (flier,), s, 60, record_states=False,
+                                               record_statistics=False, metrics=dict(r=metrics.sensor_readings(),
+                                                                                      e=metrics.estimates())))(s0)
+        est: EkfState = s0.ctrl[0].stages[0]
+        rd = jax.tree_util.tree_map(np.asarray, out.rows["r"])
+        pr = {k: np.asarray(getattr(est.params, k), np.float64) for k in
+              ("gravity", "accel_noise", "gyro_noise", "accel_bias_walk", "gyro_bias_walk", "gps_position_std",
+               "gps_velocity_std", "baro_std", "origin_altitude", "field", "mag_std")}
+        s = np.asarray(est.params.initial_std, np.float64)
+        # the first step starts at the fix (its dt is 0); the reference starts from the filter's own start
+        first = dict(p=rd.gps.position[0], v=rd.gps.velocity[0], ba=np.zeros(3), bg=np.zeros(3),
+                     P=np.diag(np.repeat(s * s, 3)),
+                     q=np.asarray(jnp.stack(triad(jnp.asarray(rd.imu.linear_acceleration[0]),
+                                                  jnp.asarray(rd.magnetometer.magnetic_field[0]),
+                                                  jnp.asarray(pr["field"])))))
+        m = _numpy_eskf_step(pr, first, dict(f=rd.imu.linear_acceleration[0], w=rd.imu.angular_velocity[0]),
+                             dict(new=True, p=rd.gps.position[0], v=rd.gps.velocity[0]),
+                             rd.barometer.pressure_altitude[0], rd.magnetometer.magnetic_field[0], 0.0)
+        for k in range(1, 60):
+            m = _numpy_eskf_step(pr, m, dict(f=rd.imu.linear_acceleration[k], w=rd.imu.angular_velocity[k]),
+                                 dict(new=bool(rd.gps.new[k]), p=rd.gps.position[k], v=rd.gps.velocity[k]),
+                                 rd.barometer.pressure_altitude[k], rd.magnetometer.magnetic_field[k], 0.004)
+        np.testing.assert_allclose(np.asarray(out.rows["e"][0][-1]), m["p"], atol=1e-9)
+        q = np.asarray(out.rows["e"][1][-1])
+        np.testing.assert_allclose(q * np.sign(q[3]), m["q"] * np.sign(m["q"][3]), atol=1e-9)
+        np.testing.assert_allclose(np.asarray(final.ctrl[0].stages[0].covariance), m["P"], rtol=1e-8, atol=1e-12)
+        np.testing.assert_allclose(np.asarray(final.ctrl[0].stages[0].memory.gyro_bias), m["bg"], atol=1e-10)

@@ -227,8 +227,9 @@ def test_kernel_flies_the_ekf_chain():
     suite = sensors.SensorSuite.create()
     flier = (backends_mod.chain(ekf(suite), backends[0]),)
     worlds = batch.with_sensors(worlds.replace(gains=None), suite, jax.random.PRNGKey(2))
-    ref = batch.rollout(engine, model, flier, worlds, 20, fused=True, **KW)
-    ker = batch.rollout(engine, model, flier, worlds, 20, fused="kernel", block=8, **KW)
+    # 60 steps: the 10 Hz GPS updates a running filter at steps 25 and 50
+    ref = batch.rollout(engine, model, flier, worlds, 60, fused=True, **KW)
+    ker = batch.rollout(engine, model, flier, worlds, 60, fused="kernel", block=8, **KW)
     np.testing.assert_allclose(ker[0].ctrl[0].stages[0].memory.position, ref[0].ctrl[0].stages[0].memory.position,
                                atol=1e-5)
     np.testing.assert_allclose(ker[1].outcome.rms_position_error, ref[1].outcome.rms_position_error, atol=1e-5)

@@ -296,3 +296,29 @@ def test_rates_must_divide_the_physics_rate_and_idle_sensors_cost_nothing():
         return sim.rollout(engine, m, (ctrl,), s0, 5, fused=True)[1].outcome.rms_position_error
 
     assert "cond[" in str(jax.make_jaxpr(jax.vmap(one))(worlds))
+
+
+def test_batches_check_rates_and_refuse_partly_batched_suites():
+    from quadjax import batch
+
+    engine = qj.RigidEngine(qj.Scene())
+    model = engine.build(qj.IRIS)
+    ctrl = qj.NonlinearController(model=qj.IRIS)
+    worlds = batch.Worlds(state=batch.broadcast(REST, 3))
+    bad = batch.with_sensors(worlds, sensors.SensorSuite(gps=sensors.GpsParams(rate=100.0)), jax.random.PRNGKey(0))
+    with pytest.raises(ValueError, match="gps.rate 100.0 Hz"):
+        batch.rollout(engine, model, (ctrl,), bad, 10)
+    suite = sensors.SensorSuite.create(gps=False, barometer=False)  # field (3,) with 3 worlds: still one suite
+    ok = batch.with_sensors(worlds, suite, jax.random.PRNGKey(0))
+    assert ok.sensors.magnetometer.field.shape == (3, 3) and ok.sensors.imu.gyro_noise_density.shape == (3,)
+    half = suite.replace(imu=batch.broadcast(suite.imu, 3))
+    with pytest.raises(ValueError, match="neither one world's nor batched over 3 worlds"):
+        batch.with_sensors(worlds, half, jax.random.PRNGKey(0))
+
+
+def test_initial_held_samples_use_the_physics_step():
+    suite = sensors.SensorSuite.create()
+    s0 = sensors.init(suite, jax.random.PRNGKey(0), REST)
+    # a GPS fix with the 10 Hz step's bias increment (~1 cm), not a 1 s one (~2 m)
+    assert float(jnp.max(jnp.abs(s0.last.gps.position - REST.position))) < 0.1
+    assert not bool(s0.last.gps.new)

@@ -22,7 +22,8 @@ Every physics step, with this step's IMU sample (specific force ``f_m``, rate ``
   (``q = q * Exp(dtheta)``) and the error reset (the reset Jacobian is taken as ``I``).
 
 The filter starts on the first step: position and velocity from the GPS, attitude from the
-accelerometer's gravity direction and the magnetometer's field (TRIAD), biases zero.
+accelerometer's gravity direction and the magnetometer's field (TRIAD; without a magnetometer, the
+tilt from gravity and yaw 0), biases zero. Without a GPS it starts at the origin at rest.
 
 Written on components (:mod:`quadjax.linalg`), as every stage of the loop: the covariance is its
 120 upper-triangle scalars, and ``F P F^T`` and the updates skip ``F``'s and ``H``'s structural
@@ -226,11 +227,17 @@ def _step(params: EkfParams, m: EkfMemory, sensors: Any, dt: Array) -> EkfMemory
     f_m, w_m = L.split(imu.linear_acceleration), L.split(imu.angular_velocity)
     started = m.started
 
-    # start: position and velocity from the GPS, attitude from gravity and the field
-    if gps is not None and mag is not None:
-        q0 = triad(f_m, mag.magnetic_field, params.field)
-        pick = lambda a, b: tuple(jnp.where(started, x, y) for x, y in zip(a, b))  # noqa: E731
-        p, v, q = pick(p, L.split(gps.position)), pick(v, L.split(gps.velocity)), pick(q, q0)
+    # start: position and velocity from the GPS, attitude from gravity and the field (without a
+    # magnetometer: the tilt from gravity, yaw 0)
+    def pick(a, b):
+        return tuple(jnp.where(started, x, y) for x, y in zip(a, b))
+
+    if gps is not None:
+        p, v = pick(p, L.split(gps.position)), pick(v, L.split(gps.velocity))
+    if mag is not None:
+        q = pick(q, triad(f_m, mag.magnetic_field, params.field))
+    else:
+        q = pick(q, triad(f_m, (1.0, 0.0, 0.0), (1.0, 0.0, 0.0)))
     s0 = L.split(params.initial_std)
     P = tuple(tuple(jnp.where(started, P[i][j - i], (s0[i // 3] * s0[i // 3]) if i == j else 0.0)
                     for j in range(i, N)) for i in range(N))
@@ -324,10 +331,12 @@ def ekf(suite: Any = None, name: str = "ekf", **params: Any) -> Backend:
 
     ``suite`` (the world's :class:`quadjax.sensors.SensorSuite`) gives the Earth's field and the
     origin's altitude; ``params`` override :class:`EkfParams` fields. The sensors must include an
-    IMU; the filter uses whichever of GPS, barometer and magnetometer the world carries (it starts
-    from GPS and magnetometer when both are there, else from its initial memory at the origin).
+    IMU; the filter uses whichever of GPS, barometer and magnetometer the world carries.
     """
     if suite is not None:
+        if np.ndim(suite.gravity) or np.ndim(suite.origin.altitude):
+            raise ValueError("ekf(suite) takes one world's SensorSuite (its field and origin are the filter's "
+                             "references), not a batched one: pass the nominal suite")
         mag = suite.magnetometer
         field = np.zeros(3) if mag is None else np.asarray(mag.field, float)
         params.setdefault("field", field)

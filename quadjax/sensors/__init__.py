@@ -29,7 +29,7 @@ import numpy as np
 
 from quadjax import linalg, noise
 from quadjax._pytree import dtype_of, pytree_dataclass, to_jax
-from quadjax.constants import GRAVITY
+from quadjax.constants import DT, GRAVITY
 from quadjax.sensors import barometer as _baro
 from quadjax.sensors import gps as _gps
 from quadjax.sensors import imu as _imu
@@ -90,8 +90,7 @@ class SensorSuite:
             return flag
 
         def mag():
-            field, grad = _mag.field_table(origin, date)
-            return MagnetometerParams(field=field, gradient=grad)
+            return _mag.from_wmm(origin, date)
 
         return cls(imu=pick(imu, ImuParams, "imu", ImuParams), gps=pick(gps, GpsParams, "gps", GpsParams),
                    barometer=pick(barometer, BarometerParams, "barometer", BarometerParams),
@@ -115,14 +114,15 @@ class SensorsState:
     last: Sensors
 
 
-def init(suite: SensorSuite, key: Array, truth, dtype=None) -> SensorsState:
+def init(suite: SensorSuite, key: Array, truth, dtype=None, dt: float | Array = DT) -> SensorsState:
     """The stage's initial state for ``suite`` (cast to ``dtype``, default the truth's), with the
-    noise ``key`` (``jax.random.PRNGKey`` or typed key) and the samples of the initial state
-    ``truth`` as the held "last" samples (flagged not new)."""
+    noise ``key`` (``jax.random.PRNGKey`` or typed key) and, as the held "last" samples (flagged
+    not new), the samples of the initial state ``truth`` taken with physics step ``dt``."""
     if not isinstance(suite, SensorSuite):
         raise TypeError(f"sensors must be a quadjax.sensors.SensorSuite; got {type(suite).__name__}")
     dtype = dtype or dtype_of(truth.position)
     suite = to_jax(suite, dtype)  # floats in dtype, integers (fix_type) kept
+    truth = jax.tree_util.tree_map(lambda x: jnp.asarray(x, dtype), truth)
     key = jnp.asarray(noise.raw_key(key)).astype(jnp.uint32)
     if jnp.shape(key) != (2,):
         raise ValueError(f"sensors key must be a PRNG key (two uint32 words); got shape {jnp.shape(key)}")
@@ -133,8 +133,7 @@ def init(suite: SensorSuite, key: Array, truth, dtype=None) -> SensorsState:
         barometer=None if suite.barometer is None else _baro.init(suite.barometer, dtype),
         magnetometer=None if suite.magnetometer is None else _mag.init(suite.magnetometer, dtype),
         last=Sensors())
-    dt = jnp.asarray(1.0, dtype)  # any dt: only the samples' shapes and values at the start matter
-    first, _ = step(s, truth, dt)
+    first, _ = step(s, truth, jnp.asarray(dt, dtype))
     return s.replace(last=jax.tree_util.tree_map(lambda x: jnp.asarray(x), _not_new(linalg.join_tree(first))))
 
 

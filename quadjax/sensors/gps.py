@@ -7,6 +7,14 @@ At each sample (``dt_s = 1 / rate`` apart), per axis (``xy`` horizontal, ``z`` v
     p_gps = p + noise + b'
     v_gps = v + sigma_v sqrt(dt_s) n3                          velocity noise
 
+This is PX4's discrete model, its units included: ``sigma_p sqrt(dt_s)`` is a per-sample standard
+deviation (6e-5 m with the defaults at 10 Hz: the fix is effectively noiseless apart from its
+bias), and the bias' stationary standard deviation is ``random_walk dt_s sqrt(tau / 2)``, which
+depends on the rate: 1.1 m horizontally and 2.2 m vertically at 10 Hz (PX4, whose decay lacks the
+``dt_s``, gives 0.35 / 0.70 m; a continuous Gauss–Markov process with these numbers as its
+densities would give 11 / 22 m). Over a 9 s flight from zero the horizontal bias grows to ~0.6 m
+(rms). Set the random walks to sweep other receivers.
+
 ``p_gps`` (local ENU, m) becomes latitude, longitude and altitude about the origin
 (:func:`quadjax.geodesy.enu_to_geodetic`, WGS84). Pegasus' defects, fixed here and checked in
 ``tests/test_sensors.py``: its velocity noise is commented out; its bias decay ``- b / tau`` lacks
@@ -31,7 +39,9 @@ STREAM = 3
 @pytree_dataclass
 class Origin:
     """Geodetic origin of the local ENU frame: latitude, longitude (degrees), altitude (m) of the
-    ground point below ``z = 0`` (Pegasus' default: Lisbon)."""
+    ground point at ``z = 0`` (Pegasus' default: Lisbon). The altitude is taken as both the height
+    above mean sea level (the barometer's ISA) and above the WGS84 ellipsoid (the GPS fix, the WMM):
+    the geoid's ~50 m separation is not modelled."""
 
     latitude: Array = 38.736832
     longitude: Array = -9.137977
@@ -40,9 +50,10 @@ class Origin:
 
 @pytree_dataclass
 class GpsParams:
-    """GPS parameters (Pegasus' / PX4 SITL's defaults; ``rate`` 10 Hz): position noise densities
-    (m/sqrt(Hz)), random walks (m/s/sqrt(Hz)), velocity noise densities (m/s/sqrt(Hz)), the bias
-    correlation time (s), and the fix fields reported as they are."""
+    """GPS parameters (Pegasus' / PX4 SITL's defaults; ``rate`` 10 Hz): position noise "densities"
+    and random walks, velocity noise "densities", in PX4's discrete form (see the module
+    docstring: a per-sample standard deviation is ``density * sqrt(dt_s)``), the bias correlation
+    time (s), and the fix fields reported as they are."""
 
     xy_noise_density: Array = 2e-4
     z_noise_density: Array = 4e-4

@@ -36,8 +36,9 @@ DEFAULT_DATE = 2025.0
 class MagnetometerParams:
     """Noise density (G/sqrt(Hz)), bias random walk (G/s/sqrt(Hz)) and correlation time (s):
     Pegasus' / PX4 SITL's defaults; ``field`` (3,) and ``gradient`` (3, 3), the Earth's field at the
-    origin (ENU, gauss) and its derivative ``dB_i / dp_j`` (G/m), from :func:`field_table`;
-    ``rate`` in Hz."""
+    origin (ENU, gauss) and its derivative ``dB_i / dp_j`` (G/m), from :func:`field_table`
+    (:func:`from_wmm` builds the whole set: ``from_wmm(origin, noise_density=1e-3)``); ``rate`` in Hz.
+    A suite whose origin changes needs its field tabulated again."""
 
     field: Array
     gradient: Array
@@ -45,6 +46,17 @@ class MagnetometerParams:
     random_walk: Array = 6.4e-6
     bias_correlation_time: Array = 600.0
     rate: float = static_field(default=250.0)
+
+
+def from_wmm(origin=None, date: float = DEFAULT_DATE, **noise_and_rate) -> MagnetometerParams:
+    """Magnetometer parameters with the WMM's field tabulated about ``origin`` (default: Pegasus'
+    Lisbon origin) on ``date``; ``noise_and_rate`` override the other fields."""
+    if origin is None:
+        from quadjax.sensors.gps import Origin
+
+        origin = Origin()
+    field, gradient = field_table(origin, date)
+    return MagnetometerParams(field=field, gradient=gradient, **noise_and_rate)
 
 
 @pytree_dataclass
