@@ -50,7 +50,7 @@ from quadjax.controllers import (
 )
 from quadjax.engines import MjxEngine, RigidEngine, RigidModel, RigidState, get_engine
 from quadjax.scene import Scene
-from quadjax.sensors import Sensors
+from quadjax.sensors import Sensors, SensorSuite
 from quadjax.sim import (
     ROBOTS,
     Multirotor,
@@ -80,20 +80,21 @@ __version__ = "0.1.0"
 
 __all__ = [
     # modules
-    "backends", "batch", "constants", "controllers", "engines", "metrics", "minsnap", "montecarlo",
-    "rotations", "scene", "sensors", "sim", "state", "trajectories", "tune", "vehicle", "wind",
+    "backends", "batch", "constants", "controllers", "engines", "estimators", "metrics", "minsnap",
+    "montecarlo", "pegasus", "rotations", "scene", "sensors", "sim", "state", "trajectories", "tune", "vehicle",
+    "wind",
     # names
     "Allocation", "Backend", "ConstantRotorSpeeds", "ControllerModel", "DT", "GRAVITY", "Gains", "HEXACOPTER",
     "IRIS", "LossWeights", "MjxEngine", "Multirotor", "MultirotorConfig", "NonlinearController", "Outcome",
     "PerVehicle", "ROBOTS", "Reference", "RigidEngine", "RigidModel", "RigidState", "Rollout", "Scene",
-    "Sensors", "SimState", "State", "StepStatistics", "Trajectory", "TrajectoryError", "TuneResult", "Vehicle",
+    "SensorSuite", "Sensors", "SimState", "State", "StepStatistics", "Trajectory", "TrajectoryError", "TuneResult", "Vehicle",
     "World", "allocate", "astype", "chain", "fast_cpu_compile", "force_and_torques_to_velocities",
     "geometric_control", "get_engine", "hover_rotor_speeds", "load_csv", "load_statistics", "observe",
     "params", "rollout", "save_csv", "save_statistics", "use_cpu_cores", "with_params",
 ]
 
 # Loaded on first access (module __getattr__), so that ``import quadjax`` stays the core only.
-_LAZY_MODULES = ("batch", "minsnap", "montecarlo", "tune")
+_LAZY_MODULES = ("batch", "estimators", "minsnap", "montecarlo", "pegasus", "tune")
 _LAZY_NAMES = {"LossWeights": "tune", "TuneResult": "tune"}
 
 
