@@ -1,6 +1,6 @@
 """An independent float64 numpy port of Pegasus' tutorial controller, for tests only.
 
-Written from the tutorial's equations (SPEC.md and the seed text), using scipy's rotations
+Written from the tutorial's equations (the Pegasus tutorial's text), using scipy's rotations
 (scalar-last quaternions, as Pegasus) and numpy's pinv, so it shares no code with quadjax.
 """
 
