@@ -139,6 +139,7 @@ SHARD_SCRIPT = textwrap.dedent("""
 """)
 
 
+@pytest.mark.slow  # CI's 10-minute budget; opt in with -m slow
 def test_sharded_over_4_cpu_devices_equals_unsharded(tmp_path):
     script = tmp_path / "shard.py"
     script.write_text(SHARD_SCRIPT)

@@ -40,9 +40,11 @@ def fly(suite, worlds, seed=0):
     return truth, out, final
 
 
+@pytest.mark.slow
 def test_relay_on_the_ekf_over_100_noise_seeds():
     """With the GPS's bias random walk off, flying on the estimate is within 1.5x of flying on
-    the truth (measured 1.10x). With PX4's default walk (2 m/s/sqrt(Hz) horizontally) the GPS fix
+    the truth (measured 1.10x; the default suite checks this through
+    tests/test_examples.py::test_sensors_estimation_example). With PX4's default walk (2 m/s/sqrt(Hz) horizontally) the GPS fix
     itself wanders ~0.6 m over the 9 s flight; no filter can see that bias, and the ratio is
     about 3x (bounded here to catch a regression)."""
     truth, out, _ = fly(NO_GPS_WALK, 100)

@@ -80,10 +80,13 @@ def test_sensors_estimation_example(tmp_path):
     spec = importlib.util.spec_from_file_location("sensors_estimation", PROJECT_DIR / "examples" / "sensors_estimation.py")
     example = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(example)
-    summary = example.main(["--seeds", "8", "--no-gps-walk", "--out", str(tmp_path / "est.npz"),
+    # the figure: over 100 noise seeds, flying on the EKF (GPS bias walk off) is within
+    # 1.5x of flying on the truth (measured 1.10x with the default gains, 1.0x here with Ki 0.5, Kr 2)
+    summary = example.main(["--seeds", "100", "--no-gps-walk", "--out", str(tmp_path / "est.npz"),
                             "--plot", str(tmp_path / "est.png")])
-    assert summary["diverged"] == 0 and summary["ratio"] < 1.5
-    assert summary["estimator_rms_position_m"] < 0.1
+    assert summary["seeds"] == 100 and summary["diverged"] == 0 and summary["ratio"] < 1.5
+    assert summary["estimator_rms_position_m"] < 0.08 and summary["estimator_max_position_m"] < 0.4
+    assert summary["estimator_rms_attitude_deg"] < 2.0
     with np.load(tmp_path / "est.npz") as data:
         assert data["estimated_position"].shape == data["true_position"].shape
         assert data["gps_new"].sum() == data["gps_new"].size // 25 + 1  # 10 Hz fixes of 250 Hz steps

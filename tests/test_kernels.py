@@ -200,6 +200,7 @@ def test_kernel_flies_wind_and_gusts_and_monte_carlo_metrics():
     assert float(np.std(np.asarray(ker[0].wind.gust))) > 0.1  # the gusts blew
 
 
+@pytest.mark.slow  # CI's 10-minute budget; opt in with -m slow
 def test_kernel_flies_the_sensor_stage():
     """The four sensors' counter-based noise, schedules and biases lower into the kernel: the same
     samples and the same flight as the XLA fused loop (every value a block of worlds there, so the
@@ -208,12 +209,13 @@ def test_kernel_flies_the_sensor_stage():
 
     engine, model, backends, worlds = _setup(True, worlds=8)
     worlds = batch.with_sensors(worlds, sensors.SensorSuite.create(), jax.random.PRNGKey(2))
-    ref = batch.rollout(engine, model, backends, worlds, 60, fused=True, **KW)
-    ker = batch.rollout(engine, model, backends, worlds, 60, fused="kernel", block=8, **KW)
+    # 30 steps: the 10 Hz GPS samples at steps 0 and 25
+    ref = batch.rollout(engine, model, backends, worlds, 30, fused=True, **KW)
+    ker = batch.rollout(engine, model, backends, worlds, 30, fused="kernel", block=8, **KW)
     _compare(ref, ker, atol=1e-5)
     for a, b in zip(jax.tree_util.tree_leaves(ref[0].sensors), jax.tree_util.tree_leaves(ker[0].sensors)):
         np.testing.assert_allclose(np.asarray(b, float), np.asarray(a, float), rtol=1e-6, atol=1e-6)
-    np.testing.assert_array_equal(ker[0].sensors.count, 60)
+    np.testing.assert_array_equal(ker[0].sensors.count, 30)
 
 
 @pytest.mark.slow

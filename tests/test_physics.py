@@ -43,6 +43,7 @@ def test_gated_contacts_give_the_full_steps_values():
     np.testing.assert_allclose(np.asarray(vb), np.asarray(va), atol=1e-5)
 
 
+@pytest.mark.slow  # CI's 10-minute budget; opt in with -m slow
 def test_gated_contacts_differentiate():
     # one world (no vmap: the cond's predicate is that world's) crossing the gate's height during
     # the run, float64: the gradient through both branches of the lax.cond against central
