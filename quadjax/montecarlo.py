@@ -672,7 +672,7 @@ def run(
     *,
     chunk_size: int | str | None = "auto",
     record_every: int | None = None,
-    record_paths: int = 200,
+    record_paths: int | None = None,
     success_threshold: float = 0.25,
     max_error_threshold: float | None = None,
     saturation_threshold: float = 0.05,
@@ -690,7 +690,9 @@ def run(
     chunk_size: worlds per compiled call (the last chunk is padded); None flies all at once;
         ``"auto"`` (default): :func:`quadjax.batch.default_chunk` (on a GPU from its free memory).
     record_every, record_paths: keep the position every ``record_every`` steps for the first
-        ``record_paths`` worlds (for :func:`plot`'s spaghetti plot); None records nothing.
+        ``record_paths`` worlds (default 200; for :func:`plot`'s spaghetti plot); without
+        ``record_every`` nothing is recorded (``record_paths`` alone is refused: it would record
+        nothing).
     success_threshold, max_error_threshold, saturation_threshold: see :func:`summarize`.
     ground_margin, airborne_clearance: the ``hit_ground`` rule (module docstring).
     progress: a tqdm progress bar over the worlds (one update per chunk; the first includes the
@@ -709,6 +711,10 @@ def run(
     num_steps = int(num_steps)
     if record_every is not None and not (1 <= int(record_every) <= num_steps):
         raise ValueError(f"record_every must be between 1 and num_steps ({num_steps}); got {record_every}")
+    if record_paths is not None and record_every is None:
+        raise ValueError(f"record_paths={record_paths} records nothing without record_every (the steps between "
+                         "recorded positions, e.g. record_every=25)")
+    record_paths = 200 if record_paths is None else int(record_paths)
     if record_paths < 0:
         raise ValueError(f"record_paths must be >= 0; got {record_paths}")
     if not success_threshold > 0:

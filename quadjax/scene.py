@@ -72,6 +72,18 @@ class Scene:
     cone: str = "pyramidal"
 
     def __post_init__(self):
+        for name in ("ground", "vehicle_contacts", "eulerdamp"):
+            v = getattr(self, name)
+            if not isinstance(v, (bool, np.bool_)):
+                raise TypeError(f"Scene.{name} must be True or False; got {v!r}")
+        for name in ("room_height", "landing_height", "gravity"):
+            v = getattr(self, name)
+            if isinstance(v, (bool, np.bool_)) or not isinstance(v, (int, float, np.integer, np.floating)) \
+                    or not np.isfinite(v):
+                raise TypeError(f"Scene.{name} must be a finite number; got {v!r}")
+        if self.room is not None and (isinstance(self.room, (bool, np.bool_)) or not isinstance(
+                self.room, (int, float, np.integer, np.floating)) or not np.isfinite(self.room)):
+            raise TypeError(f"Scene.room must be None or a finite half-extent in metres; got {self.room!r}")
         if self.integrator not in INTEGRATORS:
             raise ValueError(f"unknown integrator {self.integrator!r}; choose one of {INTEGRATORS}")
         for name, allowed in (("solver", SOLVERS), ("contact", CONTACTS), ("jacobian", JACOBIANS),

@@ -43,8 +43,15 @@ from quadjax.wind import Wind
 
 Array = jax.Array
 
+class _Robots(dict):
+    """A dict whose missing key names the robots there are."""
+
+    def __missing__(self, key):
+        raise KeyError(f"unknown robot {key!r}; available: {sorted(self)} (names are case-sensitive, as in Pegasus)")
+
+
 #: Pegasus' ``ROBOTS`` dictionary, mapped onto quadjax's presets.
-ROBOTS = {"Iris": IRIS, "Hexacopter": HEXACOPTER}
+ROBOTS = _Robots({"Iris": IRIS, "Hexacopter": HEXACOPTER})
 
 STATISTICS_KEYS = ("time", "p", "desired_p", "ep", "ev", "er", "ew")
 

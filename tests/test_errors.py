@@ -114,3 +114,21 @@ def test_runner_errors():
         qj.Scene(integrator="leapfrog")
     with pytest.raises(ValueError, match="unknown robot"):
         qj.Multirotor(vehicle="Typhoon", config=qj.MultirotorConfig(backends=[qj.NonlinearController()]))
+
+
+def test_scene_robots_and_record_paths_errors_name_the_field():
+    import jax
+
+    from quadjax import montecarlo as mc
+
+    with pytest.raises(TypeError, match="Scene.ground must be True or False; got 'yes'"):
+        qj.Scene(ground="yes")
+    with pytest.raises(TypeError, match="Scene.gravity must be a finite number"):
+        qj.Scene(gravity=float("nan"))
+    with pytest.raises(KeyError, match="unknown robot 'iris'; available: \\['Hexacopter', 'Iris'\\]"):
+        qj.ROBOTS["iris"]
+    engine = qj.RigidEngine(qj.Scene())
+    model = engine.build(qj.IRIS)
+    worlds = mc.sample(jax.random.PRNGKey(0), 2, qj.IRIS, qj.State.create([0.0, 0.0, 1.0]), mc.Sweep())
+    with pytest.raises(ValueError, match="record_paths=200 records nothing without record_every"):
+        mc.run(engine, model, (qj.NonlinearController(),), worlds, 10, record_paths=200, progress=False)
