@@ -120,10 +120,9 @@ def with_sensors(worlds: Worlds, suite: Any, key: Array) -> Worlds:
         raise ValueError(f"with_sensors: the suite is neither one world's nor batched over {n} worlds (some parameters have a leading axis of "
                          f"{n}, others not); give one suite for all worlds, or batch every parameter "
                          "(batch.broadcast(suite, n) then replace the ones that vary)")
-    keys = jax.random.split(key, n)
-    if jax.dtypes.issubdtype(keys.dtype, jax.dtypes.prng_key):
-        keys = jax.random.key_data(keys)
-    return worlds.replace(sensors=suite, sensor_key=keys)
+    from quadjax.noise import raw_key
+
+    return worlds.replace(sensors=suite, sensor_key=raw_key(jax.random.split(key, n)))
 
 
 def _customize_controller(cs: Any, world: Worlds) -> Any:

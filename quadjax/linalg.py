@@ -270,3 +270,21 @@ def quat_from_rotation(R):
     q = vnormalize(best)
     sign = jnp.where(q[3] < 0, -1.0, 1.0).astype(jnp.result_type(q[3]))
     return tuple(sign * x for x in q)
+
+
+def quat_integrate(q, w, dt):
+    """``normalize(q * exp(dt w / 2))`` for body rates ``w`` (components, ``(x, y, z, w)``).
+
+    MuJoCo's ``mju_quatIntegrate`` (the rigid engine's attitude step); with ``dt = 1`` it is
+    ``normalize(q * Exp(w))`` for a rotation vector ``w`` (the EKF's error injection). Value and
+    gradient exact at ``w = 0``.
+    """
+    n2 = vdot(w, w)
+    nonzero = n2 > 0
+    n = jnp.sqrt(jnp.where(nonzero, n2, 1.0))
+    half = 0.5 * dt * n
+    s = jnp.where(nonzero, jnp.sin(half) / n, 0.5 * dt)  # sin(dt |w| / 2) / |w|
+    c = jnp.where(nonzero, jnp.cos(half), 1.0)
+    q1 = quat_multiply(q, (s * w[0], s * w[1], s * w[2], c))
+    inv = jax.lax.rsqrt(vdot(q1, q1))
+    return tuple(x * inv for x in q1)

@@ -277,11 +277,13 @@ def tracking_losses(steps: Array, hover_speed: Any) -> Metric:
 @functools.lru_cache(maxsize=None)  # one Metric per configuration: compiled once
 def positions() -> Metric:
     """The position before every step as a per-step row (for spaghetti plots)."""
+    return _rows(lambda view: view.state.position)
 
-    def update(acc, view):
-        return acc, view.state.position
 
-    return Metric(lambda view: (), update, lambda acc, final_state, num_steps: None, rows=True)
+def _rows(row: Callable[[View], Any]) -> Metric:
+    """A metric that keeps nothing but ``row(view)``, every step."""
+    return Metric(lambda view: (), lambda acc, view: (acc, row(view)), lambda acc, final_state, num_steps: None,
+                  rows=True)
 
 
 @functools.lru_cache(maxsize=None)  # one Metric per configuration: compiled once
@@ -356,13 +358,13 @@ def estimates() -> Metric:
     """The estimator's estimate after every step as a per-step row (``(position, attitude)``, see
     :func:`estimation_errors` for where it is read)."""
 
-    def update(acc, view):
+    def row(view):
         est = _estimate_in(view.ctrl)
         if est is None:
             raise ValueError("estimates: no backend state has an 'estimate' (chain an estimator)")
-        return acc, (est.position, est.attitude)
+        return est.position, est.attitude
 
-    return Metric(lambda view: (), update, lambda acc, final_state, num_steps: None, rows=True)
+    return _rows(row)
 
 
 @functools.lru_cache(maxsize=None)  # one Metric per configuration: compiled once
@@ -370,7 +372,4 @@ def sensor_readings() -> Metric:
     """The :class:`quadjax.sensors.Sensors` the backends got, every step, as a per-step row
     (held samples included; their ``new`` flags say which were fresh)."""
 
-    def update(acc, view):
-        return acc, view.sensors
-
-    return Metric(lambda view: (), update, lambda acc, final_state, num_steps: None, rows=True)
+    return _rows(lambda view: view.sensors)

@@ -400,14 +400,14 @@ def _sample(key: Array, n: int, vehicle: Vehicle, start: State, sweep: Sweep, se
     # CDF: one PRNG kernel instead of one per field keeps the compile well under a second.
     cols = 3 * len(names)
     u = _uniform01(key, (n, cols + 4), dtype)
+    u_noise = _uniform01(jax.random.fold_in(key, 3), (n, len(noise_names)), dtype)  # unused without sensors
 
     def draw(name: str) -> Array:
         """(n,) for scalar fields, (n, 3) for three-axis fields."""
         axes = _FIELDS[name][1]
         d = getattr(sweep, name)
         if name in noise_names:  # their own block: adding them left every other draw as it was
-            return d.transform(_uniform01(jax.random.fold_in(key, 3), (n, len(noise_names)), dtype)[
-                :, noise_names.index(name)])
+            return d.transform(u_noise[:, noise_names.index(name)])
         c = 3 * names.index(name)
         if isinstance(d, tuple):
             return jnp.stack([di.transform(u[:, c + i]) for i, di in enumerate(d)], axis=-1)

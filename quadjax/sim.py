@@ -25,7 +25,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from quadjax import backends as backends_mod
-from quadjax import linalg, remat
+from quadjax import linalg, noise, remat
 from quadjax import metrics as metrics_mod
 from quadjax.metrics import Outcome
 from quadjax import wind as wind_process
@@ -210,9 +210,7 @@ def _prepared_wind(wind: Wind, dtype: Any) -> Wind:
     count = wind.count
     if count is None:
         count = jnp.zeros(jnp.shape(wind.gust_time_constant), jnp.int32)
-    key = wind.key
-    if jax.dtypes.issubdtype(jnp.result_type(key), jax.dtypes.prng_key):
-        key = jax.random.key_data(key)  # a typed key rides the loop as its raw uint32 words
+    key = noise.raw_key(wind.key)  # a typed key rides the loop as its raw uint32 words
     return wind.replace(count=count, key=key, **floats)
 
 

@@ -84,6 +84,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from quadjax import linalg, rotations
+from quadjax.linalg import quat_integrate
 from quadjax._pytree import astype, dtype_of, pytree_dataclass, static_field
 from quadjax.constants import DT
 from quadjax.engines.base import Capabilities
@@ -377,22 +378,6 @@ def euler_step(model: RigidModel, pstate: RigidState, rotor_ref, wind=None) -> R
     return RigidState(position=p1, quaternion=quat_integrate(q, w1, dt), linear_velocity=v1,
                       angular_velocity=w1, rotor_speed=omega,
                       linear_acceleration=tuple((v1[i] - v[i]) / dt for i in range(3)))
-
-
-def quat_integrate(q, w, dt):
-    """``normalize(q * exp(dt w / 2))`` for body rates ``w`` (components, ``(x, y, z, w)``).
-
-    MuJoCo's ``mju_quatIntegrate``; value and gradient exact at ``w = 0``.
-    """
-    n2 = linalg.vdot(w, w)
-    nonzero = n2 > 0
-    n = jnp.sqrt(jnp.where(nonzero, n2, 1.0))
-    half = 0.5 * dt * n
-    s = jnp.where(nonzero, jnp.sin(half) / n, 0.5 * dt)  # sin(dt |w| / 2) / |w|
-    c = jnp.where(nonzero, jnp.cos(half), 1.0)
-    q1 = linalg.quat_multiply(q, (s * w[0], s * w[1], s * w[2], c))
-    inv = jax.lax.rsqrt(linalg.vdot(q1, q1))
-    return tuple(x * inv for x in q1)
 
 
 # ------------------------------------------------------------------------------- dynamics

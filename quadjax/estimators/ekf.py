@@ -144,26 +144,18 @@ def _mul(a, b):
     return a * b
 
 
-def _total(terms):
-    terms = list(terms)
-    out = terms[0]
-    for t in terms[1:]:
-        out = out + t
-    return out
-
-
 def _get(P: tuple, i: int, j: int):
     return P[i][j - i] if j >= i else P[j][i - j]
 
 
 def _propagate(P: tuple, F: list, q_diag: list) -> tuple:
     """``F P F^T + diag(q)`` (upper triangle) for ``F`` given as rows ``{column: value}``."""
-    FP = [[_total(_mul(v, _get(P, k, j)) for k, v in F[i].items()) for j in range(N)] for i in range(N)]
+    FP = [[linalg.vsum(tuple(_mul(v, _get(P, k, j)) for k, v in F[i].items())) for j in range(N)] for i in range(N)]
     out = []
     for i in range(N):
         row = []
         for j in range(i, N):
-            x = _total(_mul(v, FP[i][k]) for k, v in F[j].items())
+            x = linalg.vsum(tuple(_mul(v, FP[i][k]) for k, v in F[j].items()))
             if i == j and q_diag[i] is not None:
                 x = x + q_diag[i]
             row.append(x)
@@ -174,26 +166,14 @@ def _propagate(P: tuple, F: list, q_diag: list) -> tuple:
 def _scalar_update(P: tuple, dx: list, h: dict, residual, variance):
     """One scalar Kalman update (``H`` a row ``{column: value}``) of ``P`` and the accumulated
     correction ``dx`` (``residual`` is against the nominal state, ``H dx`` is taken off)."""
-    Ph = [_total(_mul(v, _get(P, i, c)) for c, v in h.items()) for i in range(N)]
-    s = _total(_mul(v, Ph[c]) for c, v in h.items()) + variance
+    Ph = [linalg.vsum(tuple(_mul(v, _get(P, i, c)) for c, v in h.items())) for i in range(N)]
+    s = linalg.vsum(tuple(_mul(v, Ph[c]) for c, v in h.items())) + variance
     inv = 1.0 / s
-    innovation = residual - _total(_mul(v, dx[c]) for c, v in h.items())
+    innovation = residual - linalg.vsum(tuple(_mul(v, dx[c]) for c, v in h.items()))
     k = [Ph[i] * inv for i in range(N)]
     dx = [dx[i] + k[i] * innovation for i in range(N)]
     P = tuple(tuple(_get(P, i, j) - k[i] * Ph[j] for j in range(i, N)) for i in range(N))
     return P, dx
-
-
-def _times_exp(q, theta):
-    """``normalize(q * Exp(theta))`` (components; exact, finite gradient at ``theta = 0``)."""
-    n2 = linalg.vdot(theta, theta)
-    nonzero = n2 > 0
-    n = jnp.sqrt(jnp.where(nonzero, n2, 1.0))
-    s = jnp.where(nonzero, jnp.sin(0.5 * n) / n, 0.5)
-    c = jnp.where(nonzero, jnp.cos(0.5 * n), 1.0)
-    q1 = linalg.quat_multiply(q, (s * theta[0], s * theta[1], s * theta[2], c))
-    inv = jax.lax.rsqrt(linalg.vdot(q1, q1))
-    return tuple(x * inv for x in q1)
 
 
 def triad(accel, mag, field):
@@ -252,7 +232,7 @@ def _step(params: EkfParams, m: EkfMemory, sensors: Any, dt: Array) -> EkfMemory
     a = tuple(L.vdot(R[i], f) + g[i] for i in range(3))
     p = tuple(p[i] + v[i] * dt + 0.5 * a[i] * dt * dt for i in range(3))
     v = tuple(v[i] + a[i] * dt for i in range(3))
-    q = _times_exp(q, L.vscale(dt, w))
+    q = L.quat_integrate(q, L.vscale(dt, w), 1.0)  # q * Exp(w dt)
     fx = (L.vcross(f, (1.0, 0.0, 0.0)), L.vcross(f, (0.0, 1.0, 0.0)), L.vcross(f, (0.0, 0.0, 1.0)))
     M1 = [[-dt * L.vdot(R[r], fx[j]) for j in range(3)] for r in range(3)]  # dt * (-R [f]x)
     skew_w = _skew(w)
@@ -305,7 +285,7 @@ def _step(params: EkfParams, m: EkfMemory, sensors: Any, dt: Array) -> EkfMemory
     # inject the correction
     p = L.vadd(p, dx[0:3])
     v = L.vadd(v, dx[3:6])
-    q = _times_exp(q, tuple(dx[6:9]))
+    q = L.quat_integrate(q, tuple(dx[6:9]), 1.0)  # q * Exp(dtheta)
     ba, bg = L.vadd(ba, dx[9:12]), L.vadd(bg, dx[12:15])
     R = L.rotation(q)
     f = L.vsub(f_m, ba)
