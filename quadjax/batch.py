@@ -141,14 +141,15 @@ def _customize_controller(cs: Any, world: Worlds) -> Any:
     return cs
 
 
-def init_world(engine: Engine, model: Any, backends: Sequence[Backend], world: Worlds):
-    """Model and initial :class:`quadjax.SimState` of one world (unbatched ``world``)."""
+def init_world(engine: Engine, model: Any, backends: Sequence[Backend], world: Worlds, reference: Any = None):
+    """Model and initial :class:`quadjax.SimState` of one world (unbatched ``world``;
+    ``reference``: :func:`quadjax.sim.init`'s, shared by every world)."""
     if world.vehicle is not None:
         model = engine.with_vehicle(model, world.vehicle)
     if (world.sensors is None) != (world.sensor_key is None):
         raise ValueError("Worlds.sensors and Worlds.sensor_key go together (batch.with_sensors sets both)")
     s0 = sim.init(engine, model, backends, world.state, wind=world.wind, sensors=world.sensors,
-                  key=world.sensor_key)
+                  key=world.sensor_key, reference=reference)
     ctrl = (_customize_controller(s0.ctrl[0], world),) + tuple(s0.ctrl[1:])
     return model, s0.replace(ctrl=ctrl)
 
@@ -174,9 +175,13 @@ def _kernel_rollout(engine: Engine, backends: tuple, num_steps: int, options: di
     if options.get("record_states") or options.get("record_statistics") or options.get("record_every", 1) != 1:
         raise ValueError("fused='kernel', but the kernel does not cover this: recording states or statistics "
                          "is not done in the kernel (it keeps no per-step rows)")
-    loop = sim.Loop(engine, backends, tuple(options.pop("metrics", None) or ()))
+    loop = sim.Loop(engine, backends, tuple(options.pop("metrics", None) or ()),
+                    bounds=options.pop("bounds", sim.health_mod.Bounds()))
 
-    def many(model, worlds):
+    def many(model, worlds, reference):
+        if reference is not None:
+            raise ValueError("fused='kernel', but the kernel does not cover this: the loop's own reference "
+                             "(reference=) is not sampled in the kernel")
         final, out = kernels.rollout_worlds(loop, engine, model, backends, worlds, init_world, num_steps, mesh,
                                             **tuning)
         return _without_trajectories(final), out
@@ -194,17 +199,18 @@ def _compiled(engine: Engine, backends: tuple, num_steps: int, options: tuple, s
     if kwargs.get("metrics") is not None:
         kwargs["metrics"] = dict(kwargs["metrics"])
 
-    def one(model, world):
-        m, s0 = init_world(engine, model, backends, world)
+    def one(model, world, reference):
+        m, s0 = init_world(engine, model, backends, world, reference)
         final, out = sim.rollout(engine, m, backends, s0, num_steps, **kwargs)
         return _without_trajectories(final), out
 
-    return jax.jit(jax.vmap(one, in_axes=(None, 0), axis_name=WORLD_AXIS))
+    return jax.jit(jax.vmap(one, in_axes=(None, 0, None), axis_name=WORLD_AXIS))
 
 
 def _without_trajectories(final: sim.SimState) -> sim.SimState:
-    """The final state without the backends' tabulated trajectories (inputs, not results)."""
-    return final.replace(ctrl=sim._with_trajectories(final.ctrl, (None,) * len(final.ctrl)))
+    """The final state without the tabulated trajectories (the backends' and the loop
+    reference's: inputs, not results)."""
+    return sim._without_loop_tables(final)
 
 
 def default_chunk(worlds: Worlds, num_steps: int, rows_per_world: int = 0) -> int:
@@ -274,12 +280,15 @@ def rollout(
     shard: bool = True,
     progress: bool = False,
     host: bool = False,
+    reference: Any = None,
     **rollout_kwargs: Any,
 ) -> tuple[sim.SimState, sim.Rollout]:
     """Fly every world of ``worlds`` for ``num_steps`` steps; results have a leading batch axis.
 
     ``rollout_kwargs`` go to :func:`quadjax.sim.rollout` (``metrics``, ``record_states``,
-    ``record_statistics``, ``record_every``, ``checkpoint``, ``unroll``, ``fused``). Unlike
+    ``record_statistics``, ``record_every``, ``checkpoint``, ``unroll``, ``fused``, ``bounds``).
+    ``reference``: the loop's own reference for every world (:func:`quadjax.sim.init`; one table,
+    not copied per world), so that any backend's flight gets position errors. Unlike
     :func:`quadjax.sim.rollout`, nothing is recorded per step unless ``record_states`` /
     ``record_statistics`` ask for it: a batch returns every world's ``Rollout.outcome`` and
     ``Rollout.metrics``.
@@ -311,7 +320,9 @@ def rollout(
     chunk = math.ceil(chunk / devices) * devices  # every device gets the same number of worlds
     if fused not in (True, False, "auto", "kernel"):
         raise ValueError(f"fused must be True, False, 'auto' or 'kernel'; got {fused!r}")
-    if fused == "auto" and chunk // devices >= KERNEL_MIN_WORLDS and _kernel_applies(
+    if reference is not None:
+        reference = sim._as_reference(reference, jnp.result_type(model.dt))
+    if fused == "auto" and reference is None and chunk // devices >= KERNEL_MIN_WORLDS and _kernel_applies(
             engine, model, backends, worlds, rollout_kwargs):
         fused = "kernel"
     elif fused == "auto" and chunk < FUSED_MIN_WORLDS:
@@ -338,7 +349,7 @@ def rollout(
         part = jax.tree_util.tree_map(lambda x: jnp.asarray(x)[idx], worlds)
         if mesh is not None:
             part = _place(part, mesh)
-        out = fn(model, part)
+        out = fn(model, part, reference)
         keep = min(chunk, n - start)
         out = jax.tree_util.tree_map(lambda x: x[:keep], out)
         to_host = host or chunk_size is not None or jax.process_count() > 1

@@ -255,6 +255,14 @@ def control(state: State, ref: Reference, integral, gains: Gains, model: Control
 
 
 # --------------------------------------------------------------------------- the backend
+def _next_time(time: Array, t0: float, dt: Array) -> Array:
+    """The controller's clock one step on, ``t0 + (k + 1) dt``: the step count ``k`` is recovered
+    from ``time`` by rounding (exact while ``k`` is far below ``2**23`` in float32), so the clock
+    never accumulates rounding, whatever the flight's length or the float width."""
+    k = jnp.round((time - t0) / dt)
+    return t0 + (k + 1.0) * dt
+
+
 def NonlinearController(
     trajectory: str | os.PathLike | Trajectory | None = None,
     results_file: str | None = None,
@@ -307,6 +315,7 @@ def NonlinearController(
     Allocation(pinv=None, max_rotor_speed=None, saturation=saturation,
                sharpness=saturation_sharpness)  # validates both (clear error now, not at init)
     builtin = trajectory is None
+    t0 = trajectories.GAUSSIAN_START_TIME if builtin else 0.0
 
     def init(vehicle: Vehicle) -> NonlinearControllerState:
         dtype = dtype_of(vehicle.mass)
@@ -320,7 +329,7 @@ def NonlinearController(
             params=ControllerParams(gains=jax.tree_util.tree_map(lambda x: x.astype(dtype), gains0),
                                     model=ctrl_model, trajectory=traj),
             memory=ControllerMemory(
-                time=jnp.asarray(trajectories.GAUSSIAN_START_TIME if builtin else 0.0, dtype),
+                time=jnp.asarray(t0, dtype),
                 index=jnp.zeros((), jnp.int32),
                 integral=z3,
                 statistics=StepStatistics(time=jnp.zeros((), dtype), p=z3, desired_p=z3, ep=z3, ev=z3, er=z3, ew=z3),
@@ -329,12 +338,12 @@ def NonlinearController(
 
     def update(state: State, sensors: Any, cs: NonlinearControllerState, dt: Array):
         del sensors  # the tutorial controller reads the state directly
-        time = cs.time + dt
+        time = _next_time(cs.time, t0, dt)
         if builtin:
             index = cs.index
             ref = trajectories.gaussian(time, reverse=reverse)
         elif sampling == "row":
-            index = trajectories.advance_index(cs.trajectory, cs.index, time)
+            index = trajectories.advance_index(cs.trajectory, cs.index, time, dt * 0.125)
             ref = cs.trajectory.row(index)
         else:
             index = cs.index

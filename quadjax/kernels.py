@@ -308,6 +308,8 @@ def supports(engine: Any, model: Any, backends: Any, sim_state: Any, **options: 
     if arrays:
         return (f"backends {arrays} run on arrays only (Backend.components is False): inside the kernel every "
                 "value is a block of worlds")
+    if getattr(sim_state, "reference", None) is not None:
+        return "the loop's own reference (SimState.reference) is not sampled in the kernel"
     paths = _trajectory_paths(tuple(sim._trajectory_of(cs) for cs in sim_state.ctrl))
     holder = _at(sim_state.ctrl, paths[0], stages=True) if len(paths) == 1 else None
     if len(paths) != 1 or paths[0][0] != 0 or not isinstance(holder, NonlinearControllerState):

@@ -43,7 +43,9 @@ class View(NamedTuple):
     after the step (None if none); model: the engine's model (its ``vehicle``, ``dt``);
     backend_statistics: every backend's ``statistics`` (None where it records none);
     ctrl: every backend's state after the step (an estimator's estimate is there); sensors: the
-    :class:`quadjax.sensors.Sensors` the backends got (None in ``init``).
+    :class:`quadjax.sensors.Sensors` the backends got (None in ``init``); finite: whether the
+    step's results (the new engine state, the command, every backend's state) are finite (a world
+    whose step was not is frozen by the loop, :func:`quadjax.sim.step`).
     """
 
     state: Any
@@ -54,6 +56,7 @@ class View(NamedTuple):
     backend_statistics: tuple = ()
     ctrl: tuple = ()
     sensors: Any = None
+    finite: Any = True
 
 
 @dataclasses.dataclass(frozen=True)
@@ -169,7 +172,7 @@ def outcome() -> Metric:
             sq=acc["sq"] + err2.astype(dt), max=jnp.maximum(acc["max"], err.astype(dt)), last=err.astype(dt),
             zmin=jnp.minimum(acc["zmin"], _lowest(vec(view.state.position)[2], view).astype(dt)),
             sat=acc["sat"] + saturated.astype(dt),
-            bad=acc["bad"] | ~finite((view.state, cmd), _components(view)),
+            bad=acc["bad"] | ~jnp.asarray(view.finite) | ~finite((view.state, cmd), _components(view)),
         )
         return new, None
 

@@ -35,8 +35,12 @@ Accumulated at every physics step inside the compiled ``lax.scan`` (no per-step 
 * ``rms_position_error``, ``max_position_error``, ``final_position_error`` (m, of the first backend
   that records statistics), ``min_altitude`` (m), ``saturation_fraction`` (fraction of steps with
   a rotor commanded at its maximum speed);
-* ``diverged``: a non-finite state or rotor command appeared. Its error metrics are set to NaN and
-  it is left out of every error statistic: counted, never averaged in;
+* ``diverged``: a non-finite state, rotor command or backend state (a NaN gain included)
+  appeared; the loop froze the world there (:mod:`quadjax.health`). Its error metrics are set to
+  NaN and it is left out of every error statistic: counted, never averaged in;
+* ``out_of_bounds``: the world left the :class:`quadjax.health.Bounds` (speed, tilt, altitude,
+  distance from the reference; ``<bound>_step`` says when first). Left out of every statistic
+  like a diverged world;
 * ``hit_ground``: after having been airborne (``airborne_clearance`` above the standing height
   ``Scene.landing_height``), the body came down to within ``ground_margin`` of the standing height
   while the reference was still in the air (so a planned landing is not a crash, and neither is a
@@ -45,8 +49,10 @@ Accumulated at every physics step inside the compiled ``lax.scan`` (no per-step 
 * ``invalid``: the sampled world is not physical (mass, inertia, thrust coefficient or gust time
   constant not positive, inertia violating the triangle inequality, negative drag, rotor lag or
   gust std, a non-finite value) or it starts underground (below the standing height by more than
-  1 mm, scenes with ground). Such worlds are flown anyway, flagged, and left out of the error
-  statistics and of the success rate's denominator;
+  1 mm, scenes with ground), its full thrust is more than :data:`MAX_THRUST_TO_WEIGHT` times its
+  weight, or its start is already non-finite or out of bounds at the first step (``start``). Such
+  worlds are flown anyway, flagged, and left out of the error statistics and of the success
+  rate's denominator; :meth:`MonteCarloResult.reasons` names each one's reasons;
 * ``success``: valid, not diverged, did not hit the ground, RMS error below ``success_threshold``
   (and max error below ``max_error_threshold`` if given).
 
@@ -68,10 +74,11 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from quadjax import batch, metrics, rotations
+from quadjax import batch, health, rotations
 from quadjax.batch import Worlds
 from quadjax._pytree import to_jax
 from quadjax.compile_options import FAST_CPU_COMPILE
+from quadjax.constants import GRAVITY
 from quadjax.controllers import Backend
 from quadjax.engines import Engine
 from quadjax.state import State
@@ -88,7 +95,14 @@ METRICS = ("rms_position_error", "max_position_error", "final_position_error", "
            "saturation_fraction")
 
 #: Per-world boolean flags.
-FLAGS = ("diverged", "hit_ground", "saturated", "invalid", "success")
+FLAGS = ("diverged", "out_of_bounds", "hit_ground", "saturated", "invalid", "success")
+
+#: A world whose full thrust exceeds this many times its weight is ``invalid`` (``thrust_to_weight``):
+#: no multirotor comes near (racing quadrotors reach about 10-20), a sampled mass near zero does.
+MAX_THRUST_TO_WEIGHT = 100.0
+
+#: The bounds of :class:`quadjax.health.Bounds` a world can leave (``<name>_step`` in the outcome).
+BOUND_EVENTS = ("speed", "tilt", "altitude", "distance")
 
 
 # ---------------------------------------------------------------------------- distributions
@@ -480,6 +494,9 @@ def world_parameters(worlds: Worlds) -> dict[str, np.ndarray]:
         out.update(mass=np.asarray(v.mass), inertia=np.asarray(v.inertia),
                    thrust_coefficient=np.asarray(v.thrust_coefficient), drag=np.asarray(v.drag),
                    rotor_time_constant=np.asarray(v.rotor_time_constant))
+    if worlds.gains is not None:
+        for f in dataclasses.fields(worlds.gains):
+            out[f"gains_{f.name}"] = np.asarray(getattr(worlds.gains, f.name))
     if worlds.wind is not None:
         out.update(wind_mean=np.asarray(worlds.wind.mean), gust_std=np.asarray(worlds.wind.gust_std),
                    gust_time_constant=np.asarray(worlds.wind.gust_time_constant))
@@ -514,6 +531,13 @@ def invalid_worlds(worlds: Worlds, landing_height: float | None = None) -> dict[
             reasons["thrust_coefficient"] = ~np.all(p["thrust_coefficient"] > 0, axis=1)
             reasons["drag"] = ~np.all(p["drag"] >= 0, axis=1)
             reasons["rotor_time_constant"] = ~(p["rotor_time_constant"] >= 0)
+            w_max = np.asarray(worlds.vehicle.max_rotor_speed, np.float64).reshape(n, -1)
+            thrust = np.sum(p["thrust_coefficient"].reshape(n, -1) * w_max**2, axis=1)
+            reasons["thrust_to_weight"] = ~(thrust <= MAX_THRUST_TO_WEIGHT * p["mass"] * GRAVITY)
+    gains = [k for k in p if k.startswith("gains_")]
+    if gains:
+        with np.errstate(invalid="ignore"):
+            reasons["gains"] = ~np.all(np.stack([np.all(p[k].reshape(n, -1) >= 0, axis=1) for k in gains]), axis=0)
     if worlds.wind is not None:
         with np.errstate(invalid="ignore"):
             reasons["gust_std"] = ~np.all(p["gust_std"] >= 0, axis=1)
@@ -553,6 +577,10 @@ class MonteCarloResult:
     time: np.ndarray | None = None
     path_index: np.ndarray | None = None
     info: dict = dataclasses.field(default_factory=dict)
+
+    def reasons(self) -> dict[int, list[str]]:
+        """World index -> why it is not clean (:func:`reasons`); clean worlds are not listed."""
+        return reasons(self.outcome)
 
     def save(self, path: str | os.PathLike) -> str:
         """Write everything to one ``.npz`` (``outcome_*``, ``param_*``, ``positions``, ``time``,
@@ -613,44 +641,48 @@ def flags(outcome: Mapping[str, Any], success_threshold: float = 0.25, max_error
           saturation_threshold: float = 0.05) -> dict[str, np.ndarray]:
     """The boolean per-world flags derived from the raw metrics (see the module docstring).
 
-    ``outcome`` needs the metrics and ``diverged``; ``hit_ground`` and ``invalid`` default to
-    False. A world with a non-finite error metric counts as diverged.
+    ``outcome`` needs the metrics and ``diverged``; ``out_of_bounds``, ``hit_ground`` and
+    ``invalid`` default to False. A world is *failed* if it diverged or left the bounds; a failed
+    world is never a success, a crash or saturated: it is counted apart.
     """
     n = np.asarray(outcome["diverged"]).shape[0]
     rms = np.asarray(outcome["rms_position_error"], float)
     mx = np.asarray(outcome["max_position_error"], float)
-    diverged = np.asarray(outcome["diverged"], bool) | ~np.isfinite(rms) | ~np.isfinite(mx)
-    hit = np.asarray(outcome.get("hit_ground", np.zeros(n, bool)), bool) & ~diverged
+    diverged = np.asarray(outcome["diverged"], bool)
+    out = np.asarray(outcome.get("out_of_bounds", np.zeros(n, bool)), bool) & ~diverged
+    failed = diverged | out
+    hit = np.asarray(outcome.get("hit_ground", np.zeros(n, bool)), bool) & ~failed
     invalid = np.asarray(outcome.get("invalid", np.zeros(n, bool)), bool)
     sat_frac = np.asarray(outcome["saturation_fraction"], float)
-    saturated = ~diverged & (np.nan_to_num(sat_frac, nan=0.0) > saturation_threshold)
+    saturated = ~failed & (np.nan_to_num(sat_frac, nan=0.0) > saturation_threshold)
     with np.errstate(invalid="ignore"):
-        good = np.where(diverged, False, rms < success_threshold)
+        good = np.where(failed, False, rms < success_threshold)
         if max_error_threshold is not None:
-            good &= np.where(diverged, False, mx < max_error_threshold)
-    success = ~invalid & ~diverged & ~hit & good
-    return {"diverged": diverged, "hit_ground": hit, "saturated": saturated, "invalid": invalid, "success": success}
+            good &= np.where(failed, False, mx < max_error_threshold)
+    success = ~invalid & ~failed & ~hit & good
+    return {"diverged": diverged, "out_of_bounds": out, "hit_ground": hit, "saturated": saturated,
+            "invalid": invalid, "success": success}
 
 
 def summarize(outcome: Mapping[str, Any], success_threshold: float = 0.25, max_error_threshold: float | None = None,
               saturation_threshold: float = 0.05) -> dict:
     """Counts, rates and percentile tables of the metrics over the *evaluated* worlds.
 
-    Evaluated worlds are those that are valid and did not diverge: diverged worlds are counted
-    (``diverged``) and excluded from every statistic, never averaged in; so are invalid worlds.
-    Rates (``success_rate``, ``diverged_rate``, ...) are fractions of the valid worlds. Percentiles
-    are numpy's (linear interpolation), keys ``p1 p5 p25 p50 p75 p95 p99`` plus ``mean``, ``std``,
-    ``min``, ``max`` and ``count``.
+    Evaluated worlds are those that are valid, did not diverge and stayed in bounds: the others
+    are counted (``invalid``, ``diverged``, ``out_of_bounds``) and excluded from every statistic,
+    never averaged in. Rates (``success_rate``, ``diverged_rate``, ...) are fractions of the
+    valid worlds. Percentiles are numpy's (linear interpolation), keys ``p1 p5 p25 p50 p75 p95
+    p99`` plus ``mean``, ``std``, ``min``, ``max`` and ``count``.
     """
     f = flags(outcome, success_threshold, max_error_threshold, saturation_threshold)
     n = f["diverged"].size
     valid = ~f["invalid"]
     nv = int(valid.sum())
-    evaluated = valid & ~f["diverged"]
+    evaluated = valid & ~f["diverged"] & ~f["out_of_bounds"]
     summary: dict = {"worlds": int(n), "valid": nv, "evaluated": int(evaluated.sum())}
     for k in ("invalid",):
         summary[k] = int(f[k].sum())
-    for k in ("diverged", "hit_ground", "saturated", "success"):
+    for k in ("diverged", "out_of_bounds", "hit_ground", "saturated", "success"):
         c = int((f[k] & valid).sum())
         summary[k] = c
         summary[f"{k}_rate"] = (c / nv) if nv else float("nan")
@@ -661,6 +693,33 @@ def summarize(outcome: Mapping[str, Any], success_threshold: float = 0.25, max_e
     summary["max_error_threshold_m"] = None if max_error_threshold is None else float(max_error_threshold)
     summary["saturation_threshold"] = float(saturation_threshold)
     return summary
+
+
+def reasons(outcome: Mapping[str, Any]) -> dict[int, list[str]]:
+    """Why each world that is not clean is not: world index -> reasons, e.g.
+    ``["invalid: mass", "non_finite at step 0"]`` (invalid parameters, then what the loop saw, with
+    the step at which it first happened)."""
+    n = np.asarray(outcome["diverged"]).shape[0]
+    out: dict[int, list[str]] = {}
+    for key in sorted(k for k in outcome if k.startswith("invalid_")):
+        for i in np.flatnonzero(np.asarray(outcome[key], bool)):
+            out.setdefault(int(i), []).append(f"invalid: {key[len('invalid_'):]}")
+    events = (("non_finite", "diverged_step"),) + tuple((e, f"{e}_step") for e in BOUND_EVENTS)
+    for name, key in events:
+        if key in outcome:
+            steps = np.asarray(outcome[key])
+            for i in np.flatnonzero(steps >= 0):
+                out.setdefault(int(i), []).append(f"{name} at step {int(steps[i])}")
+    return dict(sorted(out.items()))
+
+
+def _first_statistics_of(engine: Engine, model: Any, backends: tuple, worlds: Worlds) -> bool:
+    """Whether the first world's backends record StepStatistics (a reference for the errors)."""
+    from quadjax import sim
+
+    first = jax.tree_util.tree_map(lambda x: jnp.asarray(x)[0], worlds)
+    _, s0 = jax.eval_shape(lambda w: batch.init_world(engine, model, backends, w), first)
+    return sim._first_statistics(s0.ctrl) is not None
 
 
 def run(
@@ -682,6 +741,8 @@ def run(
     shard: bool = True,
     unroll: int = 1,
     fused: bool | str = "auto",
+    reference: Any = None,
+    bounds: health.Bounds | None = None,
 ) -> MonteCarloResult:
     """Fly every world, flag each one and summarise.
 
@@ -695,6 +756,13 @@ def run(
         nothing).
     success_threshold, max_error_threshold, saturation_threshold: see :func:`summarize`.
     ground_margin, airborne_clearance: the ``hit_ground`` rule (module docstring).
+    reference: what the position errors are measured against in every world
+        (:func:`quadjax.sim.init`: a trajectory, a CSV path or a fixed point); needed when no
+        backend records :class:`quadjax.StepStatistics` (e.g. a user's own backend), which is
+        refused without it. Default: the first recording backend's desired position.
+    bounds: the :class:`quadjax.health.Bounds` outside which a world is ``out_of_bounds``
+        (default ``Bounds()``; its ``ground_margin`` and ``airborne_clearance`` are the
+        arguments above).
     progress: a tqdm progress bar over the worlds (one update per chunk; the first includes the
         compile).
     shard: split each chunk over all of ``jax.devices()`` (no effect with one device).
@@ -725,7 +793,17 @@ def run(
     record = record_every is not None and record_paths > 0
     if record and num_steps % int(record_every):
         raise ValueError(f"record_every ({record_every}) must divide num_steps ({num_steps})")
-    wanted = {"flags": metrics.monte_carlo_flags(landing, float(ground_margin), float(airborne_clearance))}
+    bounds = health.Bounds() if bounds is None else bounds
+    if not isinstance(bounds, health.Bounds):
+        raise TypeError(f"bounds must be a quadjax.health.Bounds; got {type(bounds).__name__}")
+    bounds = dataclasses.replace(bounds, ground_margin=ground_margin, airborne_clearance=airborne_clearance)
+    if reference is None and not _first_statistics_of(engine, model, backends, worlds):
+        names = ", ".join(repr(getattr(b, "name", type(b).__name__)) for b in backends)
+        raise ValueError(f"no backend ({names}) records StepStatistics, so there is no reference to measure position "
+                         "errors against: pass reference= (a Trajectory, a CSV path or a point [x, y, z])")
+    from quadjax import metrics
+
+    wanted = {}
     if record:
         wanted["positions"] = metrics.positions()
     rows = 3 * (num_steps // int(record_every)) if record else 0  # recorded positions per world
@@ -733,26 +811,33 @@ def run(
     _, out = batch.rollout(engine, model, backends, worlds, num_steps, chunk_size=chunk, shard=shard,
                            progress=progress, record_states=False, record_statistics=False,
                            record_every=int(record_every) if record else 1, unroll=int(unroll),
-                           metrics=wanted, host=True, fused=fused)
-    flagged = out.metrics["flags"]
+                           metrics=wanted or None, host=True, fused=fused, reference=reference, bounds=bounds)
+    h = out.health
     o = out.outcome
     outcome = dict(rms_position_error=o.rms_position_error, max_position_error=o.max_position_error,
                    final_position_error=o.final_position_error, min_altitude=o.min_altitude,
-                   saturation_fraction=o.saturation_fraction, diverged=o.diverged,
-                   hit_ground=flagged.hit_ground, hit_ground_step=flagged.hit_ground_step,
-                   saturated_step=flagged.saturated_step, diverged_step=flagged.diverged_step)
+                   saturation_fraction=o.saturation_fraction, diverged=np.asarray(o.diverged) | (h.non_finite >= 0),
+                   out_of_bounds=np.any(np.stack([np.asarray(getattr(h, e)) >= 0 for e in BOUND_EVENTS]), axis=0),
+                   hit_ground=h.ground >= 0, hit_ground_step=h.ground,
+                   saturated_step=h.saturation, diverged_step=h.non_finite,
+                   **{f"{e}_step": getattr(h, e) for e in BOUND_EVENTS})
     outcome = {k: np.asarray(v) for k, v in outcome.items()}
-    reasons = invalid_worlds(worlds, landing if has_ground else None)
-    outcome["invalid"] = np.any(np.stack(list(reasons.values())), axis=0)
-    for k in ("diverged", "hit_ground"):
+    invalid = invalid_worlds(worlds, landing if has_ground else None)
+    # a world already out of bounds or non-finite at its first step was never flown: its start is invalid
+    invalid["start"] = np.any(np.stack([np.asarray(getattr(h, e)) == 0 for e in health.FAILURES]), axis=0)
+    outcome["invalid"] = np.any(np.stack(list(invalid.values())), axis=0)
+    outcome.update({f"invalid_{k}": v for k, v in invalid.items()})
+    for k in ("diverged", "out_of_bounds", "hit_ground"):
         outcome[k] = outcome[k].astype(bool)
     f = flags(outcome, success_threshold, max_error_threshold, saturation_threshold)
     outcome.update(f)
-    # a diverged world's metrics mean nothing: NaN, so that no average can take them in silently
+    # a failed world's metrics mean nothing: NaN, so that no average can take them in silently
     for k in METRICS:
-        outcome[k] = np.where(f["diverged"], np.nan, outcome[k].astype(float))
+        outcome[k] = np.where(f["diverged"] | f["out_of_bounds"], np.nan, outcome[k].astype(float))
     summary = summarize(outcome, success_threshold, max_error_threshold, saturation_threshold)
-    summary["invalid_reasons"] = {k: int(v.sum()) for k, v in reasons.items() if v.any()}
+    summary["invalid_reasons"] = {k: int(v.sum()) for k, v in invalid.items() if v.any()}
+    summary["out_of_bounds_reasons"] = {e: int((outcome[f"{e}_step"] >= 0).sum()) for e in BOUND_EVENTS
+                                        if (outcome[f"{e}_step"] >= 0).any()}
     positions = time = path_index = None
     if record:
         positions = np.asarray(out.rows["positions"])[:record_paths]
@@ -760,7 +845,7 @@ def run(
         time = ((np.arange(positions.shape[1]) + 1) * int(record_every) - 1) * dt  # before each block's last step
         path_index = np.arange(positions.shape[0])
     info = {"num_steps": num_steps, "dt": float(np.asarray(model.dt)), "engine": type(engine).__name__,
-            "scene": repr(scene), "chunk_size": chunk}
+            "scene": repr(scene), "chunk_size": chunk, "bounds": dataclasses.asdict(bounds)}
     return MonteCarloResult(outcome=outcome, summary=summary, parameters=world_parameters(worlds),
                             positions=positions, time=time, path_index=path_index, info=info)
 
@@ -773,11 +858,14 @@ def format_summary(summary: Mapping[str, Any]) -> str:
         f"success     {s['success']:>7d}  ({100 * s['success_rate']:.2f} % of valid; RMS error < "
         f"{s['success_threshold_m']:g} m" + (f", max < {s['max_error_threshold_m']:g} m" if s.get("max_error_threshold_m") else "") + ")",
         f"diverged    {s['diverged']:>7d}  ({100 * s['diverged_rate']:.2f} %)",
+        f"out of bounds {s.get('out_of_bounds', 0):>5d}  ({100 * s.get('out_of_bounds_rate', 0.0):.2f} %)",
         f"hit ground  {s['hit_ground']:>7d}  ({100 * s['hit_ground_rate']:.2f} %)",
         f"saturated   {s['saturated']:>7d}  ({100 * s['saturated_rate']:.2f} %; > {100 * s['saturation_threshold']:g} % of steps)",
     ]
     if s.get("invalid_reasons"):
         lines.append("invalid: " + ", ".join(f"{k} {v}" for k, v in s["invalid_reasons"].items()))
+    if s.get("out_of_bounds_reasons"):
+        lines.append("out of bounds: " + ", ".join(f"{k} {v}" for k, v in s["out_of_bounds_reasons"].items()))
     cols = ("mean", "p5", "p25", "p50", "p75", "p95", "p99", "max")
     lines.append("")
     lines.append(f"{'metric':<24}" + "".join(f"{c:>9}" for c in cols))

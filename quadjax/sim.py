@@ -26,6 +26,7 @@ import numpy as np
 
 from quadjax import backends as backends_mod
 from quadjax import linalg, noise, remat
+from quadjax import health as health_mod
 from quadjax import metrics as metrics_mod
 from quadjax.metrics import Outcome
 from quadjax import wind as wind_process
@@ -37,6 +38,7 @@ from quadjax.scene import Scene
 from quadjax import sensors as sensors_mod
 from quadjax.sensors import Sensors
 from quadjax.state import State
+from quadjax import trajectories as trajectories_mod
 from quadjax.trajectories import Trajectory
 from quadjax.vehicle import IRIS, HEXACOPTER, Vehicle
 from quadjax.wind import Wind
@@ -59,14 +61,18 @@ STATISTICS_KEYS = ("time", "p", "desired_p", "ep", "ev", "er", "ew")
 @pytree_dataclass
 class SimState:
     """Everything that changes during a flight: physics state, backend states, step count,
-    (optionally) the wind process with its PRNG key and the sensor stage
-    (:class:`quadjax.sensors.SensorsState`: parameters, key, biases, last samples)."""
+    (optionally) the wind process with its PRNG key, the sensor stage
+    (:class:`quadjax.sensors.SensorsState`: parameters, key, biases, last samples) and the loop's
+    own reference (a :class:`Trajectory` with its row index, or a fixed point; :func:`init`'s
+    ``reference``) against which the metrics measure the position error."""
 
     physics: Any
     ctrl: tuple
     step: Array
     wind: Wind | None = None
     sensors: sensors_mod.SensorsState | None = None
+    reference: Any = None
+    reference_index: Array | None = None
 
 
 @pytree_dataclass
@@ -79,8 +85,8 @@ class Rollout:
     states are recorded). Histories have a leading time axis with one row per ``record_every``
     steps. ``outcome`` summarises the whole flight (:class:`quadjax.metrics.Outcome`);
     ``metrics`` holds the value of every extra metric asked for, by name, and ``rows`` the
-    per-step rows of those that emit them (one every ``record_every`` steps); ``diverged`` is
-    ``outcome.diverged``.
+    per-step rows of those that emit them (one every ``record_every`` steps); ``health`` what went
+    wrong and when (:class:`quadjax.health.Health`); ``diverged`` is ``outcome.diverged``.
     """
 
     statistics: tuple
@@ -89,6 +95,7 @@ class Rollout:
     outcome: Outcome
     metrics: dict = dataclasses.field(default_factory=dict)
     rows: dict = dataclasses.field(default_factory=dict)
+    health: health_mod.Health | None = None
 
     @property
     def diverged(self) -> Array:
@@ -132,17 +139,18 @@ def _view(engine: Engine, model: Any, backends: Sequence[Backend], sim_state: Si
     sensors = Sensors() if sensors is None else sensors
     ctrl, refs = [], []
     for i, (backend, cs) in enumerate(zip(backends, sim_state.ctrl)):
-        if components and not getattr(backend, "components", False):
+        on_arrays = components and not getattr(backend, "components", False)
+        if on_arrays:
             # a backend on arrays (its own state stays arrays in the carry, Loop.start): the state
             # joined for it, and the driver's command split for the engine
             if arrays is None:
                 arrays = State(**{f.name: linalg.join(getattr(state, f.name)) for f in dataclasses.fields(State)})
                 array_sensors = linalg.join_tree(sensors)
-            rotor_ref, cs = backend.update(arrays, array_sensors, cs, dt)
+            rotor_ref, cs = _checked_output(backend, i, backend.update(arrays, array_sensors, cs, dt), model, False)
             if i == 0:
                 rotor_ref = linalg.split(rotor_ref)
         else:
-            rotor_ref, cs = backend.update(state, sensors, cs, dt)
+            rotor_ref, cs = _checked_output(backend, i, backend.update(state, sensors, cs, dt), model, components)
         ctrl.append(cs)
         refs.append(rotor_ref)
     wind = sim_state.wind
@@ -151,13 +159,105 @@ def _view(engine: Engine, model: Any, backends: Sequence[Backend], sim_state: Si
     else:
         physics = engine.step(model, sim_state.physics, refs[0], wind=wind.velocity)
         wind = wind_process.step(wind, dt)
-    new = SimState(physics=physics, ctrl=tuple(ctrl), step=sim_state.step + 1, wind=wind, sensors=sensor_state)
+    new = sim_state.replace(physics=physics, ctrl=tuple(ctrl), step=sim_state.step + 1, wind=wind,
+                            sensors=sensor_state)
+    reference = None
+    if sim_state.reference is not None:  # the loop's own reference, on the controller's clock
+        reference, index = _reference_position(sim_state.reference, sim_state.reference_index, sim_state.step, dt,
+                                               components)
+        new = new.replace(reference_index=index)
+    ctrl_now = _without_tables(new.ctrl)
+    on_arrays = tuple(components and not getattr(b, "components", False) for b in backends)
+    ok = metrics_mod.finite((physics, refs[0], tuple(c for c, a in zip(ctrl_now, on_arrays) if not a)), components)
+    if any(on_arrays):  # an array backend's own state keeps its arrays in the component loop
+        ok = ok & metrics_mod.finite(tuple(c for c, a in zip(ctrl_now, on_arrays) if a))
+    new = _frozen_unless(ok, new, sim_state)
     stats = _first_statistics(new.ctrl)
-    view = metrics_mod.View(state=state, command=refs[0], reference=None if stats is None else stats.desired_p,
+    if reference is None and stats is not None:
+        reference = stats.desired_p
+    view = metrics_mod.View(state=state, command=refs[0], reference=reference,
                             statistics=stats, model=model,
                             backend_statistics=tuple(_statistics(cs) for cs in new.ctrl),
-                            ctrl=new.ctrl, sensors=sensors)
+                            ctrl=new.ctrl, sensors=sensors, finite=ok)
     return new, view
+
+
+def _reference_position(reference: Any, index: Array, step: Array, dt: Any, components: bool) -> tuple:
+    """``(position, index)`` of the loop's reference at step ``step``: a fixed point as it is; a
+    trajectory's row at time ``(step + 1) dt`` by the seed's row rule
+    (:func:`quadjax.trajectories.advance_index`, as :func:`quadjax.NonlinearController` samples)."""
+    if not isinstance(reference, Trajectory):
+        return reference, index
+    dt = linalg.join(dt) if isinstance(dt, tuple) else dt
+    time = (step + 1).astype(reference.t.dtype) * dt
+    index = trajectories_mod.advance_index(reference, index, time, dt * 0.125)
+    p = reference.p[index]
+    return (linalg.split(p) if components else p), index
+
+
+def _as_reference(reference: Any, dtype: Any) -> Any:
+    """A loop reference (:func:`init`'s ``reference``) in the model's float dtype, checked."""
+    if isinstance(reference, (str, os.PathLike)):
+        reference = trajectories_mod.load_csv(reference, dtype=dtype)
+    if isinstance(reference, Trajectory):
+        return jax.tree_util.tree_map(
+            lambda x: x.astype(dtype) if jnp.issubdtype(x.dtype, jnp.floating) else x, reference)
+    if isinstance(reference, jax.core.Tracer):
+        return reference.astype(dtype)
+    try:
+        point = np.asarray(reference, dtype=np.float64)
+    except (TypeError, ValueError):
+        raise TypeError(f"reference must be a Trajectory, a CSV path or a point [x, y, z] (m, ENU); got "
+                        f"{type(reference).__name__}") from None
+    if point.shape != (3,) or not np.all(np.isfinite(point)):
+        raise ValueError(f"reference must be a finite point [x, y, z] (m, ENU) of shape (3,); got {point.tolist()}")
+    return jnp.asarray(point, dtype)
+
+
+def _without_tables(ctrl: tuple) -> tuple:
+    """The backend states without their tabulated trajectories (inputs; a padded table may hold
+    anything past its length)."""
+    return _with_trajectories(ctrl, (None,) * len(ctrl))
+
+
+def _frozen_unless(ok: Array, new: SimState, old: SimState) -> SimState:
+    """``new`` where the step's results are finite, else ``old`` (the world is held at its last
+    finite state; the step counter, shared by the batch's schedules, still advances)."""
+    tables = tuple(_trajectory_of(cs) for cs in new.ctrl)  # inputs: never selected per step
+    a = new.replace(step=old.step, ctrl=_without_tables(new.ctrl))
+    b = old.replace(ctrl=_without_tables(old.ctrl))
+    held = jax.tree_util.tree_map(lambda x, y: jnp.where(ok, x, y), a, b)
+    return held.replace(step=new.step, ctrl=_with_trajectories(held.ctrl, tables))
+
+
+def _checked_output(backend: Backend, index: int, out: Any, model: Any, components: bool) -> tuple:
+    """``(rotor_ref, ctrl_state)`` from a backend's ``update``, checked once at trace time: a pair,
+    and for the first backend (the one that drives the rotors) one floating speed per rotor."""
+    name = getattr(backend, "name", None) or type(backend).__name__
+    if not (isinstance(out, tuple) and len(out) == 2):
+        got = f"a tuple of {len(out)}" if isinstance(out, tuple) else type(out).__name__
+        raise TypeError(f"backend {index} ({name}): update must return (rotor_ref, ctrl_state); got {got}")
+    rotor_ref, cs = out
+    if index == 0:
+        limit = model.vehicle.max_rotor_speed
+        expected = (len(limit),) if isinstance(limit, tuple) else tuple(jnp.shape(limit))
+        if components:
+            got = (f"{len(rotor_ref)} components" if isinstance(rotor_ref, tuple)
+                   else f"an array of shape {jnp.shape(rotor_ref)}")
+            ok = isinstance(rotor_ref, tuple) and (len(rotor_ref),) == expected
+            what = f"a tuple of {expected[-1]} rotor-speed components (a components=True backend)"
+        else:
+            got = f"a tuple of {len(rotor_ref)}" if isinstance(rotor_ref, tuple) else f"shape {jnp.shape(rotor_ref)}"
+            ok = not isinstance(rotor_ref, tuple) and tuple(jnp.shape(rotor_ref)) == expected
+            what = f"rotor speeds of shape {expected} (rad/s, one per rotor)"
+        if not ok:
+            raise ValueError(f"backend {index} ({name}): update returned rotor_ref of {got}; expected {what}")
+        leaves = rotor_ref if isinstance(rotor_ref, tuple) else (rotor_ref,)
+        for x in leaves:
+            if not jnp.issubdtype(jnp.result_type(x), jnp.floating):
+                raise TypeError(f"backend {index} ({name}): rotor_ref must be floating (rad/s); got "
+                                f"{jnp.result_type(x)}")
+    return rotor_ref, cs
 
 
 def step(
@@ -170,12 +270,19 @@ def step(
 
 
 def init(engine: Engine, model: Any, backends: Sequence[Backend], state: State,
-         wind: Wind | None = None, sensors: Any = None, key: Array | None = None) -> SimState:
+         wind: Wind | None = None, sensors: Any = None, key: Array | None = None,
+         reference: Any = None) -> SimState:
     """The initial :class:`SimState` for ``state`` (every backend's ``init`` with the vehicle).
 
     ``sensors``: a :class:`quadjax.sensors.SensorSuite` (with ``key``, the noise's PRNG key) or
     an initialised :class:`quadjax.sensors.SensorsState`; the world then carries the sensor stage
     and backends receive its samples.
+
+    ``reference``: what the loop measures the position error against (``Rollout.outcome``,
+    ``Rollout.health``, every metric's ``View.reference``), whatever the backends: a
+    :class:`Trajectory` or a CSV path (sampled by the seed's row rule at ``(k + 1) dt``) or a fixed
+    point ``[x, y, z]`` (m, ENU). None (default): the desired position of the first backend that
+    records :class:`StepStatistics` (none: no position error is measured).
     """
     vehicle = model.vehicle
     if wind is not None:
@@ -194,12 +301,16 @@ def init(engine: Engine, model: Any, backends: Sequence[Backend], state: State,
         raise TypeError(f"sensors must be a quadjax.sensors.SensorSuite or SensorsState; got {type(sensors).__name__}")
     elif key is not None:
         raise ValueError("key= is the sensor noise's key: give it with sensors=SensorSuite(...)")
+    if reference is not None:
+        reference = _as_reference(reference, model.dt.dtype)
     return SimState(
         physics=physics,
         ctrl=tuple(b.init(vehicle) for b in backends),
         step=jnp.zeros((), jnp.int32),
         wind=wind,
         sensors=sensors,
+        reference=reference,
+        reference_index=None if reference is None else jnp.zeros((), jnp.int32),
     )
 
 
@@ -244,6 +355,26 @@ def _with_trajectory(cs: Any, traj: Any) -> Any:
 def _with_trajectories(ctrl: tuple, trajectories: tuple) -> tuple:
     """``ctrl`` with each backend state's tabulated trajectories set (or removed, with None)."""
     return tuple(_with_trajectory(cs, t) for cs, t in zip(ctrl, trajectories))
+
+
+def _table(reference: Any) -> Trajectory | None:
+    return reference if isinstance(reference, Trajectory) else None
+
+
+def _without_loop_tables(s: SimState) -> SimState:
+    """``s`` without its tabulated trajectories (the backends' and the loop reference's): they
+    never change, and a checkpointed backward pass would otherwise save a copy at every step."""
+    s = s.replace(ctrl=_without_tables(s.ctrl))
+    return s.replace(reference=None) if isinstance(s.reference, Trajectory) else s
+
+
+def _with_loop_tables(s: SimState, tables: tuple) -> SimState:
+    """``s`` with the tables :func:`_without_loop_tables` took (``tables``: the backends', then
+    the loop reference's)."""
+    s = s.replace(ctrl=_with_trajectories(s.ctrl, tables[:len(s.ctrl)]))
+    if len(tables) > len(s.ctrl) and tables[len(s.ctrl)] is not None:
+        s = s.replace(reference=tables[len(s.ctrl)])
+    return s
 
 
 def _checkpoint_mode(engine: Engine, checkpoint: bool | str) -> bool | str:
@@ -299,6 +430,7 @@ def rollout(
     checkpoint: bool | str = False,
     unroll: int = 1,
     fused: bool | str = False,
+    bounds: health_mod.Bounds = health_mod.Bounds(),
 ) -> tuple[SimState, Rollout]:
     """Fly ``num_steps`` physics steps with ``lax.scan``; pure, jittable (``num_steps`` static).
 
@@ -325,6 +457,8 @@ def rollout(
         (:mod:`quadjax.linalg`), which XLA compiles into a few loop fusions per step (raises if
         the engine cannot, e.g. MJX); ``"auto"``: do so wherever it applies; ``False``
         (default): the step on arrays. Same values to rounding.
+    bounds:
+        The envelope of :class:`quadjax.health.Health` (``Rollout.health``).
     """
     if num_steps < 1:
         raise ValueError(f"num_steps must be at least 1; got {num_steps}")
@@ -338,9 +472,12 @@ def rollout(
         raise ValueError(f"unroll must be a positive number of steps; got {unroll}")
     checkpoint = _checkpoint_mode(engine, checkpoint)
     extra = dict(metrics or {})
-    reserved = sorted(set(extra) & {"outcome", "_recording"})
+    reserved = sorted(set(extra) & {"outcome", "health", "_recording"})
     if reserved:
-        raise ValueError(f"metric name(s) {reserved} are taken by the loop's own (Rollout.outcome, recordings)")
+        raise ValueError(f"metric name(s) {reserved} are taken by the loop's own (Rollout.outcome, "
+                         "Rollout.health, recordings)")
+    if not isinstance(bounds, health_mod.Bounds):
+        raise TypeError(f"bounds must be a quadjax.health.Bounds; got {type(bounds).__name__}")
     for name, m in extra.items():
         if not isinstance(m, metrics_mod.Metric):
             raise TypeError(f"metric {name!r} must be a quadjax.metrics.Metric; got {type(m).__name__}")
@@ -351,7 +488,8 @@ def rollout(
             components = True
         elif fused is True:
             raise ValueError(f"fused=True, but the fused rollout does not cover this: {reason}")
-    loop = Loop(engine, tuple(backends), tuple(extra.items()), bool(record_states), bool(record_statistics))
+    loop = Loop(engine, tuple(backends), tuple(extra.items()), bool(record_states), bool(record_statistics),
+                bounds)
     carry, loop_model, trajectories = loop.start(model, sim_state, components)
 
     def one_step(carry, _):
@@ -394,9 +532,13 @@ class Loop:
     metrics: tuple = ()  # (name, Metric) pairs
     record_states: bool = False
     record_statistics: bool = False
+    bounds: health_mod.Bounds = health_mod.Bounds()
 
     def all_metrics(self) -> dict:
-        return {"outcome": metrics_mod.outcome(), **dict(self.metrics)}
+        scene = getattr(self.engine, "scene", None)
+        ground = float(scene.landing_height) if getattr(scene, "ground", False) else None
+        return {"outcome": metrics_mod.outcome(), "health": health_mod.health(self.bounds, ground),
+                **dict(self.metrics)}
 
     @property
     def records(self) -> bool:
@@ -406,8 +548,8 @@ class Loop:
         """``(carry, loop_model, trajectories)``: the loop's initial carry and model, and the
         backends' tabulated trajectories, which stay out of the carry (they never change; a
         checkpointed backward pass would otherwise save a copy of each at every step)."""
-        trajectories = tuple(_trajectory_of(cs) for cs in sim_state.ctrl)
-        s = sim_state.replace(ctrl=_with_trajectories(sim_state.ctrl, (None,) * len(trajectories)))
+        trajectories = tuple(_trajectory_of(cs) for cs in sim_state.ctrl) + (_table(sim_state.reference),)
+        s = _without_loop_tables(sim_state)
         if s.wind is not None:
             s = s.replace(wind=_prepared_wind(s.wind, model.dt.dtype))
         loop_model = model
@@ -425,9 +567,9 @@ class Loop:
     def body(self, carry, loop_model: Any, trajectories: tuple):
         """One step: ``(carry, row)`` (``row`` None unless the loop records)."""
         s, accs = carry
-        s = s.replace(ctrl=_with_trajectories(s.ctrl, trajectories))
+        s = _with_loop_tables(s, trajectories)
         new, view = _view(self.engine, loop_model, self.backends, s)
-        new = new.replace(ctrl=_with_trajectories(new.ctrl, (None,) * len(trajectories)))
+        new = _without_loop_tables(new)
         metrics = self.all_metrics()
         updated = {k: metrics[k].update(accs[k], view) for k in metrics}
         accs = {k: u[0] for k, u in updated.items()}
@@ -441,14 +583,18 @@ class Loop:
     def finish(self, model: Any, sim_state: SimState, carry, trajectories: tuple, num_steps: int, rows=None):
         """``(final SimState, Rollout)`` from the loop's final carry (arrays again)."""
         final, accs = carry
-        reference = sim_state.replace(ctrl=_with_trajectories(sim_state.ctrl, (None,) * len(trajectories)))
+        trajectories = tuple(trajectories)
+        if len(trajectories) == len(self.backends):  # a caller that passes the backends' tables only
+            trajectories = trajectories + (_table(sim_state.reference),)
+        reference = _without_loop_tables(sim_state)
         if reference.wind is not None:  # as Loop.start carries it
             reference = reference.replace(wind=_prepared_wind(reference.wind, model.dt.dtype))
         final = join_like(reference, final)
-        final = final.replace(ctrl=_with_trajectories(final.ctrl, trajectories))
+        final = _with_loop_tables(final, trajectories)
         final_state = self.engine.read_state(model, final.physics)
         values = {k: m.finish(accs[k], final_state, num_steps) for k, m in self.all_metrics().items()}
         outcome = values.pop("outcome")
+        health = values.pop("health")
         nothing = tuple(None for _ in self.backends)
         rows = dict(rows or {})
         recorded = rows.pop("_recording", None)
@@ -459,7 +605,7 @@ class Loop:
         else:
             stats, states, rotor_ref = nothing, None, None
         return final, Rollout(statistics=stats, states=states, rotor_ref=rotor_ref, outcome=outcome,
-                              metrics=values, rows=rows)
+                              metrics=values, rows=rows, health=health)
 
 
 # ----------------------------------------------------------------------------- statistics

@@ -12,7 +12,10 @@ either order and :func:`save_csv` writes Pegasus' order.
 Sampling, at controller time ``t``:
 
 * ``"row"`` (the seed's rule, default): keep a row index; each control step it advances by at
-  most one row, when ``t >= t[index + 1]``. See :func:`advance_index`.
+  most one row, when ``t >= t[index + 1]`` (the controller's ``t`` is ``t0 + k dt`` from its
+  integer step count, and a row time within ``dt / 8`` after a step counts as that step, so
+  float32 and float64 pick the same rows; Pegasus' float64 running sum ``t += dt`` misses some
+  of those exact ties by rounding). See :func:`advance_index`.
 * ``"linear"``: linear interpolation between rows, clamped at both ends. See :func:`interpolate`.
 """
 
@@ -252,10 +255,12 @@ def pad(trajectory: Trajectory, num_rows: int) -> Trajectory:
 
 
 # ---------------------------------------------------------------------------------- sampling
-def advance_index(trajectory: Trajectory, index: Array, time: Array) -> Array:
-    """The seed's row rule: move to the next row when ``time >= t[index + 1]`` (one row a call)."""
+def advance_index(trajectory: Trajectory, index: Array, time: Array, tolerance: Array | float = 0.0) -> Array:
+    """The seed's row rule: move to the next row when ``time >= t[index + 1] - tolerance`` (one
+    row a call). ``tolerance`` absorbs the rounding of ``time`` and of the stored row times at
+    exact ties (the controller passes ``dt / 8``)."""
     nxt = jnp.minimum(index + 1, trajectory.length - 1)
-    step = (index < trajectory.length - 1) & (time >= trajectory.time_at(nxt))
+    step = (index < trajectory.length - 1) & (time >= trajectory.time_at(nxt) - tolerance)
     return jnp.where(step, index + 1, index)
 
 

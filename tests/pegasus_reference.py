@@ -6,6 +6,8 @@ Written from the tutorial's equations (the Pegasus tutorial's text), using scipy
 
 from __future__ import annotations
 
+from fractions import Fraction
+
 import numpy as np
 from scipy.spatial.transform import Rotation
 
@@ -67,11 +69,19 @@ def control(p, q_xyzw, v, w, ref, integral, dt, Kp, Kd, Ki, Kr, Kw, m=1.5, g=9.8
 
 
 def row_schedule(t_rows, dt, num_steps, t0=0.0):
-    """The seed's reference row at each update: time += dt, then advance at most one row."""
-    index, time, out = 0, t0, []
-    for _ in range(num_steps):
-        time += dt
-        if index < len(t_rows) - 1 and time >= t_rows[index + 1]:
+    """The seed's reference row at each update, in exact rational arithmetic: the time of update
+    ``k`` is ``t0 + (k + 1) dt`` and the row advances (at most one a call) when it has reached the
+    next row's time. (Pegasus' float64 running sum ``time += dt`` falls just below some exact
+    ties, e.g. 5 steps of 0.004 s against a row at 0.02 s.) Times are taken as their decimals
+    (9 places), as a CSV writes them."""
+    def exact(x):
+        return Fraction(str(round(float(x), 9)))
+
+    rows = [exact(t) for t in t_rows]
+    index, out = 0, []
+    for k in range(num_steps):
+        time = exact(t0) + (k + 1) * exact(dt)
+        if index < len(rows) - 1 and time >= rows[index + 1]:
             index += 1
         out.append(index)
     return np.array(out)

@@ -36,19 +36,33 @@ def test_gaussian_values():
 
 
 def test_row_rule_matches_seed_loop():
+    """The row rule on the controller's clock (``(k + 1) dt``, tolerance ``dt / 8``) picks the
+    seed's rows in exact arithmetic, in float32 and float64 alike (ties every 5 steps here)."""
     t = np.arange(50) * 0.01
-    traj = qj.trajectories.from_arrays(t, np.zeros((50, 3)))
     dt = 0.004
     expect = ref_impl.row_schedule(t, dt, 200)
-    index, time, got = jnp.int32(0), 0.0, []
-    with jax.enable_x64(True):
-        traj64 = qj.trajectories.from_arrays(t, np.zeros((50, 3)), dtype=jnp.float64)
-        for _ in range(200):
-            time += dt
-            index = trajectories.advance_index(traj64, index, jnp.float64(time))
-            got.append(int(index))
-    np.testing.assert_array_equal(got, expect)
-    assert got[-1] == 49  # saturates at the last row
+    for dtype in (jnp.float32, jnp.float64):
+        with jax.enable_x64(dtype == jnp.float64):
+            traj = qj.trajectories.from_arrays(t, np.zeros((50, 3)), dtype=dtype)
+            step = jax.jit(lambda index, k: trajectories.advance_index(
+                traj, index, (k + 1).astype(dtype) * jnp.asarray(dt, dtype), jnp.asarray(dt / 8, dtype)))
+            index, got = jnp.int32(0), []
+            for k in range(200):
+                index = step(index, jnp.int32(k))
+                got.append(int(index))
+        np.testing.assert_array_equal(got, expect, err_msg=str(dtype))
+
+
+def test_controller_clock_does_not_drift():
+    """An hour of 250 Hz steps in float32: the clock reads ``(k + 1) dt`` to float32 rounding
+    (a running sum ``t += dt`` read 3,573.94 s after 3,600 s)."""
+    from quadjax.controllers import _next_time
+
+    dt = jnp.float32(0.004)
+    n = 900_000
+    t = jax.jit(lambda: jax.lax.fori_loop(0, n, lambda i, t: _next_time(t, 0.0, dt), jnp.float32(0.0)))()
+    assert t.dtype == jnp.float32
+    assert abs(float(t) - 3600.0) <= 3e-4  # one float32 ulp at 3,600 s is 2.4e-4
 
 
 def test_interpolation():
