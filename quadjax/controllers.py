@@ -259,7 +259,7 @@ def _next_time(time: Array, t0: float, dt: Array) -> Array:
     """The controller's clock one step on, ``t0 + (k + 1) dt``: the step count ``k`` is recovered
     from ``time`` by rounding (exact while ``k`` is far below ``2**23`` in float32), so the clock
     never accumulates rounding, whatever the flight's length or the float width."""
-    k = jnp.round((time - t0) / dt)
+    k = jnp.floor((time - t0) / dt + 0.5)  # round to nearest (floor lowers everywhere, Pallas included)
     return t0 + (k + 1.0) * dt
 
 

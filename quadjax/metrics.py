@@ -10,8 +10,8 @@ and the first recording backend's statistics. It keeps an accumulator pytree::
 
 like an optax transform, written once and run by every loop: the generic one (arrays), the
 fused ones and the Pallas kernel (component tuples, :mod:`quadjax.linalg`), so every update
-here is written on components (:func:`vec`). The per-flight :class:`Outcome`, Monte Carlo's
-flags (:func:`monte_carlo_flags`), the tuning losses (:func:`tracking_losses`) and the recording
+here is written on components (:func:`vec`). The per-flight :class:`Outcome`, the world's
+health (:mod:`quadjax.health`), the tuning losses (:func:`tracking_losses`) and the recording
 of per-step histories (:func:`recording`) are metrics.
 
 A non-finite state or command marks the world ``diverged`` and its metric values stay what they
@@ -181,56 +181,6 @@ def outcome() -> Metric:
             rms_position_error=jnp.sqrt(acc["sq"] / num_steps), max_position_error=acc["max"],
             final_position_error=acc["last"], min_altitude=acc["zmin"],
             saturation_fraction=acc["sat"] / num_steps, diverged=acc["bad"] | ~finite(final_state))
-
-    return Metric(init, update, finish)
-
-
-# -------------------------------------------------------------------------- monte carlo
-@pytree_dataclass
-class Flags:
-    """Per-flight events and the step at which each first happened (-1: never)."""
-
-    hit_ground: Array
-    hit_ground_step: Array
-    saturated_step: Array
-    diverged_step: Array
-
-
-@functools.lru_cache(maxsize=None)  # one Metric per configuration: compiled once
-def monte_carlo_flags(ground_height: float, ground_margin: float = 0.02,
-                      airborne_clearance: float = 0.1) -> Metric:
-    """``hit_ground`` and the first step of a ground hit, a saturated command and divergence.
-
-    ``hit_ground``: after having been airborne (``airborne_clearance`` above the standing height
-    ``ground_height``), the body came down to within ``ground_margin`` of it while the reference
-    was still in the air (a planned landing is not a crash, nor a take-off that has not left yet).
-    """
-
-    def init(view):
-        z = _lowest(vec(view.state.position)[2], view)
-        never = jnp.asarray(-1, jnp.int32)
-        return dict(step=jnp.asarray(0, jnp.int32), airborne=z > ground_height + airborne_clearance,
-                    hit=never, sat=never, bad=jnp.where(finite(view.state, _components(view)), never, 0))
-
-    def update(acc, view):
-        z = _lowest(vec(view.state.position)[2], view)
-        ref_z = jnp.asarray(jnp.inf, z.dtype) if view.reference is None else _lowest(vec(view.reference)[2], view)
-        hit = acc["airborne"] & (z <= ground_height + ground_margin) & (ref_z > ground_height + airborne_clearance)
-        saturated = _saturated(view)
-        bad = ~finite((view.state, view.command), _components(view))
-        k = acc["step"]
-
-        def first(prev, now):
-            return jnp.where((prev < 0) & now, k, prev)
-
-        new = dict(step=k + 1, airborne=acc["airborne"] | (z > ground_height + airborne_clearance),
-                   hit=first(acc["hit"], hit), sat=first(acc["sat"], saturated), bad=first(acc["bad"], bad))
-        return new, None
-
-    def finish(acc, final_state, num_steps):
-        bad = jnp.where((acc["bad"] < 0) & ~finite(final_state), num_steps, acc["bad"])
-        return Flags(hit_ground=acc["hit"] >= 0, hit_ground_step=acc["hit"], saturated_step=acc["sat"],
-                     diverged_step=bad)
 
     return Metric(init, update, finish)
 

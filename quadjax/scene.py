@@ -191,3 +191,22 @@ def build_mjcf(vehicle: Vehicle | Sequence[Vehicle], scene: Scene = Scene(), dt:
   </worldbody>
 {contact}</mujoco>
 """
+
+
+def overlapping_vehicles(vehicles: Sequence[Vehicle], positions: np.ndarray,
+                         landing_height: float = LANDING_HEIGHT) -> list[tuple[int, int]]:
+    """The pairs ``(i, j)`` of vehicles whose collision boxes (:func:`vehicle_body_xml`, level)
+    overlap at ``positions`` ((N, 3), m)."""
+    positions = np.asarray(positions, dtype=float).reshape(-1, 3)
+    half = []
+    for v in vehicles:
+        r = np.asarray(v.rotor_positions, dtype=float)
+        half.append(0.6 * max(float(np.max(np.abs(r[:, :2]))), 0.05))
+    pairs = []
+    for i in range(len(positions)):
+        for j in range(i + 1, len(positions)):
+            d = np.abs(positions[i] - positions[j])
+            reach = half[i] + half[j]
+            if d[0] < reach and d[1] < reach and d[2] < landing_height:
+                pairs.append((i, j))
+    return pairs

@@ -285,6 +285,7 @@ def init(engine: Engine, model: Any, backends: Sequence[Backend], state: State,
     records :class:`StepStatistics` (none: no position error is measured).
     """
     vehicle = model.vehicle
+    _check_start(engine, model, state)
     if wind is not None:
         wind = _prepared_wind(wind, model.dt.dtype)
     physics = engine.init(model, state)
@@ -312,6 +313,41 @@ def init(engine: Engine, model: Any, backends: Sequence[Backend], state: State,
         reference=reference,
         reference_index=None if reference is None else jnp.zeros((), jnp.int32),
     )
+
+
+def _check_start(engine: Engine, model: Any, state: State) -> None:
+    """Refuse a concrete start that cannot be flown: non-finite, below the ground (the standing
+    height over a ground plane), or vehicles whose collision boxes overlap. (Traced starts, e.g. a
+    batch's, are flagged per world instead: :mod:`quadjax.health`, ``mc.invalid_worlds``.)"""
+    leaves = [getattr(state, f.name) for f in dataclasses.fields(State)]
+    if any(isinstance(x, jax.core.Tracer) for x in leaves):
+        return
+    for f in dataclasses.fields(State):
+        x = np.asarray(getattr(state, f.name))
+        if not np.all(np.isfinite(x)):
+            raise ValueError(f"the start state's {f.name} is not finite: {x.tolist()}")
+    p = np.asarray(state.position, dtype=float).reshape(-1, 3)
+    scene = getattr(engine, "scene", None)
+    if scene is None:
+        return
+    if scene.ground:
+        low = np.flatnonzero(p[:, 2] < scene.landing_height - 1e-3)
+        if low.size:
+            which = "" if p.shape[0] == 1 else f"vehicle {int(low[0])}'s "
+            raise ValueError(
+                f"{which}start position z = {p[low[0], 2]:g} m is below the ground: over the ground plane at z = 0 the "
+                f"vehicle stands at z = {scene.landing_height:g} m (Scene.landing_height); start at or above it, "
+                "or fly without ground (Scene(ground=False))")
+    if p.shape[0] > 1 and scene.vehicle_contacts:
+        from quadjax.scene import overlapping_vehicles
+
+        v = model.vehicle
+        vehicles = [jax.tree_util.tree_map(lambda x: np.asarray(x)[i], v) for i in range(p.shape[0])]
+        pairs = overlapping_vehicles(vehicles, p, scene.landing_height)
+        if pairs:
+            i, j = pairs[0]
+            raise ValueError(f"vehicles {i} and {j} start overlapping (at {np.round(p[i], 4).tolist()} and {np.round(p[j], 4).tolist()} m): "
+                             "their collision boxes intersect; move them apart")
 
 
 def _prepared_wind(wind: Wind, dtype: Any) -> Wind:

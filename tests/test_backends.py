@@ -117,7 +117,7 @@ def test_the_kernel_refuses_what_it_cannot_fly_and_says_why():
     assert "arrays only" in kernels.supports(engine, model, (ctrl, observer), s0)
     s1 = sim.init(engine, model, (ctrl,), qj.State.create((0.0, 0.0, 1.0)))
     assert "rows" in kernels.supports(engine, model, (ctrl,), s1, metrics={"p": metrics.positions()})
-    assert kernels.supports(engine, model, (ctrl,), s1, metrics={"f": metrics.monte_carlo_flags(0.07)}) is None
+    assert kernels.supports(engine, model, (ctrl,), s1, metrics={"f": metrics.estimation_errors()}) is None
 
 
 def test_float64_run_with_a_default_wind_and_a_float32_model():

@@ -223,3 +223,23 @@ def test_sweep_of_a_backend_without_statistics(rigid, relay):
     r = mc.run(engine, model, mine, w, 10, progress=False, reference=[0.0, 0.0, 1.07])
     np.testing.assert_allclose(r.outcome["rms_position_error"], 1.0, rtol=1e-5)
     assert r.summary["diverged"] == 0 and r.summary["evaluated"] == 8
+
+
+# ------------------------------------------------------------------------- the start
+def test_unflyable_starts_are_refused(rigid):
+    engine, model = rigid
+    b = (_constant(0.0),)
+    with pytest.raises(ValueError, match=r"start position z = -5 m is below the ground.*Scene.landing_height"):
+        sim.init(engine, model, b, qj.State.create([0.0, 0.0, -5.0]))
+    with pytest.raises(ValueError, match=r"the start state's linear_velocity is not finite: \[nan, 0.0, 0.0\]"):
+        sim.init(engine, model, b, qj.State.create([0.0, 0.0, 1.0], linear_velocity=[np.nan, 0.0, 0.0]))
+    free = qj.get_engine("rigid", scene=qj.Scene(ground=False))
+    sim.init(free, free.build(qj.IRIS, DT), b, qj.State.create([0.0, 0.0, -5.0]))  # no ground: fine
+
+
+def test_overlapping_vehicles():
+    from quadjax.scene import overlapping_vehicles
+
+    half = 0.6 * float(np.max(np.abs(np.asarray(qj.IRIS.rotor_positions)[:, :2])))
+    p = np.array([[0.0, 0.0, 0.07], [2 * half - 1e-3, 0.0, 0.07], [0.0, 5.0, 0.07], [0.0, 5.0, 1.0]])
+    assert overlapping_vehicles([qj.IRIS] * 4, p) == [(0, 1)]

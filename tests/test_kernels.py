@@ -189,14 +189,16 @@ def test_kernel_flies_wind_and_gusts_and_monte_carlo_metrics():
     wind = jax.vmap(lambda k, s: qj.wind.Wind.create(mean=(2.0 * s, -1.0, 0.0), gust_std=0.8, key=k))(
         keys, jnp.linspace(0.0, 1.0, 8))
     worlds = worlds.replace(wind=wind)
-    extra = dict(metrics={"flags": metrics.monte_carlo_flags(0.07)}, **KW)
+    extra = dict(metrics={"loss": metrics.tracking_losses(jnp.int32(150), qj.IRIS.max_rotor_speed * 0.5)}, **KW)
     ref = batch.rollout(engine, model, backends, worlds, 200, fused=True, **extra)
     ker = batch.rollout(engine, model, backends, worlds, 200, fused="kernel", block=8, **extra)
     _compare(ref, ker, atol=1e-5)
     np.testing.assert_allclose(ker[0].wind.gust, ref[0].wind.gust, atol=1e-6)
     np.testing.assert_array_equal(ker[0].wind.count, 200)
-    for k in ("hit_ground_step", "saturated_step", "diverged_step"):
-        np.testing.assert_array_equal(getattr(ker[1].metrics["flags"], k), getattr(ref[1].metrics["flags"], k))
+    for k in ("ground", "saturation", "non_finite", "speed", "tilt", "altitude", "distance"):
+        np.testing.assert_array_equal(getattr(ker[1].health, k), getattr(ref[1].health, k))
+    for k in ("position", "attitude", "effort", "max_position"):
+        np.testing.assert_allclose(ker[1].metrics["loss"][k], ref[1].metrics["loss"][k], rtol=1e-4, atol=1e-6)
     assert float(np.std(np.asarray(ker[0].wind.gust))) > 0.1  # the gusts blew
 
 
