@@ -27,6 +27,8 @@ from __future__ import annotations
 
 import functools
 import math
+import os
+import time
 from typing import Any, Sequence
 
 import jax
@@ -160,6 +162,9 @@ def init_world(engine: Engine, model: Any, backends: Sequence[Backend], world: W
 FUSED_MIN_WORLDS = 16
 
 
+#: The longest flight :func:`rollout` flies (steps are counted in int32).
+MAX_STEPS = 2**31 - 2
+
 #: From this many worlds per device, ``rollout(fused="auto")`` on a GPU flies the fused closed loop
 #: as one Pallas kernel (:mod:`quadjax.kernels`: every step of a block of worlds in one launch).
 KERNEL_MIN_WORLDS = 4096
@@ -205,6 +210,112 @@ def _compiled(engine: Engine, backends: tuple, num_steps: int, options: tuple, s
         return _without_trajectories(final), out
 
     return jax.jit(jax.vmap(one, in_axes=(None, 0, None), axis_name=WORLD_AXIS))
+
+
+@functools.lru_cache(maxsize=32)
+def _segmented(engine: Engine, backends: tuple, num_steps: int, steps_per_call: int, options: tuple):
+    """The batched rollout as three compiled pieces — start, ``steps_per_call`` steps, finish —
+    for :func:`rollout`'s ``steps_per_call``: the loop's carry stays on the device between calls,
+    so device memory does not grow with the flight's length; the same steps as one call."""
+    kw = dict(options)
+    fused = kw.pop("fused", False)
+    record_every = int(kw.pop("record_every", 1))
+    checkpoint, unroll = kw.pop("checkpoint", False), int(kw.pop("unroll", 1))
+    loop = sim.Loop(engine, backends, tuple(kw.pop("metrics", None) or ()), bool(kw.pop("record_states", False)),
+                    bool(kw.pop("record_statistics", False)), kw.pop("bounds", sim.health_mod.Bounds()))
+    if kw:
+        raise TypeError(f"unknown rollout option(s) {sorted(kw)}")
+    checkpoint = sim._checkpoint_mode(engine, checkpoint)
+
+    def prepared(model, world, reference):
+        m, s0 = init_world(engine, model, backends, world, reference)
+        components = False
+        if fused:
+            reason = sim.fusable(engine, m, s0)
+            if reason is None:
+                components = True
+            elif fused is True:
+                raise ValueError(f"fused=True, but the fused rollout does not cover this: {reason}")
+        carry, lm, tables = loop.start(m, s0, components)
+        return m, s0, carry, lm, tables
+
+    def start(model, world, reference):
+        return prepared(model, world, reference)[2]
+
+    def segment(model, world, reference, carry):
+        _, _, _, lm, tables = prepared(model, world, reference)
+        return loop.scan(carry, lm, tables, steps_per_call, record_every, checkpoint, unroll)
+
+    def finish(model, world, reference, carry):
+        m, s0, _, _, tables = prepared(model, world, reference)
+        final, out = loop.finish(m, s0, carry, tables, num_steps, None)
+        return _without_trajectories(final), out
+
+    vm = functools.partial(jax.vmap, axis_name=WORLD_AXIS)
+    return (jax.jit(vm(start, in_axes=(None, 0, None))), jax.jit(vm(segment, in_axes=(None, 0, None, 0))),
+            jax.jit(vm(finish, in_axes=(None, 0, None, 0))))
+
+
+def _rows_into(out: sim.Rollout, rows: Any, record_states: bool, record_statistics: bool) -> sim.Rollout:
+    """``out`` (from :func:`_segmented`'s finish, which saw no rows) with the segments' rows."""
+    rows = dict(rows or {})
+    recorded = rows.pop("_recording", None)
+    if recorded is None:
+        return out.replace(rows=rows)
+    stats, states, rotor_ref = recorded
+    return out.replace(statistics=stats if record_statistics else out.statistics, states=states,
+                       rotor_ref=rotor_ref, rows=rows)
+
+
+def _host_memory() -> int:
+    """Bytes of physical memory of this host (0 if unknown)."""
+    try:
+        return int(os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES"))
+    except (ValueError, OSError, AttributeError):
+        return 0
+
+
+def _check_fits(pieces: tuple, args: tuple, chunks: int, segments: int, streamed: bool, bar: Any) -> None:
+    """Refuse a rollout whose results (recorded rows included) cannot fit in host memory, with
+    the estimate, before anything is compiled or flown."""
+    def nbytes(tree):
+        return sum(int(np.prod(x.shape)) * np.dtype(x.dtype).itemsize for x in jax.tree_util.tree_leaves(tree))
+
+    if len(pieces) == 1:
+        total = nbytes(jax.eval_shape(pieces[0], *args)) * chunks
+    else:
+        carry = jax.eval_shape(pieces[0], *args)
+        rows = 0 if streamed else nbytes(jax.eval_shape(pieces[1], *args, carry)[1]) * segments
+        total = (nbytes(jax.eval_shape(pieces[2], *args, carry)) + rows) * chunks
+    memory = _host_memory()
+    if memory and total > 0.8 * memory:
+        raise ValueError(
+            f"this rollout's results would take {total / 2**30:.1f} GiB, more than this host's memory "
+            f"({memory / 2**30:.1f} GiB): record less (record_every, fewer recorded fields) or stream the rows to "
+            "disk (steps_per_call with rows_sink=quadjax.recording.NpyRecorder(...))")
+    if bar is not None:
+        bar.set_postfix_str(f"results {total / 2**20:.1f} MiB; {bar.postfix or ''}".rstrip("; "))
+
+
+def _compile(pieces: tuple, args: tuple, bar: Any) -> tuple:
+    """The compiled rollout pieces for these arguments (ahead of time, so a progress bar shows
+    compiling as its own phase and the flight's steps apart from it)."""
+    if bar is not None:
+        bar.set_description("compiling")
+    t0 = time.perf_counter()
+    if len(pieces) == 1:
+        out = (pieces[0].lower(*args).compile(),)
+    else:
+        begin, segment, finish = pieces
+        carry = jax.eval_shape(begin, *args)
+        begin = begin.lower(*args).compile()
+        out = (begin, segment.lower(*args, carry).compile(), finish.lower(*args, carry).compile())
+    if bar is not None:
+        postfix = f"compiled in {time.perf_counter() - t0:.1f} s; {bar.postfix or ''}".rstrip("; ")
+        bar.reset(total=bar.total)  # the rate counts the flight's steps only
+        bar.set_description("flying")
+        bar.set_postfix_str(postfix)
+    return out
 
 
 def _without_trajectories(final: sim.SimState) -> sim.SimState:
@@ -281,6 +392,8 @@ def rollout(
     progress: bool = False,
     host: bool = False,
     reference: Any = None,
+    steps_per_call: int | None = None,
+    rows_sink: Any = None,
     **rollout_kwargs: Any,
 ) -> tuple[sim.SimState, sim.Rollout]:
     """Fly every world of ``worlds`` for ``num_steps`` steps; results have a leading batch axis.
@@ -300,6 +413,15 @@ def rollout(
     final state leaves out the backends' tabulated trajectories (inputs, never copied per world
     into results). Returns host (numpy) arrays when ``host``, ``chunk_size`` is given or the batch
     is sharded over several processes, device arrays otherwise.
+
+    Long flights: ``steps_per_call`` flies each chunk in calls of that many steps (a divisor of
+    ``num_steps`` and a multiple of ``record_every``), the loop's carry staying on the device
+    between them: device memory does not grow with the flight, the progress bar moves with every
+    call, and the results are those of one call. ``rows_sink(first_world, first_row, rows)`` then
+    receives each call's recorded rows on the host (numpy, ``(worlds, rows, ...)``) instead of
+    keeping them (e.g. :class:`quadjax.recording.NpyRecorder`, which streams them to disk); the
+    result's recorded fields are then None. The Pallas kernel flies whole flights only.
+    With ``progress``, compiling shows as its own phase before the steps.
     """
     backends = tuple(backends)
     n = worlds.size
@@ -320,9 +442,24 @@ def rollout(
     chunk = math.ceil(chunk / devices) * devices  # every device gets the same number of worlds
     if fused not in (True, False, "auto", "kernel"):
         raise ValueError(f"fused must be True, False, 'auto' or 'kernel'; got {fused!r}")
+    num_steps = int(num_steps)
+    if not 1 <= num_steps <= MAX_STEPS:
+        raise ValueError(f"num_steps must be between 1 and {MAX_STEPS:,} (the loop counts steps in int32); got "
+                         f"{num_steps:,}")
+    record_every = int(rollout_kwargs.get("record_every", 1))
+    if steps_per_call is not None:
+        steps_per_call = int(steps_per_call)
+        if steps_per_call < 1 or num_steps % steps_per_call or steps_per_call % record_every:
+            raise ValueError(f"steps_per_call ({steps_per_call}) must divide num_steps ({num_steps}) and be a "
+                             f"multiple of record_every ({record_every})")
+        if fused == "kernel":
+            raise ValueError("steps_per_call flies the loop in several calls; the Pallas kernel (fused='kernel') "
+                             "flies whole flights only")
+    elif rows_sink is not None:
+        raise ValueError("rows_sink receives the rows of each call of steps_per_call steps: give steps_per_call")
     if reference is not None:
         reference = sim._as_reference(reference, jnp.result_type(model.dt))
-    if fused == "auto" and reference is None and chunk // devices >= KERNEL_MIN_WORLDS and _kernel_applies(
+    if fused == "auto" and reference is None and steps_per_call is None and chunk // devices >= KERNEL_MIN_WORLDS and _kernel_applies(
             engine, model, backends, worlds, rollout_kwargs):
         fused = "kernel"
     elif fused == "auto" and chunk < FUSED_MIN_WORLDS:
@@ -334,26 +471,66 @@ def rollout(
     rollout_kwargs["fused"] = fused
     if rollout_kwargs.get("metrics") is not None:
         rollout_kwargs["metrics"] = tuple(sorted(dict(rollout_kwargs["metrics"]).items()))
-    fn = _compiled(engine, backends, int(num_steps), tuple(sorted(rollout_kwargs.items())), devices > 1)
+    options = tuple(sorted(rollout_kwargs.items()))
     mesh = _mesh() if devices > 1 else None
     if mesh is not None:
         model = _replicate(model, mesh)
+        if reference is not None:
+            reference = _replicate(reference, mesh)
     starts = range(0, n, chunk)
+    segments = 1 if steps_per_call is None else num_steps // steps_per_call
+    bar = None
     if progress:
         from tqdm.auto import tqdm
 
-        starts = tqdm(starts, desc="worlds", unit="chunk", total=math.ceil(n / chunk))
+        bar = tqdm(total=len(starts) * num_steps, desc="worlds", unit="step", unit_scale=True,
+                   postfix=f"{len(starts)} chunk(s) of {chunk} worlds")
+    if steps_per_call is None:
+        pieces = (_compiled(engine, backends, num_steps, options, devices > 1),)
+    else:
+        pieces = _segmented(engine, backends, num_steps, steps_per_call, options)
+    compiled = None
     outs = []
     for start in starts:
         idx = np.minimum(np.arange(start, start + chunk), n - 1)  # pad with copies of the last world
         part = jax.tree_util.tree_map(lambda x: jnp.asarray(x)[idx], worlds)
         if mesh is not None:
             part = _place(part, mesh)
-        out = fn(model, part, reference)
+        if compiled is None:  # compiling is its own phase, timed apart from the flight
+            _check_fits(pieces, (model, part, reference), len(starts), segments, rows_sink is not None, bar)
+            compiled = _compile(pieces, (model, part, reference), bar)
         keep = min(chunk, n - start)
-        out = jax.tree_util.tree_map(lambda x: x[:keep], out)
         to_host = host or chunk_size is not None or jax.process_count() > 1
+        if steps_per_call is None:
+            out = compiled[0](model, part, reference)
+            if bar is not None:
+                bar.update(num_steps)
+        else:
+            begin, segment, finish = compiled
+            carry = begin(model, part, reference)
+            rows = []
+            for k in range(segments):
+                carry, seg_rows = segment(model, part, reference, carry)
+                if seg_rows is not None:
+                    seg_rows = jax.tree_util.tree_map(lambda x: np.asarray(_to_host(x[:keep])), seg_rows)
+                    if rows_sink is not None:
+                        rows_sink(start, k * (steps_per_call // record_every), seg_rows)
+                    else:
+                        rows.append(seg_rows)
+                if bar is not None:
+                    bar.update(steps_per_call)
+            final, o = finish(model, part, reference, carry)
+            if rows:
+                rows = jax.tree_util.tree_map(lambda *xs: np.concatenate(xs, axis=1), *rows)
+            o = _rows_into(o, rows or None, bool(rollout_kwargs.get("record_states")),
+                           bool(rollout_kwargs.get("record_statistics")))
+            out = jax.tree_util.tree_map(lambda x: x[:keep], (final, o))
+            outs.append(_to_host(out) if to_host else out)
+            continue
+        out = jax.tree_util.tree_map(lambda x: x[:keep], out)
         outs.append(_to_host(out) if to_host else out)
+    if bar is not None:
+        bar.close()
     if len(outs) == 1:
         return outs[0]
     cat = np.concatenate if (host or chunk_size is not None) else jnp.concatenate

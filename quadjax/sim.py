@@ -527,28 +527,7 @@ def rollout(
     loop = Loop(engine, tuple(backends), tuple(extra.items()), bool(record_states), bool(record_statistics),
                 bounds)
     carry, loop_model, trajectories = loop.start(model, sim_state, components)
-
-    def one_step(carry, _):
-        return loop.body(carry, loop_model, trajectories)
-
-    one_step = remat.wrap(one_step, checkpoint)
-
-    def block(carry, _):
-        if record_every == 1:
-            return one_step(carry, None)
-        # the block's row rides in the carry, overwritten each step: one compiled step, and no
-        # per-step rows stacked only to keep the last one
-        rows0 = jax.tree_util.tree_map(lambda x: jnp.zeros(x.shape, x.dtype),
-                                       jax.eval_shape(one_step, carry, None)[1])
-
-        def inner(c, _):
-            new, row = one_step(c[0], None)
-            return (new, row), None
-
-        (carry, rows), _ = jax.lax.scan(inner, (carry, rows0), None, length=record_every)
-        return carry, rows
-
-    carry, rows = jax.lax.scan(block, carry, None, length=num_steps // record_every, unroll=int(unroll))
+    carry, rows = loop.scan(carry, loop_model, trajectories, num_steps, record_every, checkpoint, unroll)
     return loop.finish(model, sim_state, carry, trajectories, num_steps, rows)
 
 
@@ -615,6 +594,33 @@ class Loop:
         if rows and isinstance(view.state.position, tuple):  # rows in the arrays users read
             rows = linalg.join_tree(rows)
         return (new, accs), (rows or None)
+
+    def scan(self, carry, loop_model: Any, trajectories: tuple, num_steps: int, record_every: int = 1,
+             checkpoint: bool | str = False, unroll: int = 1):
+        """``num_steps`` steps of :meth:`body` as one ``lax.scan``: ``(carry, rows)``, one row per
+        ``record_every`` steps (the last of each block). A flight may be scanned in several calls,
+        each continuing the carry of the last (:func:`quadjax.batch.rollout`'s ``steps_per_call``)."""
+        def one_step(carry, _):
+            return self.body(carry, loop_model, trajectories)
+
+        one_step = remat.wrap(one_step, checkpoint)
+
+        def block(carry, _):
+            if record_every == 1:
+                return one_step(carry, None)
+            # the block's row rides in the carry, overwritten each step: one compiled step, and no
+            # per-step rows stacked only to keep the last one
+            rows0 = jax.tree_util.tree_map(lambda x: jnp.zeros(x.shape, x.dtype),
+                                           jax.eval_shape(one_step, carry, None)[1])
+
+            def inner(c, _):
+                new, row = one_step(c[0], None)
+                return (new, row), None
+
+            (carry, rows), _ = jax.lax.scan(inner, (carry, rows0), None, length=record_every)
+            return carry, rows
+
+        return jax.lax.scan(block, carry, None, length=num_steps // record_every, unroll=int(unroll))
 
     def finish(self, model: Any, sim_state: SimState, carry, trajectories: tuple, num_steps: int, rows=None):
         """``(final SimState, Rollout)`` from the loop's final carry (arrays again)."""
