@@ -74,7 +74,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from quadjax import batch, health, rotations
+from quadjax import batch, health, metrics, rotations
 from quadjax.batch import Worlds
 from quadjax._pytree import to_jax
 from quadjax.compile_options import FAST_CPU_COMPILE
@@ -743,6 +743,8 @@ def run(
     fused: bool | str = "auto",
     reference: Any = None,
     bounds: health.Bounds | None = None,
+    steps_per_call: int | str | None = "auto",
+    resume_dir: str | os.PathLike | None = None,
 ) -> MonteCarloResult:
     """Fly every world, flag each one and summarise.
 
@@ -760,6 +762,14 @@ def run(
         (:func:`quadjax.sim.init`: a trajectory, a CSV path or a fixed point); needed when no
         backend records :class:`quadjax.StepStatistics` (e.g. a user's own backend), which is
         refused without it. Default: the first recording backend's desired position.
+    steps_per_call: :func:`quadjax.batch.rollout`'s (each chunk flown in calls of that many
+        steps, so the progress bar moves during a chunk); ``"auto"`` (default): about ten calls
+        per chunk when ``progress`` is on (a divisor of ``num_steps``), else one.
+    resume_dir: a directory where each chunk's results are written as soon as it is flown
+        (``chunk_<first world>.npz``, atomically, with ``manifest.json`` describing the sweep);
+        a run given a directory that holds some chunks of the same sweep loads them and flies
+        only the rest, so a killed sweep resumes where it stopped and ends with the results of an
+        uninterrupted run. A directory holding another sweep is refused.
     bounds: the :class:`quadjax.health.Bounds` outside which a world is ``out_of_bounds``
         (default ``Bounds()``; its ``ground_margin`` and ``airborne_clearance`` are the
         arguments above).
@@ -801,19 +811,32 @@ def run(
         names = ", ".join(repr(getattr(b, "name", type(b).__name__)) for b in backends)
         raise ValueError(f"no backend ({names}) records StepStatistics, so there is no reference to measure position "
                          "errors against: pass reference= (a Trajectory, a CSV path or a point [x, y, z])")
-    from quadjax import metrics
-
     wanted = {}
     if record:
         wanted["positions"] = metrics.positions()
     rows = 3 * (num_steps // int(record_every)) if record else 0  # recorded positions per world
     chunk = batch.default_chunk(worlds, num_steps, rows) if chunk_size == "auto" else chunk_size
-    _, out = batch.rollout(engine, model, backends, worlds, num_steps, chunk_size=chunk, shard=shard,
-                           progress=progress, record_states=False, record_statistics=False,
-                           record_every=int(record_every) if record else 1, unroll=int(unroll),
-                           metrics=wanted or None, host=True, fused=fused, reference=reference, bounds=bounds)
-    h = out.health
-    o = out.outcome
+    chunk = n if chunk is None else min(int(chunk), n)
+    every = int(record_every) if record else 1
+    if steps_per_call == "auto":
+        steps_per_call = _auto_steps_per_call(num_steps, every) if progress else None
+
+    def fly(part):
+        _, out = batch.rollout(engine, model, backends, part, num_steps, chunk_size=chunk, shard=shard,
+                               progress=progress, record_states=False, record_statistics=False,
+                               record_every=every, unroll=int(unroll), metrics=wanted or None, host=True,
+                               fused=fused, reference=reference, bounds=bounds, steps_per_call=steps_per_call)
+        paths = np.asarray(out.rows["positions"])[:record_paths] if record else None
+        return out.outcome, out.health, paths
+
+    if resume_dir is None:
+        o, h, kept_paths = fly(worlds)
+    else:
+        o, h, kept_paths = _resumable(fly, worlds, chunk, record_paths if record else 0, resume_dir,
+                                      dict(num_steps=num_steps, chunk=chunk, record_every=every,
+                                           record_paths=record_paths if record else 0, bounds=dataclasses.asdict(bounds),
+                                           engine=type(engine).__name__, scene=repr(scene),
+                                           backends=[getattr(b, "name", type(b).__name__) for b in backends]))
     outcome = dict(rms_position_error=o.rms_position_error, max_position_error=o.max_position_error,
                    final_position_error=o.final_position_error, min_altitude=o.min_altitude,
                    saturation_fraction=o.saturation_fraction, diverged=np.asarray(o.diverged) | (h.non_finite >= 0),
@@ -840,7 +863,7 @@ def run(
                                         if (outcome[f"{e}_step"] >= 0).any()}
     positions = time = path_index = None
     if record:
-        positions = np.asarray(out.rows["positions"])[:record_paths]
+        positions = kept_paths
         dt = float(np.asarray(model.dt))
         time = ((np.arange(positions.shape[1]) + 1) * int(record_every) - 1) * dt  # before each block's last step
         path_index = np.arange(positions.shape[0])
@@ -848,6 +871,93 @@ def run(
             "scene": repr(scene), "chunk_size": chunk, "bounds": dataclasses.asdict(bounds)}
     return MonteCarloResult(outcome=outcome, summary=summary, parameters=world_parameters(worlds),
                             positions=positions, time=time, path_index=path_index, info=info)
+
+
+def _auto_steps_per_call(num_steps: int, record_every: int) -> int | None:
+    """The divisor of ``num_steps`` nearest a tenth of it (and a multiple of ``record_every``),
+    or None if there is none below ``num_steps``."""
+    target = num_steps / 10
+    best = None
+    for d in range(record_every, num_steps, record_every):
+        if num_steps % d == 0 and (best is None or abs(d - target) < abs(best - target)):
+            best = d
+    return best if best is not None and num_steps // best <= 50 else None
+
+
+def _digest(worlds: Worlds) -> str:
+    """A fingerprint of every input of a batch of worlds (for :func:`run`'s ``resume_dir``)."""
+    import hashlib
+
+    h = hashlib.sha256()
+    for path, x in jax.tree_util.tree_flatten_with_path(worlds)[0]:
+        h.update(jax.tree_util.keystr(path).encode())
+        x = np.asarray(jax.random.key_data(x) if jnp.issubdtype(jnp.result_type(x), jax.dtypes.prng_key) else x)
+        h.update(str((x.shape, x.dtype)).encode())
+        h.update(np.ascontiguousarray(x).tobytes())
+    return h.hexdigest()
+
+
+def _resumable(fly, worlds: Worlds, chunk: int, record_paths: int, directory: str | os.PathLike,
+               config: dict) -> tuple:
+    """``fly`` chunk by chunk, each chunk's results written to ``directory`` as it is flown and
+    read back instead of flown when it is already there (see :func:`run`'s ``resume_dir``)."""
+    directory = os.fspath(directory)
+    if os.path.exists(directory) and not os.path.isdir(directory):
+        raise ValueError(f"resume_dir {directory!r} exists and is not a directory")
+    os.makedirs(directory, exist_ok=True)
+    manifest = {"format": 1, "worlds": worlds.size, "inputs": _digest(worlds), **config}
+    manifest = json.loads(json.dumps(manifest, default=str))
+    mpath = os.path.join(directory, "manifest.json")
+    if os.path.exists(mpath):
+        with open(mpath) as f:
+            old = json.load(f)
+        if old != manifest:
+            diff = sorted(k for k in set(old) | set(manifest) if old.get(k) != manifest.get(k))
+            raise ValueError(f"resume_dir {directory!r} holds another sweep (differs in {diff}); give a new "
+                             "directory or delete that one")
+    else:
+        _write_atomic(mpath, lambda f: f.write(json.dumps(manifest, indent=1).encode()))
+    n = worlds.size
+    outcomes, healths, paths = [], [], []
+    for start in range(0, n, chunk):
+        path = os.path.join(directory, f"chunk_{start:09d}.npz")
+        if os.path.exists(path):
+            with np.load(path) as d:
+                o = metrics.Outcome(**{f.name: d["outcome_" + f.name] for f in dataclasses.fields(metrics.Outcome)})
+                h = health.Health(**{f.name: d["health_" + f.name] for f in dataclasses.fields(health.Health)})
+                p = d["positions"] if "positions" in d.files else None
+        else:
+            part = jax.tree_util.tree_map(lambda x: x[start:start + chunk], worlds)
+            o, h, p = fly(part)
+            p = None if p is None or start >= record_paths else p[:record_paths - start]
+            arrays = {**{"outcome_" + k: np.asarray(v) for k, v in dataclasses.asdict(o).items()},
+                      **{"health_" + k: np.asarray(v) for k, v in dataclasses.asdict(h).items()}}
+            if p is not None:
+                arrays["positions"] = np.asarray(p)
+            _write_atomic(path, lambda f: np.savez(f, **arrays))
+        outcomes.append(o)
+        healths.append(h)
+        if p is not None and p.size:
+            paths.append(p)
+    cat = lambda *xs: np.concatenate([np.asarray(x) for x in xs])  # noqa: E731
+    kept = np.concatenate(paths)[:record_paths] if paths else None
+    return (jax.tree_util.tree_map(cat, *outcomes), jax.tree_util.tree_map(cat, *healths), kept)
+
+
+def _write_atomic(path: str, write) -> None:
+    """``write(file)`` into a temporary file beside ``path``, then rename it onto ``path``: a
+    reader (or a resumed run) sees the whole file or none of it."""
+    import tempfile
+
+    fd, tmp = tempfile.mkstemp(dir=os.path.dirname(path) or ".", prefix=".tmp-", suffix=os.path.basename(path))
+    try:
+        with os.fdopen(fd, "wb") as f:
+            write(f)
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.remove(tmp)
+        raise
 
 
 def format_summary(summary: Mapping[str, Any]) -> str:

@@ -100,3 +100,34 @@ def test_an_hour_of_flight():
     assert abs(float(final.ctrl[0].memory.time[0]) - 3595.0) < 3e-4  # -5 s + 900,000 x 0.004 s
     assert not bool(out.outcome.diverged[0]) and not bool(out.health.failed[0])
     assert grown < 400, f"host memory grew {grown:.0f} MiB"
+
+
+def test_a_killed_sweep_resumes(setup, tmp_path, monkeypatch):
+    """The sweep stops after its second chunk (an exception in the third, as a kill would); run
+    again with the same resume_dir, it flies only the rest and ends equal to an uninterrupted run."""
+    engine, model, backends, worlds = setup
+    kw = dict(chunk_size=6, record_every=50, record_paths=8, progress=False)
+    whole = mc.run(engine, model, backends, worlds, 400, **kw)
+    real = batch.rollout
+    calls = []
+
+    def dies_on_the_third(*args, **kwargs):
+        calls.append(args[3].size)
+        if len(calls) == 3:
+            raise KeyboardInterrupt("killed")
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(batch, "rollout", dies_on_the_third)
+    with pytest.raises(KeyboardInterrupt):
+        mc.run(engine, model, backends, worlds, 400, resume_dir=tmp_path / "sweep", **kw)
+    written = sorted(p.name for p in (tmp_path / "sweep").iterdir())
+    assert written == ["chunk_000000000.npz", "chunk_000000006.npz", "manifest.json"]
+    calls.clear()
+    resumed = mc.run(engine, model, backends, worlds, 400, resume_dir=tmp_path / "sweep", **kw)
+    assert calls == [6, 2]  # the two chunks left
+    for k, v in whole.outcome.items():
+        np.testing.assert_array_equal(resumed.outcome[k], v, err_msg=k)
+    np.testing.assert_array_equal(resumed.positions, whole.positions)
+    assert resumed.summary == whole.summary
+    with pytest.raises(ValueError, match=r"holds another sweep \(differs in \['num_steps'\]\)"):
+        mc.run(engine, model, backends, worlds, 200, resume_dir=tmp_path / "sweep", **kw)
