@@ -78,6 +78,21 @@ class Worlds:
     def size(self) -> int:
         return int(jnp.shape(self.state.position)[0])
 
+    def check(self) -> None:
+        """Refuse a batch whose fields disagree on the number of worlds (the leading axis), naming
+        the field: a single world's value where a batch is expected is the usual slip
+        (:func:`broadcast` repeats it)."""
+        if jnp.ndim(self.state.position) < 2 or jnp.shape(self.state.position)[-1] != 3:
+            raise ValueError(f"Worlds.state.position must be (worlds, 3) (or (worlds, vehicles, 3)); got shape {jnp.shape(self.state.position)} "
+                             "(batch.stack([...]) or batch.broadcast(state, n) make a batch)")
+        n = self.size
+        for path, x in jax.tree_util.tree_flatten_with_path(self)[0]:
+            shape = jnp.shape(x)
+            if not shape or shape[0] != n:
+                name = "Worlds" + jax.tree_util.keystr(path)
+                raise ValueError(f"{name} has shape {shape}, but the batch has {n} worlds (Worlds.state): every field "
+                                 "needs the leading world axis (batch.broadcast(x, n) repeats one world's value)")
+
 
 def stack(items: Sequence[Any]) -> Any:
     """Stack a list of identical pytrees (states, vehicles, gains, ...) along a new batch axis."""
@@ -424,6 +439,9 @@ def rollout(
     With ``progress``, compiling shows as its own phase before the steps.
     """
     backends = tuple(backends)
+    if not isinstance(worlds, Worlds):
+        raise TypeError(f"worlds must be a quadjax.batch.Worlds; got {type(worlds).__name__}")
+    worlds.check()
     n = worlds.size
     if worlds.sensors is not None and not isinstance(model.dt, jax.core.Tracer):
         from quadjax.sensors import check_rates

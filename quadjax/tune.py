@@ -687,7 +687,16 @@ def tune(
     stopped_early = False
     from tqdm.auto import tqdm
 
-    bar = tqdm(total=int(iterations) + 1, desc="tune", unit="it", disable=not progress)
+    bar = tqdm(total=int(iterations) + 1, desc="tune: compiling", unit="it", disable=not progress)
+    # compiling is its own phase (ahead of time), so the bar's rate and times are the iterations'
+    t_compile = time.perf_counter()
+    lowered = compiled.lower(untie(params, share), problem, model).compile()
+    compiled = lambda lg, problem, model: lowered(lg, problem, model)  # noqa: E731
+    if validation is not None:
+        forward_c = forward.lower(from_log(untie(params, share)), validation, model).compile()
+        forward = lambda g, problem, model: forward_c(g, problem, model)  # noqa: E731
+    bar.reset(total=int(iterations) + 1)
+    bar.set_description(f"tune (compiled in {time.perf_counter() - t_compile:.0f} s)")
     try:
         for i in range(int(iterations) + 1):
             (value, m), grad = value_and_grad(untie(params, share), problem)

@@ -243,3 +243,15 @@ def test_overlapping_vehicles():
     half = 0.6 * float(np.max(np.abs(np.asarray(qj.IRIS.rotor_positions)[:, :2])))
     p = np.array([[0.0, 0.0, 0.07], [2 * half - 1e-3, 0.0, 0.07], [0.0, 5.0, 0.07], [0.0, 5.0, 1.0]])
     assert overlapping_vehicles([qj.IRIS] * 4, p) == [(0, 1)]
+
+
+def test_batch_shapes_are_checked(rigid):
+    engine, model = rigid
+    ctrl = (qj.NonlinearController(),)
+    w = batch.Worlds(state=batch.stack([qj.State.create([0.0, 0.0, 1.0])] * 4), vehicle=qj.IRIS)
+    with pytest.raises(ValueError, match=r"Worlds.vehicle.mass has shape \(\), but the batch has 4 worlds"):
+        batch.rollout(engine, model, ctrl, w, 10)
+    with pytest.raises(ValueError, match=r"Worlds.state.position must be \(worlds, 3\)"):
+        batch.rollout(engine, model, ctrl, batch.Worlds(state=qj.State.create([0.0, 0.0, 1.0])), 10)
+    with pytest.raises(TypeError, match="worlds must be a quadjax.batch.Worlds; got State"):
+        batch.rollout(engine, model, ctrl, qj.State.create([0.0, 0.0, 1.0]), 10)
