@@ -533,7 +533,7 @@ def invalid_worlds(worlds: Worlds, landing_height: float | None = None) -> dict[
             reasons["rotor_time_constant"] = ~(p["rotor_time_constant"] >= 0)
             w_max = np.asarray(worlds.vehicle.max_rotor_speed, np.float64).reshape(n, -1)
             thrust = np.sum(p["thrust_coefficient"].reshape(n, -1) * w_max**2, axis=1)
-            reasons["thrust_to_weight"] = ~(thrust <= MAX_THRUST_TO_WEIGHT * p["mass"] * GRAVITY)
+            reasons["thrust_to_weight"] = (p["mass"] > 0) & ~(thrust <= MAX_THRUST_TO_WEIGHT * p["mass"] * GRAVITY)
     gains = [k for k in p if k.startswith("gains_")]
     if gains:
         with np.errstate(invalid="ignore"):
