@@ -103,8 +103,9 @@ class Trajectory:
         return np.concatenate(cols, axis=1)
 
 
-def from_array(rows: np.ndarray, *, source: str = "array", dtype=None) -> Trajectory:
-    """A trajectory from an (N, 15) array in increasing time, validated."""
+def check_rows(rows: np.ndarray, *, source: str = "array", dtype=None) -> np.ndarray:
+    """Validate an (N, 15) array in increasing time (as float64), and again in ``dtype`` (the
+    working precision, default JAX's float): returns it as float64; raises :class:`TrajectoryError`."""
     rows = np.asarray(rows, dtype=float)
     if rows.ndim != 2 or rows.shape[1] != len(CSV_COLUMNS):
         raise TrajectoryError(
@@ -127,7 +128,31 @@ def from_array(rows: np.ndarray, *, source: str = "array", dtype=None) -> Trajec
             f"{source}: time is not strictly increasing: t[{r}] = {rows[r, 0]} is followed by "
             f"t[{r + 1}] = {rows[r + 1, 0]}"
         )
-    dtype = dtype or jnp.result_type(float)
+    dtype = np.dtype(dtype or jnp.result_type(float))
+    # the checks again in the working precision: a finite float64 value beyond its range becomes
+    # inf, and times closer than its resolution become equal (a zero-length row interval)
+    with np.errstate(over="ignore"):
+        cast = rows.astype(dtype)
+    bad = np.argwhere(~np.isfinite(cast))
+    if bad.size:
+        r, c = bad[0]
+        raise TrajectoryError(
+            f"{source}: row {r} column {c} ({CSV_COLUMNS[c]}) is {rows[r, c]}, beyond the range of {dtype}"
+        )
+    if np.any(np.diff(cast[:, 0]) <= 0):
+        r = int(np.argmax(np.diff(cast[:, 0]) <= 0))
+        raise TrajectoryError(
+            f"{source}: t[{r}] = {float(rows[r, 0])!r} and t[{r + 1}] = {float(rows[r + 1, 0])!r} are the same time in "
+            f"{dtype} (time must be strictly increasing in the working precision); use float64 "
+            "(jax_enable_x64) or rows further apart"
+        )
+    return rows
+
+
+def from_array(rows: np.ndarray, *, source: str = "array", dtype=None) -> Trajectory:
+    """A trajectory from an (N, 15) array in increasing time, validated (:func:`check_rows`)."""
+    dtype = np.dtype(dtype or jnp.result_type(float))
+    rows = check_rows(rows, source=source, dtype=dtype)
     a = lambda x: jax.device_put(np.asarray(x, dtype))  # noqa: E731  (no eager compile per column)
     return Trajectory(
         t=a(rows[:, 0]), p=a(rows[:, 1:4]), v=a(rows[:, 4:7]), a=a(rows[:, 7:10]),
@@ -161,7 +186,8 @@ def from_arrays(
 
 
 def load_csv(path: str | os.PathLike, *, order: str = "auto", dtype=None) -> Trajectory:
-    """Load a Pegasus trajectory CSV (15 columns, no header).
+    """Load a Pegasus trajectory CSV (15 columns; blank lines, ``#`` comments and a header line
+    naming the columns, ``t,px,...,yaw_rate``, are skipped).
 
     Parameters
     ----------
@@ -184,12 +210,15 @@ def load_csv(path: str | os.PathLike, *, order: str = "auto", dtype=None) -> Tra
         raise FileNotFoundError(f"trajectory file not found: {path}")
     rows: list[list[float]] = []
     lines: list[int] = []
-    with open(path, "r", encoding="utf-8") as f:
+    # utf-8-sig: a byte-order mark (spreadsheet exports) is not part of the first number
+    with open(path, "r", encoding="utf-8-sig") as f:
         for lineno, line in enumerate(f, start=1):
             text = line.strip()
             if not text or text.startswith("#"):
                 continue
             fields = text.split(",")
+            if not rows and [x.strip().lower() for x in fields] == list(CSV_COLUMNS):
+                continue  # a header naming the columns, before the first row
             if len(fields) != len(CSV_COLUMNS):
                 raise TrajectoryError(
                     f"{path}, line {lineno}: {len(fields)} columns, expected {len(CSV_COLUMNS)} "
@@ -232,16 +261,27 @@ def save_csv(path: str | os.PathLike, trajectory: Trajectory | np.ndarray, *, re
     """Write a trajectory in Pegasus' CSV format (last time first unless ``reverse=False``).
 
     ``trajectory`` is a :class:`Trajectory` or an (N, 15) array in increasing time; it is
-    validated (column count, finite values, increasing time) before anything is written.
+    validated (column count, finite values, increasing time), and so are the numbers as ``fmt``
+    prints them, before anything is written: a file that :func:`load_csv` would refuse is never
+    written.
     """
     rows = trajectory.to_numpy() if isinstance(trajectory, Trajectory) else np.asarray(trajectory)
-    from_array(rows, source=os.fspath(path))  # validate before writing
-    if reverse:
-        rows = rows[::-1]
-    directory = os.path.dirname(os.fspath(path))
+    source = os.fspath(path)
+    rows = check_rows(rows, source=source, dtype=np.float64)  # validate before writing
+    lines = [",".join(fmt % x for x in row) for row in (rows[::-1] if reverse else rows)]
+    # what a reader parses back: a format too coarse for the data (times that print alike, a finite
+    # value that prints beyond the float range) must not leave a file that load_csv refuses
+    parsed = np.array([[float(x) for x in line.split(",")] for line in lines])
+    try:
+        check_rows(parsed[::-1] if reverse else parsed, source=f"{source} (as written with fmt={fmt!r})",
+                   dtype=np.float64)
+    except TrajectoryError as exc:
+        raise TrajectoryError(f"{exc}; nothing written: use a finer fmt, e.g. fmt='%.17g'") from None
+    directory = os.path.dirname(source)
     if directory:
         os.makedirs(directory, exist_ok=True)
-    np.savetxt(path, rows, delimiter=",", fmt=fmt)
+    with open(path, "w", encoding="utf-8") as f:
+        f.write("\n".join(lines) + "\n")
 
 
 def pad(trajectory: Trajectory, num_rows: int) -> Trajectory:

@@ -15,6 +15,20 @@ from quadjax import compile_options
 # through XLA_FLAGS. QUADJAX_FAST_CPU_COMPILE=0 runs the suite on XLA's default CPU pipeline.
 compile_options.fast_cpu_compile()
 
+# Property-based tests (hypothesis) run the same bounded examples on every run and machine:
+# derandomized (examples drawn from a hash of each test, no example database), no per-example
+# deadline (the first call of a test may compile). QUADJAX_HYPOTHESIS_PROFILE=thorough draws
+# many more examples, still derandomized, for a local search.
+try:
+    from hypothesis import HealthCheck, settings
+except ImportError:  # hypothesis is in the `test` extra; only the property tests need it
+    pass
+else:
+    settings.register_profile("ci", derandomize=True, database=None, deadline=None, max_examples=40,
+                              print_blob=True, suppress_health_check=[HealthCheck.too_slow])
+    settings.register_profile("thorough", parent=settings.get_profile("ci"), max_examples=2000)
+    settings.load_profile(os.environ.get("QUADJAX_HYPOTHESIS_PROFILE", "ci"))
+
 REFERENCE_DIR = Path(
     os.environ.get(
         "QUADJAX_REFERENCE_DIR",
