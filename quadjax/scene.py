@@ -84,6 +84,11 @@ class Scene:
         if self.room is not None and (isinstance(self.room, (bool, np.bool_)) or not isinstance(
                 self.room, (int, float, np.integer, np.floating)) or not np.isfinite(self.room)):
             raise TypeError(f"Scene.room must be None or a finite half-extent in metres; got {self.room!r}")
+        c = self.room_center
+        if isinstance(c, str) or not hasattr(c, "__len__") or len(c) != 2 or not all(
+                isinstance(x, (int, float, np.integer, np.floating)) and not isinstance(x, (bool, np.bool_))
+                and np.isfinite(x) for x in c):
+            raise TypeError(f"Scene.room_center must be 2 finite numbers (x, y) in metres; got {c!r}")
         if self.integrator not in INTEGRATORS:
             raise ValueError(f"unknown integrator {self.integrator!r}; choose one of {INTEGRATORS}")
         for name, allowed in (("solver", SOLVERS), ("contact", CONTACTS), ("jacobian", JACOBIANS),
@@ -96,6 +101,8 @@ class Scene:
                 raise ValueError(f"{name} must be a positive integer; got {v!r}")
         if self.room is not None and self.room <= 0:
             raise ValueError(f"room half-extent must be positive; got {self.room}")
+        if self.room_height <= 0:
+            raise ValueError(f"room_height must be positive; got {self.room_height}")
         if self.landing_height <= 0:
             raise ValueError(f"landing_height must be positive; got {self.landing_height}")
 

@@ -108,11 +108,25 @@ class Vehicle:
         ValueError
             With a message naming the offending parameter (negative mass, rotor arrays of
             different lengths, spin directions other than +-1, ...).
+        TypeError
+            Naming the parameter, for a value that is not numbers (``mass="heavy"``).
         """
+        def floats(name: str, value: Any) -> np.ndarray:
+            try:
+                return np.asarray(value, dtype=float)
+            except (TypeError, ValueError):
+                raise TypeError(f"Vehicle.create: {name} must be a number or numbers; got {value!r}") from None
+
+        mass, inertia, rotor_directions, thrust_coefficient, moment_coefficient, max_rotor_speed, \
+            min_rotor_speed, drag, rotor_time_constant = (floats(k, x) for k, x in (
+                ("mass", mass), ("inertia", inertia), ("rotor_directions", rotor_directions),
+                ("thrust_coefficient", thrust_coefficient), ("moment_coefficient", moment_coefficient),
+                ("max_rotor_speed", max_rotor_speed), ("min_rotor_speed", min_rotor_speed), ("drag", drag),
+                ("rotor_time_constant", rotor_time_constant)))
         # Without a dtype the values are kept as exact float64 numpy arrays: JAX converts them to
         # the default precision where they are used (float32, or float64 under jax_enable_x64).
         cast = (lambda x: np.asarray(x, dtype=float)) if dtype is None else (lambda x: jnp.asarray(x, dtype))
-        positions = np.asarray(rotor_positions, dtype=float)
+        positions = floats("rotor_positions", rotor_positions)
         if positions.ndim != 2 or positions.shape[1] != 3 or positions.shape[0] < 1:
             raise ValueError(
                 f"rotor_positions must have shape (n_rotors, 3); got shape {positions.shape}"
@@ -137,7 +151,7 @@ class Vehicle:
                 f"{directions.size} entries"
             )
         if not np.all(np.isin(directions, (-1.0, 1.0))):
-            raise ValueError(f"rotor_directions must be +1 or -1 for every rotor; got {directions}")
+            raise ValueError(f"rotor_directions must be +1 or -1 for every rotor; got {directions.tolist()}")
         k_t = per_rotor("thrust_coefficient", thrust_coefficient)
         k_m = per_rotor("moment_coefficient", moment_coefficient)
         w_max = per_rotor("max_rotor_speed", max_rotor_speed)
@@ -164,15 +178,17 @@ def validate(vehicle: Vehicle) -> Vehicle:
     """Check a vehicle's values (skipped for traced values); returns it unchanged.
 
     Raises ``ValueError`` naming the problem: non-positive or non-finite mass or inertia,
-    inconsistent rotor array lengths, negative thrust or speed limits, negative drag or lag.
+    inconsistent rotor array lengths, spin directions other than +-1, negative thrust or speed
+    limits, negative drag or lag.
     """
     fields = {f: getattr(vehicle, f) for f in vehicle.__dataclass_fields__}
     if not all(_is_concrete(v) for v in fields.values()):
         return vehicle
     v = {k: np.asarray(x, dtype=float) for k, x in fields.items()}
+    show = lambda x: np.array2string(np.asarray(x), max_line_width=10**9, separator=", ")  # noqa: E731 (one line)
     for k, x in v.items():
         if not np.all(np.isfinite(x)):
-            raise ValueError(f"vehicle parameter {k} contains NaN or inf: {x}")
+            raise ValueError(f"vehicle parameter {k} contains NaN or inf: {show(x)}")
     if v["mass"].shape != ():
         raise ValueError(f"mass must be a scalar; got shape {v['mass'].shape}")
     if v["mass"] <= 0:
@@ -182,10 +198,10 @@ def validate(vehicle: Vehicle) -> Vehicle:
             f"inertia must be the 3 principal moments (Ixx, Iyy, Izz); got shape {v['inertia'].shape}"
         )
     if np.any(v["inertia"] <= 0):
-        raise ValueError(f"inertia must be positive; got {v['inertia']} kg m^2")
+        raise ValueError(f"inertia must be positive; got {show(v['inertia'])} kg m^2")
     i = v["inertia"]
     if i[0] + i[1] < i[2] or i[1] + i[2] < i[0] or i[0] + i[2] < i[1]:
-        raise ValueError(f"inertia {i} violates the triangle inequality (not a physical body)")
+        raise ValueError(f"inertia {show(i)} violates the triangle inequality (not a physical body)")
     if v["rotor_positions"].ndim != 2 or v["rotor_positions"].shape[1] != 3:
         raise ValueError(
             f"rotor_positions must have shape (n_rotors, 3); got {v['rotor_positions'].shape}"
@@ -197,20 +213,22 @@ def validate(vehicle: Vehicle) -> Vehicle:
             raise ValueError(
                 f"rotor count mismatch: rotor_positions has {n} rotors but {k} has shape {v[k].shape}"
             )
+    if not np.all(np.isin(v["rotor_directions"], (-1.0, 1.0))):
+        raise ValueError(f"rotor_directions must be +1 or -1 for every rotor; got {show(v['rotor_directions'])}")
     if np.any(v["thrust_coefficient"] <= 0):
-        raise ValueError(f"thrust_coefficient must be positive; got {v['thrust_coefficient']}")
+        raise ValueError(f"thrust_coefficient must be positive; got {show(v['thrust_coefficient'])}")
     if np.any(v["moment_coefficient"] < 0):
-        raise ValueError(f"moment_coefficient must be non-negative; got {v['moment_coefficient']}")
+        raise ValueError(f"moment_coefficient must be non-negative; got {show(v['moment_coefficient'])}")
     if np.any(v["min_rotor_speed"] < 0) or np.any(v["max_rotor_speed"] <= v["min_rotor_speed"]):
         raise ValueError(
             "rotor speed limits must satisfy 0 <= min_rotor_speed < max_rotor_speed; got "
-            f"min {v['min_rotor_speed']}, max {v['max_rotor_speed']}"
+            f"min {show(v['min_rotor_speed'])}, max {show(v['max_rotor_speed'])}"
         )
     if v["drag"].shape != (3,) or np.any(v["drag"] < 0):
-        raise ValueError(f"drag must be 3 non-negative coefficients (body x, y, z); got {v['drag']}")
+        raise ValueError(f"drag must be 3 non-negative coefficients (body x, y, z); got {show(v['drag'])}")
     if v["rotor_time_constant"].shape != () or v["rotor_time_constant"] < 0:
         raise ValueError(
-            f"rotor_time_constant must be a non-negative scalar; got {v['rotor_time_constant']}"
+            f"rotor_time_constant must be a non-negative scalar; got {show(v['rotor_time_constant'])}"
         )
     return vehicle
 

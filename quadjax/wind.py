@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from quadjax import linalg, noise
 from quadjax.noise import threefry2x32  # noqa: F401  (re-exported: the wind's generator)
@@ -42,7 +43,12 @@ class Wind:
     @classmethod
     def create(cls, mean=(0.0, 0.0, 0.0), gust_std=(0.0, 0.0, 0.0), gust_time_constant=2.0,
                key: Array | None = None, dtype=None) -> "Wind":
-        """Wind with the gust drawn from its stationary distribution (needs ``key`` if gusty)."""
+        """Wind with the gust drawn from its stationary distribution (needs ``key`` if gusty).
+
+        Concrete values are checked (``ValueError`` naming the field): ``mean`` and ``gust_std`` a
+        number or 3, finite, ``gust_std >= 0``, ``gust_time_constant`` a finite number > 0.
+        """
+        _check(mean=mean, gust_std=gust_std, gust_time_constant=gust_time_constant)
         dtype = dtype or jnp.result_type(float)
         mean = jnp.broadcast_to(jnp.asarray(mean, dtype), (3,))
         std = jnp.broadcast_to(jnp.asarray(gust_std, dtype), (3,))
@@ -59,6 +65,27 @@ class Wind:
         """Current wind velocity (world frame; components in the fused loops)."""
         form = linalg.form_of(self.gust)
         return form(linalg.vadd(linalg.split(self.mean), linalg.split(self.gust)))
+
+
+def _check(**fields) -> None:
+    """Refuse non-physical concrete wind parameters, naming the field (traced ones are skipped)."""
+    for name, value in fields.items():
+        if any(isinstance(x, jax.core.Tracer) for x in jax.tree_util.tree_leaves(value)):
+            continue
+        try:
+            x = np.asarray(value, dtype=float)
+        except (TypeError, ValueError):
+            raise TypeError(f"Wind.create: {name} must be numbers; got {value!r}") from None
+        shapes = [()] if name == "gust_time_constant" else [(), (3,)]
+        if x.shape not in shapes:
+            raise ValueError(f"Wind.create: {name} must be {'a number' if len(shapes) == 1 else 'a number or 3'}; "
+                             f"got shape {x.shape}")
+        if not np.all(np.isfinite(x)):
+            raise ValueError(f"Wind.create: {name} must be finite; got {value!r}")
+        if name == "gust_std" and np.any(x < 0):
+            raise ValueError(f"Wind.create: gust_std must be >= 0 (m/s); got {value!r}")
+        if name == "gust_time_constant" and not x > 0:
+            raise ValueError(f"Wind.create: gust_time_constant must be > 0 (s); got {value!r}")
 
 
 def normals(key, count: Array, dtype) -> tuple[Array, Array, Array]:
