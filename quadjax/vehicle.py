@@ -185,7 +185,7 @@ def validate(vehicle: Vehicle) -> Vehicle:
     if not all(_is_concrete(v) for v in fields.values()):
         return vehicle
     v = {k: np.asarray(x, dtype=float) for k, x in fields.items()}
-    show = lambda x: np.array2string(np.asarray(x), max_line_width=10**9, separator=", ")  # noqa: E731 (one line)
+    show = lambda x: str(np.asarray(x).tolist())  # noqa: E731  (arrays in one line)
     for k, x in v.items():
         if not np.all(np.isfinite(x)):
             raise ValueError(f"vehicle parameter {k} contains NaN or inf: {show(x)}")
