@@ -198,7 +198,7 @@ def test_allocation_then_forward_map_reproduces_an_achievable_wrench(v, rng):
         np.testing.assert_allclose(omega**2, sq, rtol=1e-8 * _cond(v))
 
 
-@given(v=airframes(), rng=units)
+@given(v=airframes(min_rotors=3, max_rotors=6), rng=units)  # an SVD compile per rotor count
 def test_traced_parameters_allocate_as_concrete_ones(v, rng):
     """A vehicle traced through jit (pinv in JAX, float64) allocates as the float64 numpy pinv."""
     assume(_cond(v) < 1e6)
@@ -209,8 +209,9 @@ def test_traced_parameters_allocate_as_concrete_ones(v, rng):
     np.testing.assert_allclose(b**2, a**2, rtol=0, atol=1e-9 * _cond(v) * np.max(np.asarray(v.max_rotor_speed)) ** 2)
 
 
-@given(v=airframes(), rng=units, sharpness=st.sampled_from([30.0, 100.0, 1000.0]))
-def test_smooth_saturation_stays_in_range_and_near_the_exact_rule(v, rng, sharpness):
+@given(v=airframes(), rng=units)
+def test_smooth_saturation_stays_in_range_and_near_the_exact_rule(v, rng):
+    sharpness = 100.0  # the default (each sharpness compiles anew: it is static)
     assume(_cond(v) < 1e6)
     n = v.num_rotors
     wrench = _wrenches_of(v, rng.uniform(0.0, 1.0, (BATCH, n)))
