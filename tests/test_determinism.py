@@ -22,7 +22,7 @@ import numpy as np
 import pytest
 
 import quadjax as qj
-from quadjax import batch, metrics, montecarlo as mc, sim
+from quadjax import batch, montecarlo as mc, sim
 
 from conftest import PROJECT_DIR
 
@@ -175,17 +175,15 @@ def test_float64_end_to_end(sweep):
             if jnp.issubdtype(jnp.asarray(leaf).dtype, jnp.floating):
                 assert jnp.asarray(leaf).dtype == jnp.float64
         worlds = qj.astype(worlds32, jnp.float64)  # the same worlds
-        wanted = {"flags": metrics.monte_carlo_flags(ENGINE.scene.landing_height)}
 
         def one(world):  # what batch.rollout vmaps (the fused loop, as chunks of >= 16 worlds fly)
             m, s0 = batch.init_world(ENGINE, model, backends, world)
-            return sim.rollout(ENGINE, m, backends, s0, 3, metrics=wanted, record_states=False,
-                               record_statistics=False, fused=True)
+            return sim.rollout(ENGINE, m, backends, s0, 3, record_states=False, record_statistics=False,
+                               fused=True)
 
         jaxpr = str(jax.make_jaxpr(jax.vmap(one))(_take(worlds, np.arange(16))))
         assert "f32" not in jaxpr, [ln for ln in jaxpr.splitlines() if "f32" in ln][:5]
-        final, rollout = batch.rollout(ENGINE, model, backends, worlds, STEPS, chunk_size=N, host=True,
-                                       metrics=wanted, fused=True)
+        final, rollout = batch.rollout(ENGINE, model, backends, worlds, STEPS, chunk_size=N, host=True, fused=True)
         for leaf in jax.tree_util.tree_leaves((final, rollout)):
             if np.issubdtype(np.asarray(leaf).dtype, np.floating):
                 assert np.asarray(leaf).dtype == np.float64
