@@ -721,12 +721,13 @@ def trajectory_summary(sampled: dict[str, FloatArray], mass: float = IRIS_MASS,
     }
 
 
-def write_pegasus_csv(path: str | Path, sampled: dict[str, FloatArray]) -> None:
-    """Write a sampled trajectory in Pegasus' CSV format.
+def write_pegasus_csv(path: str | Path, sampled: dict[str, FloatArray], *, overwrite: bool = False) -> str:
+    """Write a sampled trajectory in Pegasus' CSV format; returns the path.
 
     15 comma-separated columns, no header: ``t, p(3), v(3), a(3), jerk(3), yaw, yaw_rate``;
     rows in reverse time order (last time first), ``%.8g``; written by
-    :func:`quadjax.trajectories.save_csv`, which validates the rows first.
+    :func:`quadjax.trajectories.save_csv`, which validates the rows first (an existing file is
+    refused unless ``overwrite=True``).
     """
     t = np.asarray(sampled["t"], dtype=np.float64)
     cols = [t[:, None]]
@@ -742,7 +743,7 @@ def write_pegasus_csv(path: str | Path, sampled: dict[str, FloatArray]) -> None:
         cols.append(arr[:, None])
     from quadjax.trajectories import save_csv  # the one validated Pegasus writer
 
-    save_csv(path, np.concatenate(cols, axis=1), reverse=True, fmt="%.8g")
+    return save_csv(path, np.concatenate(cols, axis=1), reverse=True, fmt="%.8g", overwrite=overwrite)
 
 
 # --------------------------------------------------------------------------------------------

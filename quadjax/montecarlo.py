@@ -582,15 +582,15 @@ class MonteCarloResult:
         """World index -> why it is not clean (:func:`reasons`); clean worlds are not listed."""
         return reasons(self.outcome)
 
-    def save(self, path: str | os.PathLike) -> str:
+    def save(self, path: str | os.PathLike, *, overwrite: bool = False) -> str:
         """Write everything to one ``.npz`` (``outcome_*``, ``param_*``, ``positions``, ``time``,
         ``path_index``, ``summary_json``, ``info_json``, plus flat ``summary_*`` scalars).
-        Returns the path written; :func:`load` reads it back."""
-        path = os.fspath(path)
-        if not path.endswith(".npz"):
-            path = path + ".npz"
-        if os.path.dirname(path):
-            os.makedirs(os.path.dirname(path), exist_ok=True)
+        Returns the path written (``.npz`` appended when missing); :func:`load` reads it back.
+
+        An existing file is refused unless ``overwrite=True``, a directory is refused, and the
+        write is atomic (:func:`quadjax.files.write_atomic`)."""
+        from quadjax.files import write_atomic
+
         arrays = {f"outcome_{k}": np.asarray(v) for k, v in self.outcome.items()}
         arrays.update({f"param_{k}": np.asarray(v) for k, v in self.parameters.items()})
         if self.positions is not None:
@@ -598,8 +598,8 @@ class MonteCarloResult:
         arrays.update({f"summary_{k}": np.asarray(v) for k, v in _flatten(self.summary).items()})
         arrays["summary_json"] = np.asarray(json.dumps(self.summary))
         arrays["info_json"] = np.asarray(json.dumps(self.info, default=str))
-        np.savez(path, **arrays)
-        return path
+        return write_atomic(path, lambda f: np.savez(f, **arrays), overwrite=overwrite, suffix=".npz",
+                            what="Monte Carlo result file")
 
 
 def load(path: str | os.PathLike) -> MonteCarloResult:
@@ -986,9 +986,9 @@ def format_summary(summary: Mapping[str, Any]) -> str:
 
 
 def plot(result: MonteCarloResult, path: str | os.PathLike, reference: np.ndarray | None = None,
-         max_paths: int = 200) -> str:
+         max_paths: int = 200, *, overwrite: bool = False) -> str:
     """Error histograms and a spaghetti plot of the recorded paths; see
-    :func:`quadjax.plotting.plot_monte_carlo`."""
+    :func:`quadjax.plotting.plot_monte_carlo` (an existing file is refused unless ``overwrite=True``)."""
     from quadjax.plotting import plot_monte_carlo
 
-    return plot_monte_carlo(result, path, reference=reference, max_paths=max_paths)
+    return plot_monte_carlo(result, path, reference=reference, max_paths=max_paths, overwrite=overwrite)

@@ -1,4 +1,9 @@
-"""Plots of flight statistics (matplotlib, imported only when a plot is made)."""
+"""Plots of flight statistics (matplotlib, imported only when a plot is made).
+
+Every plot written to a file goes through :func:`save_figure`: the format is the path's
+extension (``.png`` appended when there is none; :func:`quadjax.files.figure_path`), an existing file is refused unless
+``overwrite=True``, and the write is atomic (:mod:`quadjax.files`).
+"""
 
 from __future__ import annotations
 
@@ -11,6 +16,24 @@ from quadjax.controllers import StepStatistics
 from quadjax.sim import statistics_dict
 
 
+def save_figure(fig, path: str | os.PathLike, *, dpi: float = 110, overwrite: bool = False) -> str:
+    """Save a matplotlib figure atomically and close it; returns the path written.
+
+    The format is the extension (:func:`quadjax.files.figure_path`: ``.png`` when there is none).
+    """
+    import matplotlib.pyplot as plt
+
+    from quadjax.files import figure_path, write_atomic
+
+    final = figure_path(path, overwrite=overwrite)
+    fmt = os.path.splitext(final)[1].lower().lstrip(".")
+    try:
+        return write_atomic(final, lambda f: fig.savefig(f, dpi=dpi, format=fmt), overwrite=overwrite,
+                            what="plot file")
+    finally:
+        plt.close(fig)
+
+
 def _as_dict(stats: StepStatistics | Mapping[str, np.ndarray]) -> dict[str, np.ndarray]:
     if isinstance(stats, StepStatistics):
         return statistics_dict(stats)
@@ -18,11 +41,13 @@ def _as_dict(stats: StepStatistics | Mapping[str, np.ndarray]) -> dict[str, np.n
 
 
 def plot_statistics(stats: StepStatistics | Mapping[str, np.ndarray], path: str | os.PathLike | None = None,
-                    title: str = "quadjax flight"):
+                    title: str = "quadjax flight", *, overwrite: bool = False):
     """Position vs reference per axis, and the histories of ``|e_p|``, ``|e_v|``, ``|e_R|``, ``|e_w|``.
 
     ``stats`` is a :class:`StepStatistics` history or a loaded statistics npz. With ``path`` the
-    figure is saved (PNG by extension) and closed; otherwise it is returned.
+    figure is saved (:func:`save_figure`: format by extension, an existing file refused unless
+    ``overwrite=True``) and closed, and the path written is returned; otherwise the figure is
+    returned.
     """
     import matplotlib
 
@@ -61,17 +86,14 @@ def plot_statistics(stats: StepStatistics | Mapping[str, np.ndarray], path: str 
     fig.subplots_adjust(left=0.08, right=0.985, bottom=0.065, top=0.92, wspace=0.22, hspace=0.12)
     if path is None:
         return fig
-    directory = os.path.dirname(os.fspath(path))
-    if directory:
-        os.makedirs(directory, exist_ok=True)
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return os.fspath(path)
+    return save_figure(fig, path, dpi=110, overwrite=overwrite)
 
 
 def plot_vehicles(stats: list, path: str | os.PathLike, labels: list[str] | None = None,
-                  title: str = "quadjax: several vehicles") -> str:
-    """Top view and altitude of several vehicles with their references, and their distance."""
+                  title: str = "quadjax: several vehicles", *, overwrite: bool = False) -> str:
+    """Top view and altitude of several vehicles with their references, and their distance.
+
+    Saved with :func:`save_figure`; returns the path written."""
     import matplotlib
 
     matplotlib.use("Agg", force=False)
@@ -103,23 +125,19 @@ def plot_vehicles(stats: list, path: str | os.PathLike, labels: list[str] | None
         ax.grid(alpha=0.3)
     fig.suptitle(title)
     fig.tight_layout()
-    directory = os.path.dirname(os.fspath(path))
-    if directory:
-        os.makedirs(directory, exist_ok=True)
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return os.fspath(path)
+    return save_figure(fig, path, dpi=110, overwrite=overwrite)
 
 
 def plot_monte_carlo(result, path: str | os.PathLike, reference: np.ndarray | None = None,
-                     max_paths: int = 200, title: str | None = None) -> str:
+                     max_paths: int = 200, title: str | None = None, *, overwrite: bool = False) -> str:
     """A Monte Carlo sweep: histograms of the RMS and max position errors, and a spaghetti plot.
 
     ``result`` is a :class:`quadjax.montecarlo.MonteCarloResult`. Histograms cover the evaluated
     worlds (valid, not diverged); the spaghetti plot (top view and altitude against time) draws
     up to ``max_paths`` recorded paths, successful ones in blue and failed ones in red.
     ``reference`` is a trajectory table with columns ``t, x, y, z, ...``
-    (:meth:`quadjax.Trajectory.to_numpy`), drawn dashed.
+    (:meth:`quadjax.Trajectory.to_numpy`), drawn dashed. Saved with :func:`save_figure`;
+    returns the path written.
     """
     import matplotlib
 
@@ -178,9 +196,4 @@ def plot_monte_carlo(result, path: str | os.PathLike, reference: np.ndarray | No
     if title:
         fig.suptitle(title)
     fig.tight_layout()
-    directory = os.path.dirname(os.fspath(path))
-    if directory:
-        os.makedirs(directory, exist_ok=True)
-    fig.savefig(path, dpi=100)
-    plt.close(fig)
-    return os.fspath(path)
+    return save_figure(fig, path, dpi=100, overwrite=overwrite)

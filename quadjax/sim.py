@@ -656,15 +656,18 @@ def statistics_dict(stats: StepStatistics) -> dict[str, np.ndarray]:
     return {k: np.asarray(getattr(stats, k)) for k in STATISTICS_KEYS}
 
 
-def save_statistics(path: str | os.PathLike, stats: StepStatistics) -> str:
+def save_statistics(path: str | os.PathLike, stats: StepStatistics, *, overwrite: bool = False) -> str:
     """Write statistics as an ``.npz`` with the seed's keys (one row per physics step; batched
-    statistics keep their leading batch axis). Returns the path written."""
-    path = os.fspath(path)
-    directory = os.path.dirname(path)
-    if directory:
-        os.makedirs(directory, exist_ok=True)
-    np.savez(path, **statistics_dict(stats))
-    return path if path.endswith(".npz") else path + ".npz"
+    statistics keep their leading batch axis). Returns the path written.
+
+    ``.npz`` is appended when ``path`` lacks it. An existing file is refused unless
+    ``overwrite=True``, a directory is refused, and the write is atomic
+    (:func:`quadjax.files.write_atomic`)."""
+    from quadjax.files import write_atomic
+
+    arrays = statistics_dict(stats)
+    return write_atomic(path, lambda f: np.savez(f, **arrays), overwrite=overwrite, suffix=".npz",
+                        what="statistics file")
 
 
 def load_statistics(path: str | os.PathLike) -> dict[str, np.ndarray]:
@@ -756,12 +759,14 @@ class Multirotor:
                           RuntimeWarning, stacklevel=2)
         return final, result
 
-    def stop(self, result: Rollout) -> list[str]:
-        """Write the statistics of every backend that has a ``results_file``; returns the paths."""
+    def stop(self, result: Rollout, *, overwrite: bool = False) -> list[str]:
+        """Write the statistics of every backend that has a ``results_file``; returns the paths.
+
+        An existing file is refused unless ``overwrite=True`` (:func:`save_statistics`)."""
         written = []
         for backend, stats in zip(self.backends, result.statistics):
             if backend.results_file is not None and stats is not None:
-                written.append(save_statistics(backend.results_file, stats))
+                written.append(save_statistics(backend.results_file, stats, overwrite=overwrite))
         return written
 
 
@@ -819,11 +824,13 @@ class World:
             raise ValueError("no statistics were recorded")
         return jax.tree_util.tree_map(lambda x: x[:, vehicle], stats)
 
-    def stop(self, result: Rollout) -> list[str]:
-        """Write each vehicle's statistics to its first backend's ``results_file``."""
+    def stop(self, result: Rollout, *, overwrite: bool = False) -> list[str]:
+        """Write each vehicle's statistics to its first backend's ``results_file``.
+
+        An existing file is refused unless ``overwrite=True`` (:func:`save_statistics`)."""
         written = []
         for i, drone in enumerate(self.multirotors):
-            files = [b.results_file for b in drone.backends if b.results_file is not None]
-            if files:
-                written.append(save_statistics(files[0], self.statistics(result, i)))
+            paths = [b.results_file for b in drone.backends if b.results_file is not None]
+            if paths:
+                written.append(save_statistics(paths[0], self.statistics(result, i), overwrite=overwrite))
         return written

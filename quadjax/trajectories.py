@@ -228,20 +228,22 @@ def load_csv(path: str | os.PathLike, *, order: str = "auto", dtype=None) -> Tra
 
 
 def save_csv(path: str | os.PathLike, trajectory: Trajectory | np.ndarray, *, reverse: bool = True,
-             fmt: str = "%.10g") -> None:
+             fmt: str = "%.10g", overwrite: bool = False) -> str:
     """Write a trajectory in Pegasus' CSV format (last time first unless ``reverse=False``).
 
     ``trajectory`` is a :class:`Trajectory` or an (N, 15) array in increasing time; it is
-    validated (column count, finite values, increasing time) before anything is written.
+    validated (column count, finite values, increasing time) before anything is written. The
+    file is written as named; an existing file is refused unless ``overwrite=True``, a directory
+    is refused, and the write is atomic (:func:`quadjax.files.write_atomic`). Returns the path.
     """
+    from quadjax.files import write_atomic
+
     rows = trajectory.to_numpy() if isinstance(trajectory, Trajectory) else np.asarray(trajectory)
     from_array(rows, source=os.fspath(path))  # validate before writing
     if reverse:
         rows = rows[::-1]
-    directory = os.path.dirname(os.fspath(path))
-    if directory:
-        os.makedirs(directory, exist_ok=True)
-    np.savetxt(path, rows, delimiter=",", fmt=fmt)
+    return write_atomic(path, lambda f: np.savetxt(f, rows, delimiter=",", fmt=fmt), overwrite=overwrite,
+                        what="trajectory file")
 
 
 def pad(trajectory: Trajectory, num_rows: int) -> Trajectory:

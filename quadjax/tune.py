@@ -189,20 +189,19 @@ def gains_string(gains: Gains, digits: int = 6) -> str:
     )
 
 
-def save_gains(path: str | os.PathLike, gains: Gains, **metadata: Any) -> str:
+def save_gains(path: str | os.PathLike, gains: Gains, *, overwrite: bool = False, **metadata: Any) -> str:
     """Write gains as JSON: ``{"format", "gains": {"Kp": [x, y, z], ...}, "fly_gains", ...metadata}``.
 
-    ``fly_gains`` is the same gains as ``quadjax fly --gains`` text. Returns the path.
+    ``fly_gains`` is the same gains as ``quadjax fly --gains`` text. Returns the path (written
+    as given, no suffix added). An existing file is refused unless ``overwrite=True``, a
+    directory is refused, and the write is atomic (:func:`quadjax.files.write_atomic`).
     """
-    path = os.fspath(path)
-    if os.path.dirname(path):
-        os.makedirs(os.path.dirname(path), exist_ok=True)
+    from quadjax.files import write_atomic
+
     doc = {"format": FORMAT, "gains": gains_dict(gains), "fly_gains": gains_string(gains)}
     doc.update(metadata)
-    with open(path, "w") as f:
-        json.dump(doc, f, indent=2, default=_json_default)
-        f.write("\n")
-    return path
+    text = json.dumps(doc, indent=2, default=_json_default) + "\n"  # fails before anything is written
+    return write_atomic(path, lambda f: f.write(text), overwrite=overwrite, binary=False, what="gains file")
 
 
 def load_gains(path: str | os.PathLike, dtype=None) -> Gains:
@@ -525,11 +524,12 @@ class TuneResult:
     def best_loss(self) -> float:
         return float(self.loss_history[self.best_iteration])
 
-    def save(self, path: str | os.PathLike, **metadata: Any) -> str:
-        """:func:`save_gains` of the tuned gains, with the loss history and initial gains."""
+    def save(self, path: str | os.PathLike, *, overwrite: bool = False, **metadata: Any) -> str:
+        """:func:`save_gains` of the tuned gains, with the loss history and initial gains (an
+        existing file is refused unless ``overwrite=True``)."""
         if self.validation_history is not None:
             metadata = {"validation_history": [float(x) for x in self.validation_history], **metadata}
-        return save_gains(path, self.gains, initial_gains=gains_dict(self.initial_gains),
+        return save_gains(path, self.gains, overwrite=overwrite, initial_gains=gains_dict(self.initial_gains),
                           loss_history=[float(x) for x in self.loss_history], best_iteration=self.best_iteration,
                           stopped_early=self.stopped_early, **metadata)
 
