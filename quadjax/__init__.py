@@ -25,63 +25,47 @@ Modules, in pipeline order:
 * :mod:`quadjax.compile_options`: :func:`fast_cpu_compile`, quicker XLA compiles for short CPU runs.
 * :mod:`quadjax.devices`: :func:`use_cpu_cores`, every CPU core as a JAX device (batches shard over them).
 
-``import quadjax`` loads the simulation core only (jax, mujoco, MJX); :mod:`~quadjax.batch`,
-:mod:`~quadjax.montecarlo`, :mod:`~quadjax.minsnap` and :mod:`~quadjax.tune` (optax) load on
-first use (``qj.montecarlo``, ``from quadjax import tune``, ``qj.TuneResult``), and matplotlib
-only when a plot is made. Importing runs no JAX computation.
+``import quadjax`` imports no module of its own and neither JAX nor MuJoCo: every module and
+name loads on first access (``qj.sim``, ``qj.Scene``, ``from quadjax import tune``), so
+:mod:`quadjax.cli` checks its arguments before JAX is imported. Touching a core name loads the
+simulation core (jax, mujoco, MJX); :mod:`~quadjax.batch`, :mod:`~quadjax.montecarlo`,
+:mod:`~quadjax.minsnap` and :mod:`~quadjax.tune` (optax) load only when used, and matplotlib only
+when a plot is made. Importing runs no JAX computation.
 """
 
-import importlib
+from __future__ import annotations
 
-from quadjax import (backends, constants, controllers, engines, metrics, rotations, scene, sensors, sim, state,
-                     trajectories, vehicle, wind)
-from quadjax._pytree import astype
-from quadjax.compile_options import fast_cpu_compile
-from quadjax.devices import use_cpu_cores
-from quadjax.backends import Backend, chain, observe, params, with_params
-from quadjax.controllers import (
-    ConstantRotorSpeeds,
-    ControllerModel,
-    Gains,
-    NonlinearController,
-    PerVehicle,
-    StepStatistics,
-    geometric_control,
-)
-from quadjax.engines import MjxEngine, RigidEngine, RigidModel, RigidState, get_engine
-from quadjax.scene import Scene
-from quadjax.sensors import Sensors, SensorSuite
-from quadjax.sim import (
-    ROBOTS,
-    Multirotor,
-    MultirotorConfig,
-    Outcome,
-    Rollout,
-    SimState,
-    World,
-    load_statistics,
-    rollout,
-    save_statistics,
-)
-from quadjax.state import State
-from quadjax.trajectories import Reference, Trajectory, TrajectoryError, load_csv, save_csv
-from quadjax.constants import DT, GRAVITY
-from quadjax.vehicle import (
-    HEXACOPTER,
-    IRIS,
-    Allocation,
-    Vehicle,
-    allocate,
-    force_and_torques_to_velocities,
-    hover_rotor_speeds,
-)
+import importlib
+from typing import TYPE_CHECKING
+
+if TYPE_CHECKING:  # what the lazy names below resolve to, for type checkers and IDEs
+    from quadjax import (backends, batch, compile_options, constants, controllers, data, devices,  # noqa: F401
+                         engines, estimators, files, metrics, minsnap, montecarlo, pegasus, rotations, scene, sensors,
+                         sim, state, trajectories, tune, vehicle, wind)
+    from quadjax._pytree import astype  # noqa: F401
+    from quadjax.backends import Backend, chain, observe, params, with_params  # noqa: F401
+    from quadjax.compile_options import fast_cpu_compile  # noqa: F401
+    from quadjax.constants import DT, GRAVITY  # noqa: F401
+    from quadjax.controllers import (ConstantRotorSpeeds, ControllerModel, Gains,  # noqa: F401
+                                     NonlinearController, PerVehicle, StepStatistics, geometric_control)
+    from quadjax.devices import use_cpu_cores  # noqa: F401
+    from quadjax.engines import MjxEngine, RigidEngine, RigidModel, RigidState, get_engine  # noqa: F401
+    from quadjax.scene import Scene  # noqa: F401
+    from quadjax.sensors import Sensors, SensorSuite  # noqa: F401
+    from quadjax.sim import (ROBOTS, Multirotor, MultirotorConfig, Outcome, Rollout, SimState,  # noqa: F401
+                             World, load_statistics, rollout, save_statistics)
+    from quadjax.state import State  # noqa: F401
+    from quadjax.trajectories import Reference, Trajectory, TrajectoryError, load_csv, save_csv  # noqa: F401
+    from quadjax.tune import LossWeights, TuneResult  # noqa: F401
+    from quadjax.vehicle import (HEXACOPTER, IRIS, Allocation, Vehicle, allocate,  # noqa: F401
+                                 force_and_torques_to_velocities, hover_rotor_speeds)
 
 __version__ = "0.1.0"
 
 __all__ = [
     # modules
-    "backends", "batch", "constants", "controllers", "engines", "estimators", "metrics", "minsnap",
-    "montecarlo", "pegasus", "rotations", "scene", "sensors", "sim", "state", "trajectories", "tune", "vehicle",
+    "backends", "batch", "constants", "controllers", "data", "engines", "estimators", "files", "metrics",
+    "minsnap", "montecarlo", "pegasus", "rotations", "scene", "sensors", "sim", "state", "trajectories", "tune", "vehicle",
     "wind",
     # names
     "Allocation", "Backend", "ConstantRotorSpeeds", "ControllerModel", "DT", "GRAVITY", "Gains", "HEXACOPTER",
@@ -93,9 +77,29 @@ __all__ = [
     "params", "rollout", "save_csv", "save_statistics", "use_cpu_cores", "with_params",
 ]
 
-# Loaded on first access (module __getattr__), so that ``import quadjax`` stays the core only.
-_LAZY_MODULES = ("batch", "estimators", "minsnap", "montecarlo", "pegasus", "tune")
-_LAZY_NAMES = {"LossWeights": "tune", "TuneResult": "tune"}
+# Every module and name loads on first access (module __getattr__): ``import quadjax`` stays cheap.
+_LAZY_MODULES = ("backends", "batch", "compile_options", "constants", "controllers", "data", "devices",
+                 "engines", "estimators", "files", "metrics", "minsnap", "montecarlo", "pegasus", "rotations", "scene",
+                 "sensors", "sim", "state", "trajectories", "tune", "vehicle", "wind")
+_LAZY_NAMES = {
+    "astype": "_pytree",
+    **dict.fromkeys(("Backend", "chain", "observe", "params", "with_params"), "backends"),
+    "fast_cpu_compile": "compile_options",
+    **dict.fromkeys(("DT", "GRAVITY"), "constants"),
+    **dict.fromkeys(("ConstantRotorSpeeds", "ControllerModel", "Gains", "NonlinearController", "PerVehicle",
+                     "StepStatistics", "geometric_control"), "controllers"),
+    "use_cpu_cores": "devices",
+    **dict.fromkeys(("MjxEngine", "RigidEngine", "RigidModel", "RigidState", "get_engine"), "engines"),
+    "Scene": "scene",
+    **dict.fromkeys(("Sensors", "SensorSuite"), "sensors"),
+    **dict.fromkeys(("ROBOTS", "Multirotor", "MultirotorConfig", "Outcome", "Rollout", "SimState", "World",
+                     "load_statistics", "rollout", "save_statistics"), "sim"),
+    "State": "state",
+    **dict.fromkeys(("Reference", "Trajectory", "TrajectoryError", "load_csv", "save_csv"), "trajectories"),
+    **dict.fromkeys(("LossWeights", "TuneResult"), "tune"),
+    **dict.fromkeys(("HEXACOPTER", "IRIS", "Allocation", "Vehicle", "allocate", "force_and_torques_to_velocities",
+                     "hover_rotor_speeds"), "vehicle"),
+}
 
 
 def __getattr__(name: str):

@@ -1,50 +1,203 @@
 """Command line: ``quadjax fly`` and ``quadjax tune``.
 
-    quadjax fly --trajectory trajectories/relay_90deg.csv --gains Ki=0.5,Kr=2 \\
+    quadjax fly --trajectory relay_90deg --gains Ki=0.5,Kr=2 \\
                 --results results/run.npz --plot results/run.png
-    quadjax tune --trajectory trajectories/relay_90deg.csv --trajectory trajectories/ellipse.csv \\
+    quadjax tune --trajectory relay_90deg --trajectory ellipse \\
                  --samples 16 --iterations 50 --out results/gains.json
-    quadjax fly --trajectory trajectories/ellipse.csv --gains-file results/gains.json
+    quadjax fly --trajectory ellipse --gains-file results/gains.json
 
-A scalar gain sets all three axes; ``Kp=10/10/12`` sets them one by one.
+``--trajectory`` takes a CSV path or a built-in trajectory's name (``quadjax fly --help`` lists
+them). A scalar gain sets all three axes; ``Kp=10/10/12`` sets them one by one.
+
+Every argument is checked before JAX is imported (this module imports the standard library,
+numpy and quadjax's JAX-free modules only; the commands import the rest when they run): a bad
+input is one line ``quadjax <command>: error: ...`` and exit status 2, within a fraction of a
+second. Output files (``--results``, ``--plot``, ``--out``) are checked first too: an existing
+file is refused unless ``--overwrite``, a directory is refused, ``.npz`` / ``.png`` is appended
+to a name without it, and the files are written atomically (:mod:`quadjax.files`).
+
+``quadjax fly`` records every step in memory, so it flies at most :data:`MAX_FLY_STEPS` steps.
 """
 
 from __future__ import annotations
 
 import argparse
-import json
+import math
 import sys
 import time
 
-from quadjax.constants import DT
-from quadjax.controllers import DEFAULT_GAINS
+from quadjax import data, files, gain_io
+from quadjax.constants import DEFAULT_GAINS, DT, LANDING_HEIGHT
+
+#: The most physics steps ``quadjax fly`` flies (it keeps every step's state and statistics).
+MAX_FLY_STEPS = 5_000_000
+#: Bytes recorded per step in single precision (state, statistics, rotor speeds), for the estimate
+#: in ``--duration``'s error; double precision records twice as much.
+RECORDED_BYTES_PER_STEP = 180
+#: The vehicles ``--vehicle`` names (:data:`quadjax.ROBOTS`).
+VEHICLES = ("Iris", "Hexacopter")
 
 
-def parse_gains(text: str | None) -> dict:
-    """``"Kp=10,Ki=0.5,Kr=2/2/3"`` -> ``{"Kp": 10.0, "Ki": 0.5, "Kr": [2.0, 2.0, 3.0]}``."""
-    gains: dict = {}
-    if not text:
-        return gains
-    for item in text.split(","):
-        item = item.strip()
-        if not item:
-            continue
-        if "=" not in item:
-            raise ValueError(f"gain {item!r} is not of the form NAME=VALUE (e.g. Kp=10)")
-        name, value = (s.strip() for s in item.split("=", 1))
-        if name not in DEFAULT_GAINS:
-            raise ValueError(f"unknown gain {name!r}; the gains are {', '.join(DEFAULT_GAINS)}")
+def parse_gains(text: str | None, *, positive: bool = False) -> dict:
+    """``"Kp=10,Ki=0.5,Kr=2/2/3"`` -> ``{"Kp": 10.0, "Ki": 0.5, "Kr": [2.0, 2.0, 3.0]}``
+    (:func:`quadjax.gain_io.parse_gains`: every value finite and >= 0, or > 0 with ``positive``)."""
+    return gain_io.parse_gains(text, positive=positive)
+
+
+class _InputError(Exception):
+    """A rejected command line: ``main`` prints ``prog: error: message`` and returns 2."""
+
+    def __init__(self, prog: str, message: str):
+        super().__init__(message)
+        self.prog = prog
+
+
+class _Parser(argparse.ArgumentParser):
+    """argparse with one-line errors (no usage block) that ``main`` turns into exit status 2."""
+
+    def error(self, message: str):  # noqa: D401  (argparse's hook)
+        raise _InputError(self.prog, message)
+
+
+# ------------------------------------------------------------------------------ argument types
+def _number(what: str, *, integer: bool = False, minimum: float | None = None, above: float | None = None,
+            below: float | None = None):
+    """An argparse ``type``: a finite number (``integer``: an int) within the bounds."""
+    bounds = [f">= {minimum:g}" if minimum is not None else "", f"> {above:g}" if above is not None else "",
+              f"< {below:g}" if below is not None else ""]
+    expected = f"{'an integer' if integer else 'a finite number'}{' ' if any(bounds) else ''}" \
+               f"{' and '.join(b for b in bounds if b)}{f' ({what})' if what else ''}"
+
+    def convert(text: str):
         try:
-            parts = [float(v) for v in value.split("/")]
+            value = int(text) if integer else float(text)
         except ValueError:
-            raise ValueError(f"gain {name} has a non-numeric value {value!r}") from None
-        if len(parts) not in (1, 3):
-            raise ValueError(f"gain {name} needs 1 value (all axes) or 3 values x/y/z; got {value!r}")
-        gains[name] = parts[0] if len(parts) == 1 else parts
-    return gains
+            raise argparse.ArgumentTypeError(f"expected {expected}; got {text!r}") from None
+        if not math.isfinite(value) or (minimum is not None and value < minimum) \
+                or (above is not None and value <= above) or (below is not None and value >= below):
+            raise argparse.ArgumentTypeError(f"expected {expected}; got {text!r}")
+        return value
+
+    convert.__name__ = "integer" if integer else "number"
+    return convert
 
 
-def _fly(args: argparse.Namespace) -> int:
+def _coordinate(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        value = math.nan
+    if not math.isfinite(value):
+        raise argparse.ArgumentTypeError(f"expected three finite numbers X Y Z (ENU, m); got {text!r}")
+    return value
+
+
+def _gains_text(positive: bool):
+    def convert(text: str) -> dict:
+        try:
+            return gain_io.parse_gains(text, positive=positive)
+        except ValueError as e:
+            raise argparse.ArgumentTypeError(str(e)) from None
+
+    convert.__name__ = "gains"
+    return convert
+
+
+def _statistic(text: str) -> str:
+    q = math.nan
+    if text.startswith("p"):
+        try:
+            q = float(text[1:])
+        except ValueError:
+            pass
+    if text != "mean" and not 0 <= q <= 100:
+        raise argparse.ArgumentTypeError(f"expected 'mean' or 'pNN' with 0 <= NN <= 100 (e.g. p95); got {text!r}")
+    return text
+
+
+# ------------------------------------------------------------------------------------ checks
+def _read_trajectory(parser: argparse.ArgumentParser, text: str):
+    """The trajectory's path and (N, 15) rows in increasing time, read and checked without JAX."""
+    from quadjax.trajectory_csv import read_rows
+
+    try:
+        path = data.resolve_trajectory(text)
+        return path, read_rows(path)
+    except (OSError, ValueError) as e:
+        parser.error(f"argument --trajectory: {e}")
+
+
+def _output(parser: argparse.ArgumentParser, option: str, path: str | None, overwrite: bool, *,
+            suffix: str | None = None, figure: bool = False) -> str | None:
+    """The file an output option will write (suffix appended), refused now if it cannot be written."""
+    if path is None:
+        return None
+    try:
+        if figure:
+            return files.figure_path(path, overwrite=overwrite, what=option, overwrite_hint="--overwrite")
+        return files.output_path(path, suffix=suffix, overwrite=overwrite, what=option, overwrite_hint="--overwrite")
+    except (OSError, ValueError) as e:
+        parser.error(str(e))
+
+
+def _gains_file(parser: argparse.ArgumentParser, path: str | None, *, positive: bool = False) -> dict:
+    if path is None:
+        return {}
+    try:
+        return gain_io.read_gains_file(path, positive=positive)
+    except (OSError, ValueError) as e:
+        parser.error(f"argument --gains-file: {e}")
+
+
+def _check_fly(parser: argparse.ArgumentParser, args: argparse.Namespace) -> dict:
+    """Everything ``fly`` needs, checked; refuses (exit 2) before any JAX import."""
+    checked: dict = {"gains": {**_gains_file(parser, args.gains_file), **(args.gains or {})}}  # --gains wins
+    rows = None
+    if args.trajectory is not None:
+        checked["trajectory"], rows = _read_trajectory(parser, args.trajectory)
+    if args.duration is not None:
+        duration, origin = args.duration, f"--duration {args.duration:g}"
+    elif rows is not None:
+        duration, origin = float(rows[-1, 0]) + 1.0, f"the trajectory's duration + 1 s ({float(rows[-1, 0]) + 1.0:g} s)"
+    else:
+        duration, origin = 10.0, "the default duration (10 s)"
+    steps = round(duration / args.dt)
+    if steps < 1:
+        parser.error(f"{origin} is shorter than one physics step (--dt {args.dt:g} s)")
+    if steps > MAX_FLY_STEPS:
+        gigabytes = steps * RECORDED_BYTES_PER_STEP * (2 if args.float64 else 1) / 1e9
+        parser.error(f"{origin} is {steps:,} steps of {args.dt:g} s (about {gigabytes:,.3g} GB recorded in memory); "
+                     f"quadjax fly flies at most {MAX_FLY_STEPS:,} steps ({MAX_FLY_STEPS * args.dt:g} s at this --dt)")
+    checked["duration"] = duration
+    if args.start is not None:
+        start, where = list(args.start), "--start"
+    elif rows is not None:
+        start, where = [float(x) for x in rows[0, 1:4]], "the trajectory's first point (the default --start)"
+    else:
+        start, where = None, ""  # the built-in curve starts in the air
+    if start is not None and not args.no_ground and start[2] < LANDING_HEIGHT - 1e-9:
+        parser.error(f"{where} {' '.join(f'{x:g}' for x in start)} is below the ground: the vehicle stands "
+                     f"with its origin at z = {LANDING_HEIGHT:g} m, so z must be >= {LANDING_HEIGHT:g} "
+                     "(or pass --no-ground)")
+    checked["start"] = start
+    checked["results"] = _output(parser, "--results", args.results, args.overwrite, suffix=".npz")
+    checked["plot"] = _output(parser, "--plot", args.plot, args.overwrite, figure=True)
+    if checked["plot"] is not None and checked["plot"] == checked["results"]:
+        parser.error(f"--results and --plot name the same file {checked['plot']!r}")
+    return checked
+
+
+def _check_tune(parser: argparse.ArgumentParser, args: argparse.Namespace) -> dict:
+    """Everything ``tune`` needs, checked; refuses (exit 2) before any JAX import."""
+    checked: dict = {"trajectories": [_read_trajectory(parser, t)[0] for t in args.trajectory]}
+    checked["out"] = _output(parser, "--out", args.out, args.overwrite)
+    if not args.optimizer.isidentifier() or args.optimizer.startswith("_"):
+        parser.error(f"argument --optimizer: expected an optax optimiser's name (e.g. adam); got {args.optimizer!r}")
+    return checked
+
+
+# ---------------------------------------------------------------------------------- commands
+def _fly(args: argparse.Namespace, checked: dict) -> int:
     if not args.xla_defaults:
         from quadjax.compile_options import fast_cpu_compile
 
@@ -57,28 +210,14 @@ def _fly(args: argparse.Namespace) -> int:
 
     import quadjax as qj
 
-    gains = parse_gains(args.gains)
-    if args.gains_file:
-        from quadjax.tune import gains_dict, load_gains
-
-        gains = {**gains_dict(load_gains(args.gains_file)), **gains}  # --gains overrides the file
     vehicle = qj.ROBOTS[args.vehicle]
-    trajectory = qj.load_csv(args.trajectory) if args.trajectory else None
-    rows = None if trajectory is None else trajectory.to_numpy()  # numpy: no eager XLA compiles
-    if args.start is not None:
-        start = args.start
-    elif trajectory is not None:
-        start = [float(x) for x in rows[0, 1:4]]
-    else:
+    trajectory = qj.load_csv(checked["trajectory"]) if args.trajectory else None
+    start = checked["start"]
+    if start is None:
         start = [float(x) for x in np.asarray(qj.trajectories.gaussian(np.float32(-5.0)).p)]
-    if args.duration is not None:
-        duration = args.duration
-    elif trajectory is not None:
-        duration = float(rows[-1, 0]) + 1.0
-    else:
-        duration = 10.0
-    ctrl = qj.NonlinearController(trajectory=trajectory, results_file=args.results,
-                                  sampling=args.sampling, **gains)
+    duration = checked["duration"]
+    ctrl = qj.NonlinearController(trajectory=trajectory, results_file=checked["results"],
+                                  sampling=args.sampling, **checked["gains"])
     config = qj.MultirotorConfig(backends=[ctrl], scene=qj.Scene(ground=not args.no_ground), dt=args.dt)
     t0 = time.perf_counter()
     drone = qj.Multirotor("/World/quadrotor", vehicle, 0, start, [0.0, 0.0, 0.0, 1.0], config)
@@ -98,17 +237,18 @@ def _fly(args: argparse.Namespace) -> int:
         "diverged": bool(result.diverged),
         "wall_time_s": wall,
     }
-    for path in drone.stop(result):
+    for path in drone.stop(result, overwrite=args.overwrite):
         summary["results"] = path
-    if args.plot:
+    if checked["plot"]:
         from quadjax.plotting import plot_statistics
 
-        summary["plot"] = plot_statistics(stats, args.plot, title=summary["trajectory"])
+        summary["plot"] = plot_statistics(stats, checked["plot"], title=summary["trajectory"],
+                                          overwrite=args.overwrite)
     _print_summary(summary, args.json)
     return 1 if summary["diverged"] else 0
 
 
-def _tune(args: argparse.Namespace) -> int:
+def _tune(args: argparse.Namespace, checked: dict) -> int:
     import jax
 
     if args.float64:
@@ -117,27 +257,14 @@ def _tune(args: argparse.Namespace) -> int:
     from quadjax import montecarlo as mc
     from quadjax import tune as qt
 
-    if args.validation_samples < 0:
-        raise ValueError(f"--validation-samples must be >= 0; got {args.validation_samples}")
-    for name, value in (("--samples", args.samples), ("--patience", args.patience)):
-        if value < 1:
-            raise ValueError(f"{name} must be at least 1; got {value}")
-    if args.iterations < 0:
-        raise ValueError(f"--iterations must be >= 0; got {args.iterations}")
-    for name, value in (("--mass-range", args.mass_range), ("--drag-range", args.drag_range),
-                        ("--start-offset", args.start_offset)):
-        if not value >= 0:
-            raise ValueError(f"{name} must be >= 0; got {value}")
-    if args.mass_range >= 1:
-        raise ValueError(f"--mass-range must be below 1 (a fraction of the mass); got {args.mass_range}")
-    gains = qt.as_gains(parse_gains(args.gains) or None)
+    gains = qt.as_gains(args.gains or None)
     sweep = mc.Sweep(mass=mc.Uniform(1 - args.mass_range, 1 + args.mass_range),
                      drag=mc.Uniform(max(0.0, 1 - args.drag_range), 1 + args.drag_range),
                      position=mc.Normal(0.0, args.start_offset))
     weights = qt.LossWeights(attitude=args.attitude_weight, effort=args.effort_weight)
     result = qt.tune(
-        args.trajectory, gains=gains, key=jax.random.PRNGKey(args.seed), samples=args.samples, sweep=sweep,
-        engine=args.engine, scene=qj.Scene(ground=not args.no_ground), vehicle=qj.ROBOTS[args.vehicle],
+        checked["trajectories"], gains=gains, key=jax.random.PRNGKey(args.seed), samples=args.samples,
+        sweep=sweep, engine=args.engine, scene=qj.Scene(ground=not args.no_ground), vehicle=qj.ROBOTS[args.vehicle],
         dt=args.dt, settle=args.settle, weights=weights, share=args.share, optimizer=args.optimizer,
         learning_rate=args.learning_rate, iterations=args.iterations, patience=args.patience,
         min_delta=args.min_delta, validation=args.validation_samples or None,
@@ -145,7 +272,7 @@ def _tune(args: argparse.Namespace) -> int:
     )
     last = result.info[result.best_iteration]
     summary = {
-        "out": args.out,
+        "out": checked["out"],
         "initial_loss": result.initial_loss,
         "tuned_loss": result.best_loss,
         "initial_rms_position_error_m": result.info[0]["position"],
@@ -160,9 +287,9 @@ def _tune(args: argparse.Namespace) -> int:
         "gains": qt.gains_string(result.gains, digits=4),
     }
     result.save(
-        args.out, trajectories=[str(t) for t in args.trajectory], samples=args.samples, seed=args.seed,
-        engine=args.engine, vehicle=args.vehicle, dt=args.dt, settle_s=args.settle,
-        optimizer=args.optimizer, learning_rate=args.learning_rate, share=args.share,
+        checked["out"], overwrite=args.overwrite, trajectories=[str(t) for t in args.trajectory],
+        samples=args.samples, seed=args.seed, engine=args.engine, vehicle=args.vehicle, dt=args.dt,
+        settle_s=args.settle, optimizer=args.optimizer, learning_rate=args.learning_rate, share=args.share,
         validation_samples=args.validation_samples, validation_statistic=args.validation_statistic,
         sweep={"mass_scale": [1 - args.mass_range, 1 + args.mass_range],
                "drag_scale": [max(0.0, 1 - args.drag_range), 1 + args.drag_range],
@@ -176,20 +303,47 @@ def _tune(args: argparse.Namespace) -> int:
     return 0
 
 
+# ------------------------------------------------------------------------------------ parser
+class _Formatter(argparse.ArgumentDefaultsHelpFormatter, argparse.RawDescriptionHelpFormatter):
+    """Defaults shown after every option's help; descriptions keep their line breaks."""
+
+
+def _version() -> str:
+    from importlib.metadata import PackageNotFoundError, version
+
+    try:
+        return version("quadjax")
+    except PackageNotFoundError:  # a source checkout that was never installed
+        return "unknown (not installed)"
+
+
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="quadjax", description="Batched, differentiable multirotor simulation.")
-    sub = parser.add_subparsers(dest="command", required=True)
-    fly = sub.add_parser("fly", help="fly one vehicle along a trajectory with the geometric controller")
-    fly.add_argument("--trajectory", help="Pegasus-format CSV (15 columns); default: the built-in curve")
-    fly.add_argument("--start", nargs=3, type=float, metavar=("X", "Y", "Z"),
-                     help="spawn position, ENU metres (default: the trajectory's first point)")
-    fly.add_argument("--duration", type=float, help="seconds to fly (default: trajectory length + 1 s)")
-    fly.add_argument("--gains", help="e.g. Kp=10,Ki=0.5,Kr=2 (scalar: all axes; x/y/z: per axis)")
+    names = ", ".join(data.trajectory_names())
+    parser = _Parser(prog="quadjax", description="Batched, differentiable multirotor simulation.",
+                     formatter_class=_Formatter)
+    parser.add_argument("--version", action="version", version=f"quadjax {_version()}")
+    sub = parser.add_subparsers(dest="command", required=True, metavar="{fly,tune}")
+    fly = sub.add_parser("fly", help="fly one vehicle along a trajectory with the geometric controller",
+                         description="Fly one vehicle along a trajectory with the geometric controller and "
+                                     "print a summary (exit status 1 if the flight diverged).",
+                         formatter_class=_Formatter)
+    fly.add_argument("--trajectory", help=f"Pegasus-format CSV (15 columns) or a built-in trajectory: {names}; "
+                                          "none: the seed's built-in Gaussian curve")
+    fly.add_argument("--start", nargs=3, type=_coordinate, metavar=("X", "Y", "Z"),
+                     help="spawn position, ENU metres; z >= the standing height "
+                          f"{LANDING_HEIGHT:g} m with the ground (none: the trajectory's first point)")
+    fly.add_argument("--duration", type=_number("seconds", above=0.0),
+                     help=f"seconds to fly, at most {MAX_FLY_STEPS:,} steps (none: trajectory length + 1 s, "
+                          "or 10 s on the built-in curve)")
+    fly.add_argument("--gains", type=_gains_text(positive=False),
+                     help="e.g. Kp=10,Ki=0.5,Kr=2 (scalar: all axes; x/y/z: per axis); each finite and >= 0; "
+                          f"unset gains keep the defaults {','.join(f'{k}={v:g}' for k, v in DEFAULT_GAINS.items())}")
     fly.add_argument("--gains-file", help="gains JSON written by 'quadjax tune' (--gains overrides entries)")
-    fly.add_argument("--results", help="write the statistics npz here")
-    fly.add_argument("--plot", help="write a PNG plot here")
-    fly.add_argument("--vehicle", default="Iris", choices=["Iris", "Hexacopter"])
-    fly.add_argument("--dt", type=float, default=DT, help="physics step, s (default 1/250)")
+    fly.add_argument("--results", help="write the statistics npz here (.npz appended if missing)")
+    fly.add_argument("--plot", help="write a plot here (format by extension; .png appended if none)")
+    fly.add_argument("--overwrite", action="store_true", help="replace existing --results / --plot files")
+    fly.add_argument("--vehicle", default="Iris", choices=VEHICLES, help="airframe")
+    fly.add_argument("--dt", type=_number("seconds", above=0.0, below=1.0), default=DT, help="physics step, s")
     fly.add_argument("--sampling", default="row", choices=["row", "linear"],
                      help="trajectory sampling: the seed's row rule or linear interpolation")
     fly.add_argument("--no-ground", action="store_true", help="no ground plane (free flight only)")
@@ -198,49 +352,66 @@ def build_parser() -> argparse.ArgumentParser:
     fly.add_argument("--xla-defaults", action="store_true",
                      help="XLA's default CPU compile options (slower compile, faster long flights) "
                           "instead of quadjax.fast_cpu_compile()")
-    fly.set_defaults(func=_fly)
+    fly.set_defaults(func=_fly, check=_check_fly)
 
     tune = sub.add_parser("tune", help="tune the controller's gains by gradient descent (optax) and write them as JSON",
                           description="Tune the geometric controller's gains over trajectories and Monte Carlo "
-                                      "samples (mass, drag, start offset); writes the gains and loss history as JSON.")
+                                      "samples (mass, drag, start offset); writes the gains and loss history as JSON.",
+                          formatter_class=_Formatter)
     tune.add_argument("--trajectory", action="append", required=True,
-                      help="Pegasus-format CSV to tune on; repeat for several")
+                      help=f"Pegasus-format CSV or built-in trajectory ({names}) to tune on; repeat for several")
     tune.add_argument("--out", required=True, help="write the tuned gains (JSON) here")
-    tune.add_argument("--gains", help="start from these gains (default: the tutorial's Kp=10,Kd=8.5,Ki=0.5,Kr=2,Kw=0.5)")
-    tune.add_argument("--samples", type=int, default=16, help="Monte Carlo samples per trajectory (default 16)")
-    tune.add_argument("--iterations", type=int, default=50, help="maximum optimiser iterations (default 50)")
-    tune.add_argument("--engine", default="rigid", choices=["rigid", "mjx"], help="physics engine (default rigid)")
-    tune.add_argument("--optimizer", default="adam", help="optax optimiser name (default adam)")
+    tune.add_argument("--overwrite", action="store_true", help="replace an existing --out file")
+    tune.add_argument("--gains", type=_gains_text(positive=True),
+                      help="start from these gains, each finite and > 0 (none: the tutorial's "
+                           "Kp=10,Kd=8.5,Ki=0.5,Kr=2,Kw=0.5)")
+    tune.add_argument("--samples", type=_number("", integer=True, minimum=1), default=16,
+                      help="Monte Carlo samples per trajectory")
+    tune.add_argument("--iterations", type=_number("", integer=True, minimum=0), default=50,
+                      help="maximum optimiser iterations")
+    tune.add_argument("--engine", default="rigid", choices=["rigid", "mjx"], help="physics engine")
+    tune.add_argument("--optimizer", default="adam", help="optax optimiser name")
     tune.add_argument("--share", default="xy", choices=["xy", "none", "all"],
-                      help="axes sharing one gain: xy (x = y, roll = pitch; default), none (15 gains), all (5)")
-    tune.add_argument("--learning-rate", type=float, default=0.05, help="in log-gain units (default 0.05)")
-    tune.add_argument("--patience", type=int, default=10, help="early stopping patience, iterations (default 10)")
-    tune.add_argument("--min-delta", type=float, default=1e-4, help="smallest loss improvement that counts (default 1e-4)")
-    tune.add_argument("--seed", type=int, default=0, help="PRNG seed of the Monte Carlo samples")
-    tune.add_argument("--validation-samples", type=int, default=0,
+                      help="axes sharing one gain: xy (x = y, roll = pitch), none (15 gains), all (5)")
+    tune.add_argument("--learning-rate", type=_number("", above=0.0), default=0.05, help="in log-gain units")
+    tune.add_argument("--patience", type=_number("", integer=True, minimum=1), default=10,
+                      help="early stopping patience, iterations")
+    tune.add_argument("--min-delta", type=_number("", minimum=0.0), default=1e-4,
+                      help="smallest loss improvement that counts")
+    tune.add_argument("--seed", type=_number("", integer=True, minimum=0), default=0,
+                      help="PRNG seed of the Monte Carlo samples")
+    tune.add_argument("--validation-samples", type=_number("", integer=True, minimum=0), default=0,
                       help="validation samples per trajectory; early stopping and the result then use the "
-                           "validation loss (default 0: the training loss)")
-    tune.add_argument("--validation-statistic", default="mean",
-                      help="reduction of the validation losses over samples: mean or pNN, e.g. p95 (default mean)")
-    tune.add_argument("--mass-range", type=float, default=0.2, help="mass scale uniform in 1 +- this (default 0.2)")
-    tune.add_argument("--drag-range", type=float, default=0.5, help="drag scale uniform in 1 +- this (default 0.5)")
-    tune.add_argument("--start-offset", type=float, default=0.1, help="std of the start position offset, m (default 0.1)")
-    tune.add_argument("--settle", type=float, default=1.0, help="seconds after each trajectory's end that count (default 1)")
-    tune.add_argument("--attitude-weight", type=float, default=0.1, help="loss weight of the RMS attitude error")
-    tune.add_argument("--effort-weight", type=float, default=0.1, help="loss weight of the RMS control effort")
-    tune.add_argument("--vehicle", default="Iris", choices=["Iris", "Hexacopter"])
-    tune.add_argument("--dt", type=float, default=DT, help="physics step, s (default 1/250)")
+                           "validation loss (0: the training loss)")
+    tune.add_argument("--validation-statistic", type=_statistic, default="mean",
+                      help="reduction of the validation losses over samples: mean or pNN, e.g. p95")
+    tune.add_argument("--mass-range", type=_number("a fraction of the mass", minimum=0.0, below=1.0), default=0.2,
+                      help="mass scale uniform in 1 +- this")
+    tune.add_argument("--drag-range", type=_number("", minimum=0.0), default=0.5, help="drag scale uniform in 1 +- this")
+    tune.add_argument("--start-offset", type=_number("m", minimum=0.0), default=0.1,
+                      help="std of the start position offset, m")
+    tune.add_argument("--settle", type=_number("s", minimum=0.0), default=1.0,
+                      help="seconds after each trajectory's end that count")
+    tune.add_argument("--attitude-weight", type=_number("", minimum=0.0), default=0.1,
+                      help="loss weight of the RMS attitude error")
+    tune.add_argument("--effort-weight", type=_number("", minimum=0.0), default=0.1,
+                      help="loss weight of the RMS control effort")
+    tune.add_argument("--vehicle", default="Iris", choices=VEHICLES, help="airframe")
+    tune.add_argument("--dt", type=_number("seconds", above=0.0, below=1.0), default=DT, help="physics step, s")
     tune.add_argument("--no-ground", action="store_true", help="no ground plane (free flight only)")
     tune.add_argument("--float64", action="store_true", help="run in double precision")
     tune.add_argument("--no-progress", action="store_true", help="no progress bar")
     tune.add_argument("--json", action="store_true", help="print the summary as JSON")
-    tune.set_defaults(func=_tune)
+    tune.set_defaults(func=_tune, check=_check_tune)
+    parser.commands = {"fly": fly, "tune": tune}
     return parser
 
 
 def _print_summary(summary: dict, as_json: bool) -> None:
     """Print a command's summary as JSON or as an aligned ``key  value`` table."""
     if as_json:
+        import json
+
         print(json.dumps(summary, indent=2))
         return
     width = max(len(k) for k in summary)
@@ -249,13 +420,24 @@ def _print_summary(summary: dict, as_json: bool) -> None:
 
 
 def main(argv: list[str] | None = None) -> int:
+    """Run ``quadjax`` with ``argv`` (default: the process' arguments); returns the exit status:
+    0 done, 1 the flight diverged, 2 bad input (one line on stderr), 130 interrupted."""
     parser = build_parser()
-    args = parser.parse_args(argv)
+    prog = parser.prog
     try:
-        return args.func(args)
-    except (ValueError, FileNotFoundError) as e:  # bad input: one clear line, no traceback
-        print(f"quadjax {args.command}: error: {e}", file=sys.stderr)
+        args = parser.parse_args(argv)
+        prog = f"{parser.prog} {args.command}"
+        checked = args.check(parser.commands[args.command], args)
+        return args.func(args, checked)
+    except _InputError as e:
+        print(f"{e.prog}: error: {e}", file=sys.stderr)
         return 2
+    except (ValueError, OSError) as e:  # bad input found while running: one clear line, no traceback
+        print(f"{prog}: error: {e}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print(f"{prog}: interrupted", file=sys.stderr)
+        return 130
 
 
 if __name__ == "__main__":

@@ -10,6 +10,9 @@ DT = 1.0 / 250.0
 #: Magnitude of gravity, m/s^2 (acting along world -z, ENU).
 GRAVITY = 9.81
 
+#: The geometric controller's default gains (the seed's diagonal entries; each sets all three axes).
+DEFAULT_GAINS = {"Kp": 10.0, "Kd": 8.5, "Ki": 1.5, "Kr": 3.5, "Kw": 0.5}
+
 #: Height of the body origin above the ground when the vehicle stands on it, m (the Iris'
 #: landing gear; :class:`quadjax.Scene` places the collision box's bottom this far down).
 LANDING_HEIGHT = 0.07

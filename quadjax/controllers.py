@@ -26,13 +26,10 @@ from quadjax._pytree import dtype_of, pytree_dataclass, to_jax
 from quadjax.backends import Backend
 from quadjax.state import State
 from quadjax.trajectories import Reference, Trajectory
-from quadjax.constants import GRAVITY
+from quadjax.constants import DEFAULT_GAINS, GRAVITY  # DEFAULT_GAINS: the seed's gains
 from quadjax.vehicle import Allocation, Vehicle, allocate_components
 
 Array = jax.Array
-
-#: The seed's default gains (diagonal entries).
-DEFAULT_GAINS = dict(Kp=10.0, Kd=8.5, Ki=1.5, Kr=3.5, Kw=0.5)
 
 
 # ------------------------------------------------------------------------------- pytrees
@@ -58,7 +55,12 @@ class Gains:
             given = gains.get(name, default)
             host = not any(isinstance(x, jax.core.Tracer) for x in jax.tree_util.tree_leaves(given))
             xp = np if host else jnp  # concrete gains: numpy, then one device_put (no eager compile)
-            value = xp.asarray(given, dtype)
+            try:
+                if given is None:
+                    raise TypeError
+                value = xp.asarray(given, dtype)
+            except (TypeError, ValueError):
+                raise ValueError(f"gain {name} must be a number or 3 numbers (x, y, z); got {given!r}") from None
             if value.ndim == 0:
                 value = xp.full((3,), value, dtype)
             if value.shape != (3,):
@@ -312,6 +314,10 @@ def NonlinearController(
     elif trajectory is not None and not isinstance(trajectory, Trajectory):
         raise TypeError(f"trajectory must be a CSV path, a Trajectory or None; got {type(trajectory)}")
     gains0 = Gains.create(Kp=Kp, Kd=Kd, Ki=Ki, Kr=Kr, Kw=Kw)
+    for name in DEFAULT_GAINS:  # concrete gains must be finite and >= 0 (traced ones are the caller's)
+        value = getattr(gains0, name)
+        if not isinstance(value, jax.core.Tracer) and not np.all(np.isfinite(value) & (np.asarray(value) >= 0)):
+            raise ValueError(f"gain {name} must be finite and >= 0 on every axis; got {np.asarray(value).tolist()}")
     Allocation(pinv=None, max_rotor_speed=None, saturation=saturation,
                sharpness=saturation_sharpness)  # validates both (clear error now, not at init)
     builtin = trajectory is None

@@ -37,7 +37,7 @@ os.umask(_UMASK)
 
 
 def output_path(path: str | os.PathLike, *, suffix: str | None = None, overwrite: bool = False,
-                what: str = "output file") -> str:
+                what: str = "output file", overwrite_hint: str = "overwrite=True") -> str:
     """The path a writer will write for ``path``, checked; raises instead of losing a file.
 
     Parameters
@@ -48,6 +48,9 @@ def output_path(path: str | os.PathLike, *, suffix: str | None = None, overwrite
         Allow replacing an existing file.
     what:
         Named in the error messages (e.g. ``"results file"``).
+    overwrite_hint:
+        How the caller allows replacing a file, named in the message (``"--overwrite"`` on the
+        command line).
 
     Raises
     ------
@@ -66,11 +69,12 @@ def output_path(path: str | os.PathLike, *, suffix: str | None = None, overwrite
     if os.path.isdir(final):
         raise IsADirectoryError(f"{what} {final!r} is a directory; expected a file path")
     if not overwrite and os.path.lexists(final):
-        raise FileExistsError(f"{what} {final!r} already exists; pass overwrite=True to replace it")
+        raise FileExistsError(f"{what} {final!r} already exists; pass {overwrite_hint} to replace it")
     return final
 
 
-def figure_path(path: str | os.PathLike, *, overwrite: bool = False) -> str:
+def figure_path(path: str | os.PathLike, *, overwrite: bool = False, what: str = "plot file",
+                overwrite_hint: str = "overwrite=True") -> str:
     """The file a plot of ``path`` is written to, checked as :func:`output_path` does.
 
     ``.png`` is appended when the name has no extension; an extension that is not one of
@@ -79,9 +83,10 @@ def figure_path(path: str | os.PathLike, *, overwrite: bool = False) -> str:
     raw = os.fspath(path)
     ext = os.path.splitext(raw)[1].lower().lstrip(".")
     if ext and ext not in FIGURE_FORMATS:
-        raise ValueError(f"plot file {raw!r} has the unknown image format {ext!r}; expected one of "
+        raise ValueError(f"{what} {raw!r} has the unknown image format {ext!r}; expected one of "
                          f"{', '.join(FIGURE_FORMATS)}")
-    return output_path(raw, suffix=None if ext else ".png", overwrite=overwrite, what="plot file")
+    return output_path(raw, suffix=None if ext else ".png", overwrite=overwrite, what=what,
+                       overwrite_hint=overwrite_hint)
 
 
 def write_atomic(path: str | os.PathLike, write: Callable[[IO], None], *, overwrite: bool = False,

@@ -7,7 +7,8 @@ of trajectories: rows past ``length`` are padding and are never reached by the s
 Pegasus' CSV format: 15 comma-separated columns and no header,
 ``t, px, py, pz, vx, vy, vz, ax, ay, az, jx, jy, jz, yaw, yaw_rate``, 0.01 s between rows,
 rows stored **last time first** (the seed flips them when loading). :func:`load_csv` accepts
-either order and :func:`save_csv` writes Pegasus' order.
+either order and :func:`save_csv` writes Pegasus' order. The built-in trajectories load by name
+(:func:`builtin_names`, :func:`builtin`, or ``load_csv("ellipse")``).
 
 Sampling, at controller time ``t``:
 
@@ -28,18 +29,13 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from quadjax.data import resolve_trajectory, trajectory_names, trajectory_path
+from quadjax.trajectory_csv import CSV_COLUMNS, TrajectoryError, read_rows
 from quadjax._pytree import pytree_dataclass
 
 Array = jax.Array
 
-CSV_COLUMNS = (
-    "t", "px", "py", "pz", "vx", "vy", "vz", "ax", "ay", "az", "jx", "jy", "jz", "yaw", "yaw_rate"
-)
 SAMPLING_MODES = ("row", "linear")
-
-
-class TrajectoryError(ValueError):
-    """A trajectory file or array is malformed; the message names the problem and where."""
 
 
 @pytree_dataclass
@@ -160,11 +156,24 @@ def from_arrays(
     return from_array(rows, dtype=dtype)
 
 
+def builtin_names() -> tuple[str, ...]:
+    """Names of the built-in trajectories shipped with quadjax (:mod:`quadjax.data`)."""
+    return trajectory_names()
+
+
+def builtin(name: str, *, dtype=None) -> Trajectory:
+    """The built-in trajectory ``name`` (one of :func:`builtin_names`, e.g. ``"ellipse"``)."""
+    return load_csv(trajectory_path(name), dtype=dtype)
+
+
 def load_csv(path: str | os.PathLike, *, order: str = "auto", dtype=None) -> Trajectory:
     """Load a Pegasus trajectory CSV (15 columns, no header).
 
     Parameters
     ----------
+    path:
+        A CSV file, or the name of a built-in trajectory (:func:`builtin_names`, e.g.
+        ``"ellipse"``); an existing file of that name comes first.
     order:
         ``"reversed"`` (Pegasus' files: last time first), ``"forward"``, or ``"auto"`` (default):
         reversed when the first time is larger than the last.
@@ -172,59 +181,13 @@ def load_csv(path: str | os.PathLike, *, order: str = "auto", dtype=None) -> Tra
     Raises
     ------
     FileNotFoundError
-        If the file does not exist.
+        If the file does not exist and ``path`` is not a built-in name.
     TrajectoryError
         Wrong column count (naming the line), a value that is not a number, NaN/inf, an empty
         file, or time that is not strictly monotonic.
     """
-    path = os.fspath(path)
-    if order not in ("auto", "reversed", "forward"):
-        raise ValueError(f"order must be 'auto', 'reversed' or 'forward'; got {order!r}")
-    if not os.path.isfile(path):
-        raise FileNotFoundError(f"trajectory file not found: {path}")
-    rows: list[list[float]] = []
-    lines: list[int] = []
-    with open(path, "r", encoding="utf-8") as f:
-        for lineno, line in enumerate(f, start=1):
-            text = line.strip()
-            if not text or text.startswith("#"):
-                continue
-            fields = text.split(",")
-            if len(fields) != len(CSV_COLUMNS):
-                raise TrajectoryError(
-                    f"{path}, line {lineno}: {len(fields)} columns, expected {len(CSV_COLUMNS)} "
-                    f"({', '.join(CSV_COLUMNS)})"
-                )
-            try:
-                rows.append([float(x) for x in fields])
-            except ValueError:
-                raise TrajectoryError(
-                    f"{path}, line {lineno}: not all fields are numbers: {text!r}"
-                ) from None
-            lines.append(lineno)
-    if not rows:
-        raise TrajectoryError(f"{path}: the file holds no trajectory rows")
-    data = np.asarray(rows)
-    line_of = np.asarray(lines)
-    bad = np.argwhere(~np.isfinite(data))
-    if bad.size:
-        r, c = bad[0]
-        raise TrajectoryError(
-            f"{path}, line {line_of[r]}: column {c + 1} ({CSV_COLUMNS[c]}) is {data[r, c]}; "
-            f"{len(np.unique(bad[:, 0]))} line(s) contain NaN or inf"
-        )
-    reverse = order == "reversed" or (order == "auto" and data.shape[0] > 1 and data[0, 0] > data[-1, 0])
-    if reverse:
-        data, line_of = data[::-1], line_of[::-1]
-    dt = np.diff(data[:, 0])
-    if np.any(dt <= 0):
-        r = int(np.argmax(dt <= 0))
-        direction = "decreasing (last time first)" if reverse else "increasing"
-        raise TrajectoryError(
-            f"{path}: time is not strictly monotonic: expected {direction} time but line "
-            f"{line_of[r]} has t = {data[r, 0]} and line {line_of[r + 1]} has t = {data[r + 1, 0]}"
-        )
-    return from_array(data, source=path, dtype=dtype)
+    path = resolve_trajectory(path)
+    return from_array(read_rows(path, order=order), source=path, dtype=dtype)
 
 
 def save_csv(path: str | os.PathLike, trajectory: Trajectory | np.ndarray, *, reverse: bool = True,

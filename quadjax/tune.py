@@ -205,21 +205,11 @@ def save_gains(path: str | os.PathLike, gains: Gains, *, overwrite: bool = False
 
 
 def load_gains(path: str | os.PathLike, dtype=None) -> Gains:
-    """Read gains written by :func:`save_gains` (or a plain ``{"Kp": ..., ...}`` JSON object)."""
-    with open(path) as f:
-        try:
-            doc = json.load(f)
-        except json.JSONDecodeError as e:
-            raise ValueError(f"{path}: not a JSON file ({e})") from None
-    if not isinstance(doc, dict):
-        raise ValueError(f"{path}: expected a JSON object with the gains")
-    gains = doc.get("gains", doc)
-    if not isinstance(gains, dict):
-        raise ValueError(f"{path}: 'gains' must be an object like {{\"Kp\": [10, 10, 10], ...}}")
-    gains = {k: v for k, v in gains.items() if k in GAIN_NAMES or "gains" not in doc}
-    if not gains:
-        raise ValueError(f"{path}: no gains found (expected keys {list(GAIN_NAMES)})")
-    return Gains.create(dtype=dtype, **gains)
+    """Read gains written by :func:`save_gains` (or a plain ``{"Kp": ..., ...}`` JSON object);
+    every gain is checked (:func:`quadjax.gain_io.read_gains_file`: finite, >= 0, named with the file)."""
+    from quadjax.gain_io import read_gains_file
+
+    return Gains.create(dtype=dtype, **read_gains_file(path))
 
 
 def _json_default(x: Any) -> Any:
