@@ -46,7 +46,7 @@ def main() -> None:
     from quadjax.compile_options import FAST_CPU_COMPILE
 
     names = args.only.split(",") if args.only else list(CONFIGS)
-    traj = qj.load_csv(ROOT / "trajectories" / "relay_90deg.csv")
+    traj = qj.load_csv(ROOT / "quadjax" / "data" / "trajectories" / "relay_90deg.csv")
     results: dict = {}
     for r in range(args.rounds):
         for name in names:

@@ -1,6 +1,6 @@
 """Gradient cost of closed-loop rollouts: gradient time over forward time, and peak memory.
 
-Cases (``--engines``), all flying ``trajectories/relay_90deg.csv`` from its start on the ground
+Cases (``--engines``), all flying the built-in ``relay_90deg`` trajectory from its start on the ground
 (x, y offset by N(0, 0.1 m) per world) with 20 ms rotor lag:
 
 * ``rigid-fused``: ``RigidEngine`` with its ground, through the fused loop (:mod:`quadjax.fused`);
@@ -48,8 +48,8 @@ import tempfile
 import time
 
 RESULTS = os.path.join(os.path.dirname(os.path.abspath(__file__)), "results", "gradients.json")
-TRAJECTORY = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "trajectories",
-                          "relay_90deg.csv")
+TRAJECTORY = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "quadjax", "data",
+                          "trajectories", "relay_90deg.csv")
 CASES = ("rigid-fused", "rigid", "mjx-free", "mjx")
 
 

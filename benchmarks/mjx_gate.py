@@ -65,7 +65,7 @@ def main(argv: list[str] | None = None) -> int:
           f"{args.worlds} worlds x {args.steps} steps")
     results = {}
     for label, name in FLIGHTS.items():
-        csv = ROOT / "trajectories" / name
+        csv = ROOT / "quadjax" / "data" / "trajectories" / name
         free, _ = case(csv, False, False, args.worlds, args.steps, args.repeats)
         full, a = case(csv, True, False, args.worlds, args.steps, args.repeats)
         gated, b = case(csv, True, True, args.worlds, args.steps, args.repeats)

@@ -79,7 +79,7 @@ from quadjax.vehicle import rotor_lag
 
     dt = 1.0 / 250.0
     iris = qj.IRIS
-    traj = qj.load_csv(HERE.parent / "trajectories" / "ellipse.csv")
+    traj = qj.load_csv(HERE.parent / "quadjax" / "data" / "trajectories" / "ellipse.csv")
     start = qj.State.create(np.asarray(traj.p[0]))
     ctrl = (qj.NonlinearController(trajectory=traj, model=iris),)
 
@@ -248,7 +248,7 @@ from quadjax.vehicle import rotor_lag
                           rounds=args.rounds,
                           timing="best of (repeats after one compile run, then rounds of round-robin re-timing)",
                           dt=dt, flight_steps=flight_steps, rest_steps=rest_steps,
-                          trajectory="trajectories/ellipse.csv"),
+                          trajectory="ellipse"),
             rows=rows,
         )
         if args.append and Path(args.out).is_file():

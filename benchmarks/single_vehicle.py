@@ -25,7 +25,7 @@ def measure(ground: bool, steps: int, repeats: int) -> dict:
 
     import quadjax as qj
 
-    traj = ROOT / "trajectories" / "relay_90deg.csv"
+    traj = ROOT / "quadjax" / "data" / "trajectories" / "relay_90deg.csv"
     ctrl = qj.NonlinearController(trajectory=str(traj), Ki=0.5, Kr=2.0)
     drone = qj.Multirotor(init_pos=[2.3, -1.5, 0.07 if ground else 8.0],
                           config=qj.MultirotorConfig(backends=[ctrl], scene=qj.Scene(ground=ground)))

@@ -54,7 +54,7 @@ import quadjax as qj
 from quadjax import batch, sim
 
 ROOT = Path(__file__).resolve().parents[1]
-TRAJECTORY = ROOT / "trajectories" / "relay_90deg.csv"
+TRAJECTORY = ROOT / "quadjax" / "data" / "trajectories" / "relay_90deg.csv"
 
 
 def _commit() -> str:

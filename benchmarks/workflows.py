@@ -55,7 +55,7 @@ import jax.numpy as jnp
 import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
-TRAJECTORY = ROOT / "trajectories" / "relay_90deg.csv"
+TRAJECTORY = ROOT / "quadjax" / "data" / "trajectories" / "relay_90deg.csv"
 
 
 def _commit() -> str:

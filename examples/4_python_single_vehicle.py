@@ -21,25 +21,37 @@ T_START = time.perf_counter()
 
 
 def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--trajectory", default=str(HERE.parent / "trajectories" / "relay_90deg.csv"),
-                        help="Pegasus-format CSV to fly (default: the project's relay manoeuvre)")
-    parser.add_argument("--results", default="results/single_statistics.npz")
-    parser.add_argument("--plot", default="results/single_statistics.png")
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0],
+                                     formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    parser.add_argument("--trajectory", default="relay_90deg",
+                        help="Pegasus-format CSV or built-in trajectory name to fly")
+    parser.add_argument("--results", default="results/single_statistics.npz", help="statistics npz to write")
+    parser.add_argument("--plot", default="results/single_statistics.png", help="plot to write")
+    parser.add_argument("--overwrite", action="store_true", help="replace existing --results / --plot files")
     parser.add_argument("--duration", type=float, default=None,
-                        help="seconds to fly (default: the trajectory's length + 2 s)")
+                        help="seconds to fly (none: the trajectory's length + 2 s)")
     parser.add_argument("--xla-defaults", action="store_true",
                         help="compile with XLA's default CPU options (slower compile, ~1.5x faster "
                              "warm flight) instead of quadjax.fast_cpu_compile()")
     args = parser.parse_args()
+    from quadjax.files import figure_path, output_path  # no JAX: refuse unwritable outputs before any work
 
-    import quadjax as qj  # imports jax, mujoco and MJX; no JAX computation has run yet
+    try:
+        args.results = output_path(args.results, suffix=".npz", overwrite=args.overwrite, what="--results",
+                                   overwrite_hint="--overwrite")
+        args.plot = figure_path(args.plot, overwrite=args.overwrite, what="--plot", overwrite_hint="--overwrite")
+    except (OSError, ValueError) as e:
+        parser.error(str(e))
+
+    import quadjax as qj  # its modules load on first use; no JAX computation has run yet
 
     # A short run on the CPU is mostly compile time: ask XLA for quick CPU compiles in this process
     # (before the first JAX computation; a no-op on accelerators, see docs/cold_start.md).
     fast_compile = not args.xla_defaults and qj.fast_cpu_compile()
     import jax
     import numpy as np
+
+    from quadjax import sim  # noqa: F401  (the simulation core: jax, mujoco and MJX)
 
     t_imports = time.perf_counter() - T_START
 
@@ -70,13 +82,13 @@ def main() -> None:
     jax.block_until_ready(result)
     t_warm = time.perf_counter() - t0
     t0 = time.perf_counter()
-    paths = drone.stop(result)                         # Pegasus: timeline.stop() -> backend.stop()
+    paths = drone.stop(result, overwrite=args.overwrite)  # Pegasus: timeline.stop() -> backend.stop()
 
     from quadjax.plotting import plot_statistics
 
     stats = qj.sim.statistics_dict(result.statistics[0])
     err = np.linalg.norm(stats["ep"], axis=1)
-    plot = plot_statistics(stats, args.plot, title=f"Iris, {Path(args.trajectory).name}")
+    plot = plot_statistics(stats, args.plot, title=f"Iris, {Path(args.trajectory).name}", overwrite=args.overwrite)
     t_plot = time.perf_counter() - t0
     steps = err.shape[0]
     print(f"flew {steps} steps ({duration:.2f} s at {1 / drone.dt:.0f} Hz): "

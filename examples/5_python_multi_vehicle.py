@@ -18,10 +18,21 @@ HERE = Path(__file__).resolve().parent
 
 
 def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--results-dir", default="results")
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0],
+                                     formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    parser.add_argument("--results-dir", default="results",
+                        help="folder for statistics_1.npz, statistics_2.npz and multi_vehicle.png")
     parser.add_argument("--no-contacts", action="store_true", help="vehicles pass through each other")
+    parser.add_argument("--overwrite", action="store_true", help="replace existing output files")
     args = parser.parse_args()
+    from quadjax.files import output_path  # no JAX: refuse unwritable outputs before any work
+
+    out = Path(args.results_dir)
+    try:
+        for name in ("statistics_1.npz", "statistics_2.npz", "multi_vehicle.png"):
+            output_path(out / name, overwrite=args.overwrite, overwrite_hint="--overwrite")
+    except (OSError, ValueError) as e:
+        parser.error(str(e))
 
     import numpy as np
 
@@ -32,9 +43,7 @@ def main() -> None:
     # (before the first JAX computation; a no-op on accelerators, see docs/cold_start.md)
     qj.fast_cpu_compile()
 
-    out = Path(args.results_dir)
-    trajectories = [HERE.parent / "trajectories" / "relay_90deg.csv",
-                    HERE.parent / "trajectories" / "relay_90deg_mirrored.csv"]
+    trajectories = ["relay_90deg", "relay_90deg_mirrored"]  # built-in trajectories, by name
     scene = qj.Scene(ground=True, vehicle_contacts=not args.no_contacts)
     drones = []
     for i, (traj, y) in enumerate(zip(trajectories, (-1.5, 1.5))):
@@ -47,13 +56,13 @@ def main() -> None:
     t0 = time.perf_counter()
     _, result = world.run(duration=duration)
     wall = time.perf_counter() - t0
-    paths = world.stop(result)
+    paths = world.stop(result, overwrite=args.overwrite)
     stats = [world.statistics(result, i) for i in range(len(drones))]
     for i, s in enumerate(stats):
         err = np.linalg.norm(np.asarray(s.ep), axis=1)
         print(f"vehicle {i + 1}: RMS position error {np.sqrt(np.mean(err**2)):.3f} m, final {err[-1]:.3f} m")
     png = plot_vehicles(stats, out / "multi_vehicle.png", ["quadrotor1", "quadrotor2"],
-                        title="two Iris, mirrored relay manoeuvres")
+                        title="two Iris, mirrored relay manoeuvres", overwrite=args.overwrite)
     print(f"{len(drones)} vehicles, {duration:.1f} s in {wall:.2f} s (compile included); "
           f"diverged: {bool(result.diverged)}")
     print(f"statistics: {', '.join(paths)}; plot: {png}")

@@ -17,10 +17,23 @@ from pathlib import Path
 
 
 def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--results-dir", default="results")
-    parser.add_argument("--duration", type=float, default=10.0)
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0],
+                                     formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    parser.add_argument("--results-dir", default="results",
+                        help="folder for paper_statistics_1.npz, paper_statistics_2.npz and paper_results.png")
+    parser.add_argument("--duration", type=float, default=10.0, help="seconds to fly")
+    parser.add_argument("--overwrite", action="store_true", help="replace existing output files")
     args = parser.parse_args()
+    if not 0 < args.duration < float("inf"):
+        parser.error(f"--duration must be a finite number of seconds > 0; got {args.duration}")
+    from quadjax.files import output_path  # no JAX: refuse unwritable outputs before any work
+
+    out = Path(args.results_dir)
+    try:
+        for name in ("paper_statistics_1.npz", "paper_statistics_2.npz", "paper_results.png"):
+            output_path(out / name, overwrite=args.overwrite, overwrite_hint="--overwrite")
+    except (OSError, ValueError) as e:
+        parser.error(str(e))
 
     import numpy as np
 
@@ -31,7 +44,6 @@ def main() -> None:
     # (before the first JAX computation; a no-op on accelerators, see docs/cold_start.md)
     qj.fast_cpu_compile()
 
-    out = Path(args.results_dir)
     dt = 1.0 / 500.0
     no_drag = qj.IRIS.replace(drag=np.zeros(3))
     specs = [("normal", qj.IRIS, False, 0.0), ("reversed, no drag", no_drag, True, 4.5)]
@@ -44,7 +56,7 @@ def main() -> None:
     t0 = time.perf_counter()
     _, result = world.run(duration=args.duration)
     wall = time.perf_counter() - t0
-    paths = world.stop(result)
+    paths = world.stop(result, overwrite=args.overwrite)
     stats = [world.statistics(result, i) for i in range(2)]
     d = np.linalg.norm(np.asarray(stats[0].p) - np.asarray(stats[1].p), axis=1)
     for (name, *_), s in zip(specs, stats):
@@ -52,7 +64,8 @@ def main() -> None:
         print(f"{name:18s}: RMS position error {np.sqrt(np.mean(err**2)):.3f} m, final {err[-1]:.3f} m")
     print(f"closest approach {d.min():.2f} m at t = {float(np.asarray(stats[0].time)[d.argmin()]):.2f}")
     png = plot_vehicles(stats, out / "paper_results.png", [s[0] for s in specs],
-                        title="built-in trajectory at 500 Hz: normal vs reversed without drag")
+                        title="built-in trajectory at 500 Hz: normal vs reversed without drag",
+                        overwrite=args.overwrite)
     print(f"{int(args.duration / dt)} steps at 500 Hz in {wall:.2f} s (compile included); "
           f"statistics: {', '.join(paths)}; plot: {png}")
 

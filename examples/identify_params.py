@@ -1,7 +1,7 @@
 """System identification by gradient descent: recover mass, thrust constant and drag from a flight log.
 
 1. A "true" vehicle (an Iris whose mass, thrust coefficient and drag differ from the nominal
-   values) flies ``trajectories/ellipse.csv`` and ``trajectories/relay_90deg.csv`` with the
+   values) flies the built-in ``ellipse`` and ``relay_90deg`` trajectories with the
    geometric controller, which only knows the nominal Iris. The flight log keeps what a real log has: the commanded rotor speeds and the
    measured states (position, velocity, body rates), with Gaussian sensor noise (explicit PRNG key).
 2. The identifier starts from the nominal Iris and fits ``log(mass)``, ``log(k_T)`` and
@@ -40,7 +40,7 @@ from quadjax import sim
 
 HERE = os.path.dirname(os.path.abspath(__file__))
 #: The logged flights: a smooth ellipse and the aggressive relay (vertical speeds up to 5 m/s).
-TRAJECTORIES = [os.path.join(HERE, "..", "trajectories", name) for name in ("ellipse.csv", "relay_90deg.csv")]
+TRAJECTORIES = ["ellipse", "relay_90deg"]  # built-in trajectories, by name
 
 #: The vehicle that flew the log (unknown to the identifier, which starts from qj.IRIS).
 TRUE = dict(mass=1.62, thrust_coefficient=9.1e-6, drag=(0.42, 0.36, 0.25))
@@ -167,13 +167,14 @@ def identify(engine_name: str = "rigid", seconds: float = 10.0, window: int = 50
 
 
 def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(description="Identify mass, thrust constant and drag from a flight log.")
-    ap.add_argument("--engine", default="rigid", choices=["rigid", "mjx"])
+    ap = argparse.ArgumentParser(description="Identify mass, thrust constant and drag from a flight log.",
+                                 formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    ap.add_argument("--engine", default="rigid", choices=["rigid", "mjx"], help="physics engine of the flights")
     ap.add_argument("--seconds", type=float, default=10.0, help="longest flight log, s (each trajectory at most)")
     ap.add_argument("--window", type=int, default=50, help="multiple-shooting window, steps")
-    ap.add_argument("--iterations", type=int, default=600)
-    ap.add_argument("--learning-rate", type=float, default=0.1)
-    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--iterations", type=int, default=600, help="optimiser iterations")
+    ap.add_argument("--learning-rate", type=float, default=0.1, help="optimiser step size")
+    ap.add_argument("--seed", type=int, default=0, help="PRNG seed of the flight logs' noise")
     args = ap.parse_args(argv)
     _, _, errors = identify(args.engine, args.seconds, args.window, args.iterations, args.learning_rate, args.seed)
     worst = max(errors, key=errors.get)

@@ -42,29 +42,38 @@ def build_sweep(mc, scale: float = 1.0):
 
 
 def main(argv=None) -> dict:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--worlds", type=int, default=10_000)
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0],
+                                     formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    parser.add_argument("--worlds", type=int, default=10_000, help="sampled worlds")
     parser.add_argument("--engine", choices=("rigid", "mjx"), default="rigid",
-                        help="rigid: closed-form Newton-Euler (default, ~20-40x faster on CPU); mjx: MuJoCo MJX")
-    parser.add_argument("--trajectory", default=str(HERE.parent / "trajectories" / "ellipse.csv"))
-    parser.add_argument("--duration", type=float, default=None, help="s (default: the trajectory's duration)")
-    parser.add_argument("--dt", type=float, default=1 / 250)
+                        help="rigid: closed-form Newton-Euler (~20-40x faster on CPU); mjx: MuJoCo MJX")
+    parser.add_argument("--trajectory", default="ellipse", help="Pegasus-format CSV or built-in trajectory name")
+    parser.add_argument("--duration", type=float, default=None, help="s (none: the trajectory's duration)")
+    parser.add_argument("--dt", type=float, default=1 / 250, help="physics step, s")
     parser.add_argument("--chunk-size", type=int, default=None,
-                        help="worlds per compiled call (default: all worlds in one call, at most 16384)")
-    parser.add_argument("--seed", type=int, default=0)
+                        help="worlds per compiled call (none: all worlds in one call, at most 16384)")
+    parser.add_argument("--seed", type=int, default=0, help="PRNG seed of the sampled worlds")
     parser.add_argument("--spread", type=float, default=1.0, help="multiplies every distribution's spread")
     parser.add_argument("--success-threshold", type=float, default=0.25, help="RMS position error, m")
     parser.add_argument("--record-every", type=int, default=25, help="steps between recorded positions")
     parser.add_argument("--paths", type=int, default=200, help="worlds whose paths are recorded and plotted")
     parser.add_argument("--no-ground", action="store_true", help="no ground plane (free flight)")
-    parser.add_argument("--out", default="results/monte_carlo.npz")
-    parser.add_argument("--plot", default="results/monte_carlo.png")
-    parser.add_argument("--no-progress", action="store_true")
+    parser.add_argument("--out", default="results/monte_carlo.npz", help="result npz to write (.npz appended if missing)")
+    parser.add_argument("--plot", default="results/monte_carlo.png", help="plot to write")
+    parser.add_argument("--overwrite", action="store_true", help="replace existing --out / --plot files")
+    parser.add_argument("--no-progress", action="store_true", help="no progress bar")
     parser.add_argument("--cpu-devices", type=int, default=None,
-                        help="CPU devices to split the worlds over (default: one per core; 1: JAX's default)")
+                        help="CPU devices to split the worlds over (none: one per core; 1: JAX's default)")
     args = parser.parse_args(argv)
     if args.worlds < 1:
         parser.error(f"--worlds must be positive; got {args.worlds}")
+    from quadjax.files import figure_path, output_path  # no JAX: refuse unwritable outputs before any work
+
+    try:
+        args.out = output_path(args.out, suffix=".npz", overwrite=args.overwrite, what="--out", overwrite_hint="--overwrite")
+        args.plot = figure_path(args.plot, overwrite=args.overwrite, what="--plot", overwrite_hint="--overwrite")
+    except (OSError, ValueError) as e:
+        parser.error(str(e))
 
     t_import = time.perf_counter()
     import jax
@@ -104,8 +113,8 @@ def main(argv=None) -> dict:
     info = dict(result.info, wall_s=wall, worlds=args.worlds, engine_name=args.engine, seed=args.seed,
                 trajectory=args.trajectory, sweep=sweep.describe())
     result = mc.MonteCarloResult(**{**result.__dict__, "info": info})
-    path = result.save(args.out)
-    png = mc.plot(result, args.plot, reference=trajectory.to_numpy(), max_paths=args.paths)
+    path = result.save(args.out, overwrite=args.overwrite)
+    png = mc.plot(result, args.plot, reference=trajectory.to_numpy(), max_paths=args.paths, overwrite=args.overwrite)
     print(f"results: {path}; plot: {png}")
     return {"wall_s": wall, "summary": result.summary, "out": path, "plot": png,
             "steps_per_s": steps / wall if wall > 0 else math.nan}

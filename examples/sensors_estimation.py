@@ -21,16 +21,28 @@ HERE = Path(__file__).resolve().parent
 
 
 def main(argv=None) -> dict:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--trajectory", default=str(HERE.parent / "trajectories" / "relay_90deg.csv"))
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0],
+                                     formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    parser.add_argument("--trajectory", default="relay_90deg", help="Pegasus-format CSV or built-in trajectory name")
     parser.add_argument("--seeds", type=int, default=100, help="noise seeds of the Monte Carlo")
     parser.add_argument("--no-gps-walk", action="store_true",
                         help="turn the GPS bias random walk off (PX4's default makes the fix wander ~0.6 m in 9 s)")
-    parser.add_argument("--out", default="results/sensors_estimation.npz")
-    parser.add_argument("--plot", default="results/sensors_estimation.png")
+    parser.add_argument("--out", default="results/sensors_estimation.npz",
+                        help="npz of the first seed's flight and every seed's errors (empty: none; .npz appended if missing)")
+    parser.add_argument("--plot", default="results/sensors_estimation.png", help="plot to write (empty: none)")
+    parser.add_argument("--overwrite", action="store_true", help="replace existing --out / --plot files")
     args = parser.parse_args(argv)
     if args.seeds < 1:
         parser.error(f"--seeds must be at least 1; got {args.seeds}")
+    from quadjax.files import figure_path, output_path  # no JAX: refuse unwritable outputs before any work
+
+    try:
+        args.out = args.out and output_path(args.out, suffix=".npz", overwrite=args.overwrite, what="--out",
+                                            overwrite_hint="--overwrite")
+        args.plot = args.plot and figure_path(args.plot, overwrite=args.overwrite, what="--plot",
+                                              overwrite_hint="--overwrite")
+    except (OSError, ValueError) as e:
+        parser.error(str(e))
 
     import jax
     import numpy as np
@@ -96,11 +108,13 @@ def main(argv=None) -> dict:
           f"{summary['estimator_rms_position_m']:.3f} m, {summary['estimator_rms_attitude_deg']:.2f} deg")
 
     if args.out:
-        Path(args.out).parent.mkdir(parents=True, exist_ok=True)
-        np.savez(args.out, time=t, true_position=true_p, estimated_position=est_p, gps_position=gps_p,
-                 gps_new=fix, baro_height=baro_h, rms_on_truth=e_truth, rms_on_ekf=e_ekf,
-                 estimator_rms_position=errs["rms_position"], estimator_rms_attitude=errs["rms_attitude"])
-        print(f"wrote {args.out}")
+        from quadjax.files import write_atomic
+
+        arrays = dict(time=t, true_position=true_p, estimated_position=est_p, gps_position=gps_p,
+                      gps_new=fix, baro_height=baro_h, rms_on_truth=e_truth, rms_on_ekf=e_ekf,
+                      estimator_rms_position=errs["rms_position"], estimator_rms_attitude=errs["rms_attitude"])
+        written = write_atomic(args.out, lambda f: np.savez(f, **arrays), overwrite=args.overwrite, suffix=".npz")
+        print(f"wrote {written}")
     if args.plot:
         import matplotlib
 
@@ -125,10 +139,9 @@ def main(argv=None) -> dict:
         ax.set_title(f"{args.seeds} seeds: tracking {summary['rms_on_ekf_m']:.3f} m on the EKF vs "
                      f"{summary['rms_on_truth_m']:.3f} m on the truth", fontsize=9)
         ax.legend(fontsize=8)
-        Path(args.plot).parent.mkdir(parents=True, exist_ok=True)
-        fig.savefig(args.plot, dpi=110)
-        plt.close(fig)
-        print(f"wrote {args.plot}")
+        from quadjax.plotting import save_figure
+
+        print(f"wrote {save_figure(fig, args.plot, dpi=110, overwrite=args.overwrite)}")
     return summary
 
 

@@ -15,7 +15,7 @@ Evaluation, same machinery, forward only, on *held-out samples* (key ``--eval-se
 and every training trajectory; optionally also on MJX (``--no-mjx`` skips it).
 
     python examples/tune_gains.py                  # writes results/tuned_gains.json, results/tune_gains.{json,png}
-    quadjax fly --trajectory trajectories/ellipse.csv --gains-file results/tuned_gains.json
+    quadjax fly --trajectory ellipse --gains-file results/tuned_gains.json
 
 It prints the comparison and checks the claims: held-out RMS error at least 30 % lower, no training
 trajectory worse, 95th percentile over samples lower; exit status 1 if a claim fails.
@@ -29,14 +29,16 @@ import time
 from pathlib import Path
 
 HERE = Path(__file__).resolve().parent
-TRAJ = HERE.parent / "trajectories"
 TRAIN = ("relay_90deg", "back_and_forth_slow", "back_and_forth_fast")
 HELD_OUT = ("ellipse", "relay_90deg_mirrored")
 
 
 def main() -> int:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--results-dir", default="results")
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0],
+                                     formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    parser.add_argument("--results-dir", default="results",
+                        help="folder for tuned_gains.json, tune_gains.json and tune_gains.png")
+    parser.add_argument("--overwrite", action="store_true", help="replace existing output files")
     parser.add_argument("--samples", type=int, default=16, help="training samples per trajectory")
     parser.add_argument("--seed", type=int, default=0, help="PRNG seed of the training samples")
     parser.add_argument("--eval-seed", type=int, default=1, help="PRNG seed of the held-out samples")
@@ -44,14 +46,21 @@ def main() -> int:
     parser.add_argument("--validation-samples", type=int, default=64,
                         help="validation samples per training trajectory (early stopping); 0: none")
     parser.add_argument("--validation-statistic", default="p95",
-                        help="'mean' or 'pNN': reduction of the validation losses over samples (default p95)")
-    parser.add_argument("--iterations", type=int, default=80)
-    parser.add_argument("--learning-rate", type=float, default=0.03)
-    parser.add_argument("--patience", type=int, default=15)
+                        help="'mean' or 'pNN': reduction of the validation losses over samples")
+    parser.add_argument("--iterations", type=int, default=80, help="maximum optimiser iterations")
+    parser.add_argument("--learning-rate", type=float, default=0.03, help="in log-gain units")
+    parser.add_argument("--patience", type=int, default=15, help="early stopping patience, iterations")
     parser.add_argument("--mjx-samples", type=int, default=8, help="held-out samples per trajectory on MJX")
     parser.add_argument("--no-mjx", action="store_true", help="skip the MJX evaluation")
-    parser.add_argument("--no-plot", action="store_true")
+    parser.add_argument("--no-plot", action="store_true", help="write no plot")
     args = parser.parse_args()
+    from quadjax.files import output_path  # no JAX: refuse unwritable outputs before any work
+
+    try:
+        for name in ("tuned_gains.json", "tune_gains.json") + (() if args.no_plot else ("tune_gains.png",)):
+            output_path(Path(args.results_dir) / name, overwrite=args.overwrite, overwrite_hint="--overwrite")
+    except (OSError, ValueError) as e:
+        parser.error(str(e))
 
     import jax
     import numpy as np
@@ -60,8 +69,7 @@ def main() -> int:
     from quadjax import tune as qt
 
     out = Path(args.results_dir)
-    train = [TRAJ / f"{name}.csv" for name in TRAIN]
-    held_out = [TRAJ / f"{name}.csv" for name in HELD_OUT]
+    train, held_out = list(TRAIN), list(HELD_OUT)  # built-in trajectories, by name
     seed_gains = qt.as_gains(qt.TUTORIAL_GAINS)
 
     t0 = time.perf_counter()
@@ -69,7 +77,7 @@ def main() -> int:
                      iterations=args.iterations, learning_rate=args.learning_rate, patience=args.patience,
                      validation=args.validation_samples or None, validation_statistic=args.validation_statistic)
     tune_s = time.perf_counter() - t0
-    gains_path = result.save(out / "tuned_gains.json", trajectories=[str(p) for p in train], samples=args.samples,
+    gains_path = result.save(out / "tuned_gains.json", overwrite=args.overwrite, trajectories=[str(p) for p in train], samples=args.samples,
                              engine="rigid", seed_gains=qt.gains_dict(seed_gains))
     if result.validation_history is not None:
         print(f"validation loss {result.validation_history[0]:.4f} -> "
@@ -150,15 +158,17 @@ def main() -> int:
         "claims": claims, "wall_time_s": {"tune": tune_s, "evaluate": eval_s, "total": total_s},
         "jax": jax.__version__, "device": str(jax.devices()[0]),
     }
-    out.mkdir(parents=True, exist_ok=True)
-    (out / "tune_gains.json").write_text(json.dumps(summary, indent=2) + "\n")
+    from quadjax.files import write_atomic
+
+    text = json.dumps(summary, indent=2) + "\n"
+    write_atomic(out / "tune_gains.json", lambda f: f.write(text), overwrite=args.overwrite, binary=False)
     if not args.no_plot:
-        _plot(result, rows, names, out / "tune_gains.png")
+        _plot(result, rows, names, out / "tune_gains.png", overwrite=args.overwrite)
     print(f"wrote {gains_path}, {out / 'tune_gains.json'}" + ("" if args.no_plot else f", {out / 'tune_gains.png'}"))
     return 0 if all(claims.values()) else 1
 
 
-def _plot(result, rows, names, path):
+def _plot(result, rows, names, path, overwrite=False):
     import matplotlib
 
     matplotlib.use("Agg")
@@ -187,8 +197,9 @@ def _plot(result, rows, names, path):
     b.set_title("held-out samples")
     b.legend()
     fig.tight_layout()
-    fig.savefig(path, dpi=100)
-    plt.close(fig)
+    from quadjax.plotting import save_figure
+
+    save_figure(fig, path, dpi=100, overwrite=overwrite)
 
 
 if __name__ == "__main__":

@@ -304,8 +304,15 @@ def _tune(args: argparse.Namespace, checked: dict) -> int:
 
 
 # ------------------------------------------------------------------------------------ parser
-class _Formatter(argparse.ArgumentDefaultsHelpFormatter, argparse.RawDescriptionHelpFormatter):
-    """Defaults shown after every option's help; descriptions keep their line breaks."""
+class _Formatter(argparse.HelpFormatter):
+    """Every option's default after its help (an unset option's help says what happens instead;
+    a flag's default is off)."""
+
+    def _get_help_string(self, action: argparse.Action) -> str:
+        text = action.help or ""
+        if action.default not in (None, False, argparse.SUPPRESS) and "%(default)" not in text:
+            text += " (default: %(default)s)"
+        return text
 
 
 def _version() -> str:

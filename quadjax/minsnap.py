@@ -56,7 +56,7 @@ Named designs
 -------------
 :func:`relay_manoeuvre`, :func:`ellipse` and :func:`back_and_forth` return sampled dictionaries
 (keys ``t, p, v, a, j, yaw, yaw_rate``) of the trajectories the project ships under
-``trajectories/``; :func:`write_pegasus_csv` writes them in Pegasus' CSV format.
+``quadjax/data/trajectories/``; :func:`write_pegasus_csv` writes them in Pegasus' CSV format.
 """
 
 from __future__ import annotations

@@ -7,7 +7,7 @@ The pipeline, one stage per function::
     vg = make_value_and_grad(engine, model, backends)     # jitted, per-world gradients, NaN-safe
     result = tune(files, iterations=100)                  # all of it, with optax and early stopping
     result.gains, result.loss_history
-    evaluate(result.gains, ["trajectories/ellipse.csv"], key=jax.random.PRNGKey(1))   # held out
+    evaluate(result.gains, ["ellipse"], key=jax.random.PRNGKey(1))   # held out
 
 * **Worlds.** Every (trajectory, Monte Carlo sample) pair is one world: the vehicle's mass and
   linear drag are drawn as scale factors of the nominal Iris (default mass 0.8..1.2, drag

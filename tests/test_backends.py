@@ -13,7 +13,7 @@ import quadjax as qj
 from quadjax import backends, batch, sim
 
 ROOT = Path(__file__).resolve().parents[1]
-RELAY = ROOT / "trajectories" / "relay_90deg.csv"
+RELAY = ROOT / "quadjax" / "data" / "trajectories" / "relay_90deg.csv"
 POINT = qj.trajectories.from_arrays([0.0, 100.0], [[0.0, 0.0, 1.5], [0.0, 0.0, 1.5]])
 
 

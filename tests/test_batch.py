@@ -25,7 +25,7 @@ STEPS = 150
 @pytest.fixture(scope="module")
 def setup():
     model = ENGINE.build(qj.IRIS)
-    traj = qj.load_csv(PROJECT_DIR / "trajectories" / "ellipse.csv")
+    traj = qj.load_csv(PROJECT_DIR / "quadjax" / "data" / "trajectories" / "ellipse.csv")
     backends = (qj.NonlinearController(trajectory=traj, model=qj.IRIS),)
     return model, traj, backends
 
@@ -144,7 +144,7 @@ def test_sharded_over_4_cpu_devices_equals_unsharded(tmp_path):
     script = tmp_path / "shard.py"
     script.write_text(SHARD_SCRIPT)
     env = {**os.environ, "XLA_FLAGS": "--xla_force_host_platform_device_count=4", "JAX_PLATFORMS": "cpu"}
-    proc = subprocess.run([sys.executable, str(script), str(PROJECT_DIR / "trajectories" / "ellipse.csv")],
+    proc = subprocess.run([sys.executable, str(script), str(PROJECT_DIR / "quadjax" / "data" / "trajectories" / "ellipse.csv")],
                           capture_output=True, text=True, env=env, timeout=600)
     assert proc.returncode == 0, proc.stderr[-3000:]
     result = json.loads(proc.stdout.strip().splitlines()[-1])
@@ -192,7 +192,7 @@ def test_use_cpu_cores_makes_devices_that_batches_shard_over(tmp_path):
     script.write_text(CORES_SCRIPT)
     env = {k: v for k, v in os.environ.items() if k != "XLA_FLAGS"}
     env["JAX_PLATFORMS"] = "cpu"
-    args = [sys.executable, str(script), str(PROJECT_DIR / "trajectories" / "ellipse.csv")]
+    args = [sys.executable, str(script), str(PROJECT_DIR / "quadjax" / "data" / "trajectories" / "ellipse.csv")]
     proc = subprocess.run(args, capture_output=True, text=True, env=env, timeout=600)
     assert proc.returncode == 0, proc.stderr[-3000:]
     r = json.loads(proc.stdout.strip().splitlines()[-1])
@@ -233,7 +233,7 @@ def test_two_processes_under_jax_distributed_equal_one(tmp_path):
         port = str(s.getsockname()[1])
     env = {k: v for k, v in os.environ.items() if k != "XLA_FLAGS"}
     env["JAX_PLATFORMS"] = "cpu"
-    traj_path = str(PROJECT_DIR / "trajectories" / "ellipse.csv")
+    traj_path = str(PROJECT_DIR / "quadjax" / "data" / "trajectories" / "ellipse.csv")
     procs = [subprocess.Popen([sys.executable, str(script), str(i), port, traj_path], stdout=subprocess.PIPE,
                               stderr=subprocess.PIPE, text=True, env=env) for i in range(2)]
     outs = [p.communicate(timeout=600) for p in procs]

@@ -35,9 +35,9 @@ def test_pegasus_pitch_relay_from_the_air():
 
 def test_project_relay_from_the_ground(tmp_path):
     """The tutorial's scenario: take-off from the spawn pose on the ground, the project's relay."""
-    traj = PROJECT_DIR / "trajectories" / "relay_90deg.csv"
+    traj = PROJECT_DIR / "quadjax" / "data" / "trajectories" / "relay_90deg.csv"
     if not traj.is_file():
-        pytest.fail(f"{traj} is missing: run python trajectories/generate.py")
+        pytest.fail(f"{traj} is missing: run python tools/generate_trajectories.py")
     reference = qj.load_csv(traj)
     start = np.asarray(reference.p[0]) * [1, 1, 0] + [0, 0, 0.07]
     ctrl = qj.NonlinearController(trajectory=str(traj), results_file=str(tmp_path / "s.npz"), Ki=0.5, Kr=2.0)

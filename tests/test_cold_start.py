@@ -144,7 +144,7 @@ def test_example_compiles_the_flight_once(tmp_path):
 def test_fast_cpu_compile_keeps_the_flight():
     """The same MJX flight (ground contact, take-off) compiled with XLA's defaults and with
     FAST_CPU_COMPILE agrees to float32 rounding."""
-    controller = qj.NonlinearController(trajectory=str(PROJECT_DIR / "trajectories" / "relay_90deg.csv"),
+    controller = qj.NonlinearController(trajectory=str(PROJECT_DIR / "quadjax" / "data" / "trajectories" / "relay_90deg.csv"),
                                         Ki=0.5, Kr=2.0)
     drone = qj.Multirotor(init_pos=[2.3, -1.5, 0.07], config=qj.MultirotorConfig(backends=[controller]))
     s0 = drone.start()

@@ -11,7 +11,7 @@ from quadjax import montecarlo as mc
 from quadjax.estimators import ekf
 from pathlib import Path
 
-RELAY = Path(__file__).resolve().parents[1] / "trajectories" / "relay_90deg.csv"
+RELAY = Path(__file__).resolve().parents[1] / "quadjax" / "data" / "trajectories" / "relay_90deg.csv"
 
 ENGINE = qj.RigidEngine(qj.Scene())
 MODEL = ENGINE.build(qj.IRIS)

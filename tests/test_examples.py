@@ -17,7 +17,7 @@ from conftest import PROJECT_DIR
 
 
 def test_cli_fly(tmp_path, capsys):
-    traj = PROJECT_DIR / "trajectories" / "ellipse.csv"
+    traj = PROJECT_DIR / "quadjax" / "data" / "trajectories" / "ellipse.csv"
     res, png = tmp_path / "run.npz", tmp_path / "run.png"
     code = cli.main(["fly", "--trajectory", str(traj), "--duration", "3", "--gains", "Kp=10,Ki=0.5,Kr=2/2/3",
                      "--results", str(res), "--plot", str(png), "--json"])
@@ -65,7 +65,6 @@ def test_notebook_cells_run(tmp_path, monkeypatch):
     import matplotlib
 
     matplotlib.use("Agg")
-    (tmp_path / "trajectories").symlink_to(PROJECT_DIR / "trajectories")
     monkeypatch.chdir(tmp_path)  # the notebook writes results/ under the working directory
     scope: dict = {}
     for cell in nb["cells"]:

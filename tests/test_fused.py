@@ -13,7 +13,7 @@ import quadjax as qj
 from quadjax import batch, fused, sim
 
 ROOT = Path(__file__).resolve().parents[1]
-RELAY = ROOT / "trajectories" / "relay_90deg.csv"
+RELAY = ROOT / "quadjax" / "data" / "trajectories" / "relay_90deg.csv"
 DT = 1.0 / 250.0
 
 
@@ -158,7 +158,7 @@ def test_fast_paths_equal_the_array_loop_on_1024_windy_worlds():
 
     engine = qj.RigidEngine(qj.Scene())
     model = engine.build(qj.IRIS, DT)
-    relay, ellipse = qj.load_csv(RELAY), qj.load_csv(ROOT / "trajectories" / "ellipse.csv")
+    relay, ellipse = qj.load_csv(RELAY), qj.load_csv(ROOT / "quadjax" / "data" / "trajectories" / "ellipse.csv")
     backends = (qj.NonlinearController(trajectory=relay, model=qj.IRIS, Ki=0.5, Kr=2.0),)
     sweep = mc.Sweep(mass=mc.Uniform(0.8, 1.2), drag=mc.Uniform(0.5, 1.5), position=mc.Normal(0.0, 0.1),
                      wind_speed=mc.Uniform(0.0, 4.0), gust_std=mc.Uniform(0.0, 1.0))

@@ -320,7 +320,7 @@ def test_rotor_lag_gradient_at_zero_time_constant_is_finite():
 
 
 # ------------------------------------------------------------------ checkpoint mechanics
-RELAY = "trajectories/relay_90deg.csv"
+RELAY = "relay_90deg"  # a built-in trajectory, by name
 
 
 def _worlds_loss(engine, fused, checkpoint, num_steps=150):
@@ -330,7 +330,7 @@ def _worlds_loss(engine, fused, checkpoint, num_steps=150):
     from quadjax import batch
 
     dtype = jnp.asarray(qj.IRIS.mass).dtype
-    trajs = [qj.load_csv(PROJECT_DIR / "trajectories" / f, dtype=dtype) for f in
+    trajs = [qj.load_csv(PROJECT_DIR / "quadjax" / "data" / "trajectories" / f, dtype=dtype) for f in
              ("relay_90deg.csv", "ellipse.csv", "relay_90deg.csv")]
     model = engine.build(qj.astype(qj.IRIS, dtype).replace(rotor_time_constant=jnp.asarray(TAU, dtype)), DT)
     backends = (qj.NonlinearController(trajectory=trajs[0]),)

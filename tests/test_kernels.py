@@ -18,8 +18,8 @@ import quadjax as qj
 from quadjax import batch, kernels, sim
 
 ROOT = Path(__file__).resolve().parents[1]
-RELAY = ROOT / "trajectories" / "relay_90deg.csv"
-ELLIPSE = ROOT / "trajectories" / "ellipse.csv"
+RELAY = ROOT / "quadjax" / "data" / "trajectories" / "relay_90deg.csv"
+ELLIPSE = ROOT / "quadjax" / "data" / "trajectories" / "ellipse.csv"
 DT = 1.0 / 250.0
 KW = dict(record_states=False, record_statistics=False)
 

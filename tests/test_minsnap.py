@@ -377,7 +377,7 @@ SHIPPED = ["relay_90deg", "relay_90deg_mirrored", "ellipse", "back_and_forth_slo
 
 @pytest.mark.parametrize("name", SHIPPED)
 def test_shipped_csvs_are_pegasus_format_and_feasible(name):
-    table = np.loadtxt(REPO / "trajectories" / f"{name}.csv", delimiter=",")
+    table = np.loadtxt(REPO / "quadjax" / "data" / "trajectories" / f"{name}.csv", delimiter=",")
     assert table.shape[1] == 15
     t = table[::-1, 0]
     assert t[0] == 0.0

@@ -186,7 +186,7 @@ STEPS = 250  # 1 s at 250 Hz
 @pytest.fixture(scope="module")
 def flown(tmp_path_factory):
     """Six constructed worlds flown for 1 s (chunks of 4: the last chunk is padded)."""
-    traj = qj.load_csv(PROJECT_DIR / "trajectories" / "ellipse.csv")
+    traj = qj.load_csv(PROJECT_DIR / "quadjax" / "data" / "trajectories" / "ellipse.csv")
     backends = (qj.NonlinearController(trajectory=traj, model=qj.IRIS),)
     model = ENGINE.build(qj.IRIS)
     w = mc.sample(jax.random.PRNGKey(0), 6, qj.IRIS, qj.State.create(np.asarray(traj.p[0])), mc.Sweep())

@@ -23,7 +23,7 @@ def _drone(i, pos, vehicle=qj.IRIS, backend=None, scene=qj.Scene(ground=False)):
 
 def test_two_vehicles_match_two_separate_worlds():
     """Far apart, two vehicles in one world fly exactly as each alone."""
-    traj = PROJECT_DIR / "trajectories" / "ellipse.csv"
+    traj = PROJECT_DIR / "quadjax" / "data" / "trajectories" / "ellipse.csv"
     p0 = np.asarray(qj.load_csv(traj).p[0])
     ctrls = [qj.NonlinearController(trajectory=str(traj)), qj.NonlinearController(Kp=6.0)]
     starts = [p0, [-5.0, 0.0, 1.0]]

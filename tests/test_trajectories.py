@@ -117,8 +117,8 @@ def test_loads_pegasus_file():
 def test_project_trajectories_are_valid():
     from conftest import PROJECT_DIR
 
-    files = sorted((PROJECT_DIR / "trajectories").glob("*.csv"))
-    assert len(files) >= 4, "trajectories/ should hold the generated CSVs"
+    files = sorted((PROJECT_DIR / "quadjax" / "data" / "trajectories").glob("*.csv"))
+    assert len(files) >= 4, "quadjax/data/trajectories/ should hold the generated CSVs"
     for f in files:
         traj = qj.load_csv(f)
         rows = traj.to_numpy()

@@ -22,7 +22,7 @@ from quadjax import tune as qt
 
 from conftest import PROJECT_DIR
 
-TRAJ = PROJECT_DIR / "trajectories"
+TRAJ = PROJECT_DIR / "quadjax" / "data" / "trajectories"
 
 
 def _piece(name: str, seconds: float) -> qj.Trajectory:
@@ -391,7 +391,7 @@ def test_tune_on_the_ekf_estimate_with_sensor_noise():
     flies on the EKF's estimate; the gradient through sensors, filter and flight lowers the loss."""
     from quadjax import sensors
 
-    relay = Path(__file__).resolve().parents[1] / "trajectories" / "relay_90deg.csv"
+    relay = Path(__file__).resolve().parents[1] / "quadjax" / "data" / "trajectories" / "relay_90deg.csv"
     r = qt.tune([relay], samples=2, iterations=2, sensors=sensors.SensorSuite.create(), progress=False,
                   settle=0.0)
     assert all(np.isfinite(r.loss_history)) and r.loss_history[-1] < r.loss_history[0]

@@ -2,9 +2,9 @@
 
 Run from anywhere::
 
-    python trajectories/generate.py
+    python tools/generate_trajectories.py [--overwrite]
 
-It writes, next to this script,
+It writes, into the package data folder ``quadjax/data/trajectories/``,
 
 * ``relay_90deg.csv`` / ``relay_90deg_mirrored.csv``: a 4 s take-off from the tutorial's spawn
   point (2.3, -1.5, 0.07) to 8 m, then the aggressive relay manoeuvre that pitches the Iris to
@@ -23,6 +23,7 @@ import sys
 from pathlib import Path
 
 HERE = Path(__file__).resolve().parent
+OUT = HERE.parent / "quadjax" / "data" / "trajectories"
 
 try:
     from quadjax import minsnap
@@ -49,13 +50,18 @@ def build_all() -> dict[str, dict]:
 
 
 def main() -> None:
+    import argparse
+
+    parser = argparse.ArgumentParser(description="Write the built-in trajectories (Pegasus CSVs).")
+    parser.add_argument("--overwrite", action="store_true", help="replace existing CSVs")
+    overwrite = parser.parse_args().overwrite
     header = (f"{'file':<26}{'duration s':>11}{'max |v| m/s':>13}{'max |a| m/s2':>14}"
               f"{'max tilt deg':>14}{'max thrust N':>14}{'of max':>8}")
     print(header)
     print("-" * len(header))
     for name, sampled in build_all().items():
-        path = HERE / f"{name}.csv"
-        minsnap.write_pegasus_csv(path, sampled)
+        path = OUT / f"{name}.csv"
+        minsnap.write_pegasus_csv(path, sampled, overwrite=overwrite)
         s = minsnap.trajectory_summary(sampled, mass=minsnap.IRIS_MASS)
         share = s["max_thrust"] / minsnap.IRIS_MAX_THRUST
         print(f"{path.name:<26}{s['duration']:>11.2f}{s['max_speed']:>13.2f}"
