@@ -20,14 +20,15 @@ def save_figure(fig, path: str | os.PathLike, *, dpi: float = 110, overwrite: bo
     """Save a matplotlib figure atomically and close it; returns the path written.
 
     The format is the extension (:func:`quadjax.files.figure_path`: ``.png`` when there is none).
+    The figure is closed whether or not the path is accepted.
     """
     import matplotlib.pyplot as plt
 
     from quadjax.files import figure_path, write_atomic
 
-    final = figure_path(path, overwrite=overwrite)
-    fmt = os.path.splitext(final)[1].lower().lstrip(".")
     try:
+        final = figure_path(path, overwrite=overwrite)
+        fmt = os.path.splitext(final)[1].lower().lstrip(".")
         return write_atomic(final, lambda f: fig.savefig(f, dpi=dpi, format=fmt), overwrite=overwrite,
                             what="plot file")
     finally:
@@ -51,7 +52,10 @@ def plot_statistics(stats: StepStatistics | Mapping[str, np.ndarray], path: str 
     """
     import matplotlib
 
+    from quadjax.files import figure_path
+
     if path is not None:
+        figure_path(path, overwrite=overwrite)  # refused before any plotting
         matplotlib.use("Agg", force=False)
     import matplotlib.pyplot as plt
 
@@ -96,6 +100,9 @@ def plot_vehicles(stats: list, path: str | os.PathLike, labels: list[str] | None
     Saved with :func:`save_figure`; returns the path written."""
     import matplotlib
 
+    from quadjax.files import figure_path
+
+    figure_path(path, overwrite=overwrite)  # refused before any plotting
     matplotlib.use("Agg", force=False)
     import matplotlib.pyplot as plt
 
@@ -141,6 +148,9 @@ def plot_monte_carlo(result, path: str | os.PathLike, reference: np.ndarray | No
     """
     import matplotlib
 
+    from quadjax.files import figure_path
+
+    figure_path(path, overwrite=overwrite)  # refused before any plotting
     matplotlib.use("Agg", force=False)
     import matplotlib.pyplot as plt
 

@@ -38,10 +38,13 @@ def _python(code: str, env: dict | None = None, timeout: int = 300) -> subproces
 def test_import_quadjax_loads_the_core_only():
     proc = _python(
         "import json, sys, quadjax\n"
+        "bare = sorted(m for m in sys.modules if m.split('.')[0] in ('jax', 'jaxlib', 'mujoco', 'quadjax'))\n"
+        "quadjax.Multirotor\n"
         "from jax._src import xla_bridge\n"
-        "print(json.dumps({'modules': sorted(m for m in sys.modules if m.split('.')[0] in "
+        "print(json.dumps({'bare': bare, 'modules': sorted(m for m in sys.modules if m.split('.')[0] in "
         "('matplotlib', 'optax', 'tqdm', 'scipy', 'quadjax')), 'backends': bool(xla_bridge._backends)}))\n")
     out = json.loads(proc.stdout.strip().splitlines()[-1])
+    assert out["bare"] == ["quadjax"]  # import quadjax alone imports neither JAX nor MuJoCo (lazy names)
     mods = set(out["modules"])
     for heavy in ("matplotlib", "optax", "tqdm", "quadjax.tune", "quadjax.montecarlo", "quadjax.minsnap",
                   "quadjax.batch", "quadjax.plotting", "quadjax.fused"):

@@ -349,7 +349,7 @@ def test_cli_tune_bad_input(tmp_path, csvs, capsys):
     assert cli.main(base + ["--optimizer", "adamm"]) == 2
     assert "unknown optimizer 'adamm'" in capsys.readouterr().err
     assert cli.main(base + ["--samples", "0"]) == 2
-    assert "--samples must be at least 1" in capsys.readouterr().err
+    assert "argument --samples: expected an integer >= 1; got '0'" in capsys.readouterr().err
     assert cli.main(["tune", "--trajectory", str(tmp_path / "missing.csv"), "--out", str(tmp_path / "g.json")]) == 2
     assert not (tmp_path / "g.json").exists()
 
