@@ -16,7 +16,7 @@ from quadjax import batch, sim
 from quadjax import montecarlo as mc
 from quadjax.health import Bounds
 
-TRAJ = Path(__file__).resolve().parents[1] / "trajectories"
+TRAJ = Path(__file__).resolve().parents[1] / "quadjax" / "data" / "trajectories"
 DT = 1 / 250
 
 
