@@ -945,19 +945,12 @@ def _resumable(fly, worlds: Worlds, chunk: int, record_paths: int, directory: st
 
 
 def _write_atomic(path: str, write) -> None:
-    """``write(file)`` into a temporary file beside ``path``, then rename it onto ``path``: a
-    reader (or a resumed run) sees the whole file or none of it."""
-    import tempfile
+    """``write(file)`` into a temporary file beside ``path``, then rename it onto ``path``
+    (:func:`quadjax.files.write_atomic`, replacing a chunk's earlier file): a reader (or a
+    resumed run) sees the whole file or none of it."""
+    from quadjax.files import write_atomic
 
-    fd, tmp = tempfile.mkstemp(dir=os.path.dirname(path) or ".", prefix=".tmp-", suffix=os.path.basename(path))
-    try:
-        with os.fdopen(fd, "wb") as f:
-            write(f)
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.remove(tmp)
-        raise
+    write_atomic(path, write, overwrite=True, what="chunk file")
 
 
 def format_summary(summary: Mapping[str, Any]) -> str:

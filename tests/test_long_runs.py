@@ -13,7 +13,7 @@ import quadjax as qj
 from quadjax import batch, recording
 from quadjax import montecarlo as mc
 
-TRAJ = Path(__file__).resolve().parents[1] / "trajectories"
+TRAJ = Path(__file__).resolve().parents[1] / "quadjax" / "data" / "trajectories"
 
 
 @pytest.fixture(scope="module")
