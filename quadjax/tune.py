@@ -7,7 +7,7 @@ The pipeline, one stage per function::
     vg = make_value_and_grad(engine, model, backends)     # jitted, per-world gradients, NaN-safe
     result = tune(files, iterations=100)                  # all of it, with optax and early stopping
     result.gains, result.loss_history
-    evaluate(result.gains, ["trajectories/ellipse.csv"], key=jax.random.PRNGKey(1))   # held out
+    evaluate(result.gains, ["ellipse"], key=jax.random.PRNGKey(1))   # held out
 
 * **Worlds.** Every (trajectory, Monte Carlo sample) pair is one world: the vehicle's mass and
   linear drag are drawn as scale factors of the nominal Iris (default mass 0.8..1.2, drag
@@ -189,38 +189,27 @@ def gains_string(gains: Gains, digits: int = 6) -> str:
     )
 
 
-def save_gains(path: str | os.PathLike, gains: Gains, **metadata: Any) -> str:
+def save_gains(path: str | os.PathLike, gains: Gains, *, overwrite: bool = False, **metadata: Any) -> str:
     """Write gains as JSON: ``{"format", "gains": {"Kp": [x, y, z], ...}, "fly_gains", ...metadata}``.
 
-    ``fly_gains`` is the same gains as ``quadjax fly --gains`` text. Returns the path.
+    ``fly_gains`` is the same gains as ``quadjax fly --gains`` text. Returns the path (written
+    as given, no suffix added). An existing file is refused unless ``overwrite=True``, a
+    directory is refused, and the write is atomic (:func:`quadjax.files.write_atomic`).
     """
-    path = os.fspath(path)
-    if os.path.dirname(path):
-        os.makedirs(os.path.dirname(path), exist_ok=True)
+    from quadjax.files import write_atomic
+
     doc = {"format": FORMAT, "gains": gains_dict(gains), "fly_gains": gains_string(gains)}
     doc.update(metadata)
-    with open(path, "w") as f:
-        json.dump(doc, f, indent=2, default=_json_default)
-        f.write("\n")
-    return path
+    text = json.dumps(doc, indent=2, default=_json_default) + "\n"  # fails before anything is written
+    return write_atomic(path, lambda f: f.write(text), overwrite=overwrite, binary=False, what="gains file")
 
 
 def load_gains(path: str | os.PathLike, dtype=None) -> Gains:
-    """Read gains written by :func:`save_gains` (or a plain ``{"Kp": ..., ...}`` JSON object)."""
-    with open(path) as f:
-        try:
-            doc = json.load(f)
-        except json.JSONDecodeError as e:
-            raise ValueError(f"{path}: not a JSON file ({e})") from None
-    if not isinstance(doc, dict):
-        raise ValueError(f"{path}: expected a JSON object with the gains")
-    gains = doc.get("gains", doc)
-    if not isinstance(gains, dict):
-        raise ValueError(f"{path}: 'gains' must be an object like {{\"Kp\": [10, 10, 10], ...}}")
-    gains = {k: v for k, v in gains.items() if k in GAIN_NAMES or "gains" not in doc}
-    if not gains:
-        raise ValueError(f"{path}: no gains found (expected keys {list(GAIN_NAMES)})")
-    return Gains.create(dtype=dtype, **gains)
+    """Read gains written by :func:`save_gains` (or a plain ``{"Kp": ..., ...}`` JSON object);
+    every gain is checked (:func:`quadjax.gain_io.read_gains_file`: finite, >= 0, named with the file)."""
+    from quadjax.gain_io import read_gains_file
+
+    return Gains.create(dtype=dtype, **read_gains_file(path))
 
 
 def _json_default(x: Any) -> Any:
@@ -525,11 +514,12 @@ class TuneResult:
     def best_loss(self) -> float:
         return float(self.loss_history[self.best_iteration])
 
-    def save(self, path: str | os.PathLike, **metadata: Any) -> str:
-        """:func:`save_gains` of the tuned gains, with the loss history and initial gains."""
+    def save(self, path: str | os.PathLike, *, overwrite: bool = False, **metadata: Any) -> str:
+        """:func:`save_gains` of the tuned gains, with the loss history and initial gains (an
+        existing file is refused unless ``overwrite=True``)."""
         if self.validation_history is not None:
             metadata = {"validation_history": [float(x) for x in self.validation_history], **metadata}
-        return save_gains(path, self.gains, initial_gains=gains_dict(self.initial_gains),
+        return save_gains(path, self.gains, overwrite=overwrite, initial_gains=gains_dict(self.initial_gains),
                           loss_history=[float(x) for x in self.loss_history], best_iteration=self.best_iteration,
                           stopped_early=self.stopped_early, **metadata)
 

@@ -38,10 +38,13 @@ def _python(code: str, env: dict | None = None, timeout: int = 300) -> subproces
 def test_import_quadjax_loads_the_core_only():
     proc = _python(
         "import json, sys, quadjax\n"
+        "bare = sorted(m for m in sys.modules if m.split('.')[0] in ('jax', 'jaxlib', 'mujoco', 'quadjax'))\n"
+        "quadjax.Multirotor\n"
         "from jax._src import xla_bridge\n"
-        "print(json.dumps({'modules': sorted(m for m in sys.modules if m.split('.')[0] in "
+        "print(json.dumps({'bare': bare, 'modules': sorted(m for m in sys.modules if m.split('.')[0] in "
         "('matplotlib', 'optax', 'tqdm', 'scipy', 'quadjax')), 'backends': bool(xla_bridge._backends)}))\n")
     out = json.loads(proc.stdout.strip().splitlines()[-1])
+    assert out["bare"] == ["quadjax"]  # import quadjax alone imports neither JAX nor MuJoCo (lazy names)
     mods = set(out["modules"])
     for heavy in ("matplotlib", "optax", "tqdm", "quadjax.tune", "quadjax.montecarlo", "quadjax.minsnap",
                   "quadjax.batch", "quadjax.plotting", "quadjax.fused"):
@@ -144,7 +147,7 @@ def test_example_compiles_the_flight_once(tmp_path):
 def test_fast_cpu_compile_keeps_the_flight():
     """The same MJX flight (ground contact, take-off) compiled with XLA's defaults and with
     FAST_CPU_COMPILE agrees to float32 rounding."""
-    controller = qj.NonlinearController(trajectory=str(PROJECT_DIR / "trajectories" / "relay_90deg.csv"),
+    controller = qj.NonlinearController(trajectory=str(PROJECT_DIR / "quadjax" / "data" / "trajectories" / "relay_90deg.csv"),
                                         Ki=0.5, Kr=2.0)
     drone = qj.Multirotor(init_pos=[2.3, -1.5, 0.07], config=qj.MultirotorConfig(backends=[controller]))
     s0 = drone.start()

@@ -22,7 +22,7 @@ from quadjax import tune as qt
 
 from conftest import PROJECT_DIR
 
-TRAJ = PROJECT_DIR / "trajectories"
+TRAJ = PROJECT_DIR / "quadjax" / "data" / "trajectories"
 
 
 def _piece(name: str, seconds: float) -> qj.Trajectory:
@@ -349,7 +349,7 @@ def test_cli_tune_bad_input(tmp_path, csvs, capsys):
     assert cli.main(base + ["--optimizer", "adamm"]) == 2
     assert "unknown optimizer 'adamm'" in capsys.readouterr().err
     assert cli.main(base + ["--samples", "0"]) == 2
-    assert "--samples must be at least 1" in capsys.readouterr().err
+    assert "argument --samples: expected an integer >= 1; got '0'" in capsys.readouterr().err
     assert cli.main(["tune", "--trajectory", str(tmp_path / "missing.csv"), "--out", str(tmp_path / "g.json")]) == 2
     assert not (tmp_path / "g.json").exists()
 
@@ -391,7 +391,7 @@ def test_tune_on_the_ekf_estimate_with_sensor_noise():
     flies on the EKF's estimate; the gradient through sensors, filter and flight lowers the loss."""
     from quadjax import sensors
 
-    relay = Path(__file__).resolve().parents[1] / "trajectories" / "relay_90deg.csv"
+    relay = Path(__file__).resolve().parents[1] / "quadjax" / "data" / "trajectories" / "relay_90deg.csv"
     r = qt.tune([relay], samples=2, iterations=2, sensors=sensors.SensorSuite.create(), progress=False,
                   settle=0.0)
     assert all(np.isfinite(r.loss_history)) and r.loss_history[-1] < r.loss_history[0]
