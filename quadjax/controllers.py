@@ -65,6 +65,8 @@ class Gains:
                 value = xp.full((3,), value, dtype)
             if value.shape != (3,):
                 raise ValueError(f"gain {name} must be a scalar or 3 values; got shape {value.shape}")
+            if host and not np.all(np.isfinite(value) & (value >= 0)):
+                raise ValueError(f"gain {name} must be finite and >= 0 on every axis; got {np.asarray(value).tolist()}")
             out[name] = jax.device_put(value) if host else value
         return cls(**out)
 

@@ -67,7 +67,7 @@ def test_save_then_load_gives_back_the_written_numbers(rows, reverse, fmt):
     written = _written(rows, fmt)
     assume(np.all(np.diff(written[:, 0]) > 0))  # a coarse format may merge times (next test)
     path = _tmpfile("")
-    qj.save_csv(path, rows, reverse=reverse, fmt=fmt)
+    qj.save_csv(path, rows, reverse=reverse, fmt=fmt, overwrite=True)
     raw = np.loadtxt(path, delimiter=",", ndmin=2)
     np.testing.assert_array_equal(raw, written[::-1] if reverse else written)  # Pegasus' order by default
     np.testing.assert_array_equal(_load64(path), written)
@@ -86,7 +86,7 @@ def test_save_never_writes_a_file_that_load_refuses(rows, fmt):
     round to the same text, a finite value that rounds to inf), save_csv refuses it instead."""
     path = _tmpfile("")
     try:
-        qj.save_csv(path, rows, fmt=fmt)
+        qj.save_csv(path, rows, fmt=fmt, overwrite=True)
     except TrajectoryError as exc:
         written = _written(rows, fmt)
         assert not (np.all(np.isfinite(written)) and np.all(np.diff(written[:, 0]) > 0)), str(exc)
@@ -102,7 +102,7 @@ def test_trajectory_object_round_trip_float32(rows):
     assume(np.all(np.diff(rows32[:, 0]) > 0))
     traj = qj.trajectories.from_array(rows32, dtype=jnp.float32)
     path = _tmpfile("")
-    qj.save_csv(path, traj, fmt="%.9g")  # 9 significant digits hold any float32
+    qj.save_csv(path, traj, fmt="%.9g", overwrite=True)  # 9 significant digits hold any float32
     back = qj.load_csv(path, dtype=jnp.float32)
     assert back.t.dtype == jnp.float32 and int(back.length) == len(rows)
     np.testing.assert_array_equal(back.to_numpy(), traj.to_numpy())
@@ -146,7 +146,7 @@ def test_many_rows(n, dt):
     rows[:, 0] = t
     rows[:, 1:4] = np.column_stack([np.cos(t), np.sin(t), 1.0 + 0.1 * t])
     path = _tmpfile("")
-    qj.save_csv(path, rows, fmt="%.17g")
+    qj.save_csv(path, rows, fmt="%.17g", overwrite=True)
     np.testing.assert_array_equal(_load64(path), rows)
 
 
@@ -242,7 +242,7 @@ def test_invalid_arrays_are_refused_before_anything_is_written(rows, data):
     path = _tmpfile("")
     os.remove(path)
     with pytest.raises(TrajectoryError) as err:
-        qj.save_csv(path, bad)
+        qj.save_csv(path, bad, overwrite=True)
     assert path in str(err.value)
     assert not os.path.exists(path)
 

@@ -162,8 +162,6 @@ def test_unknown_gains_are_refused_naming_them(name):
         qj.Gains.create(**{name: 1.0})
 
 
-@pytest.mark.xfail(strict=True, reason="issue 13 item 1: Gains.create (quadjax/controllers.py) accepts NaN, "
-                   "infinite and negative gains, and a non-number fails in numpy without the gain's name")
 @given(name=st.sampled_from(list(qj.controllers.DEFAULT_GAINS)),
        bad=st.sampled_from([math.nan, math.inf, -5.0, "abc", [1.0, math.nan, 1.0]]))
 def test_non_finite_negative_or_non_numeric_gains_are_refused_naming_the_gain(name, bad):
