@@ -5,9 +5,9 @@ closed loop (:mod:`quadjax.metrics`), so the array loop, the fused loop and the 
 report it. Each field is the first step (0-based, the step whose *before* state or command showed
 it) at which an event happened, or -1 if it never did:
 
-* ``non_finite``: the state, the rotor command or a backend's state (its parameters included: a
-  NaN gain) is not finite. The loop *freezes* such a world (its state is held at the last finite
-  one, :meth:`quadjax.sim.Loop.body`), so a NaN can never reach anything else.
+* ``non_finite``: the vehicle state or the rotor command is not finite (a NaN gain gives a NaN
+  command: the allocation keeps NaN as NaN). The loop *freezes* such a world (its vehicle state is
+  held at the last finite one, :func:`quadjax.sim.step`), so a NaN can never reach the physics.
 * ``speed``, ``tilt``, ``altitude``, ``distance``: out of the :class:`Bounds` (speed over
   ``max_speed``; the body z axis more than ``max_tilt`` from the world's; altitude outside
   ``[min_altitude, max_altitude]``; farther than ``max_distance`` from the reference position).

@@ -222,9 +222,10 @@ def quat_multiply(a, b):
 
 
 def safe_sqrt(x):
-    """``sqrt(max(x, 0))`` with gradient 0 (not inf or NaN) at and below zero."""
+    """``sqrt(max(x, 0))`` with gradient 0 (not inf or NaN) at and below zero; NaN stays NaN (a
+    NaN thrust must not become a silent 0 rad/s)."""
     positive = x > 0
-    return jnp.where(positive, jnp.sqrt(jnp.where(positive, x, 1.0)), 0.0)
+    return jnp.where(positive, jnp.sqrt(jnp.where(positive, x, 1.0)), jnp.where(jnp.isnan(x), x, 0.0))
 
 
 def clip(x, lo, hi):

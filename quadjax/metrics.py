@@ -44,8 +44,8 @@ class View(NamedTuple):
     backend_statistics: every backend's ``statistics`` (None where it records none);
     ctrl: every backend's state after the step (an estimator's estimate is there); sensors: the
     :class:`quadjax.sensors.Sensors` the backends got (None in ``init``); finite: whether the
-    step's results (the new engine state, the command, every backend's state) are finite (a world
-    whose step was not is frozen by the loop, :func:`quadjax.sim.step`).
+    step's results (the new engine state and the command) are finite (a world whose step was not
+    is held at its last finite vehicle state by the loop, :func:`quadjax.sim.step`).
     """
 
     state: Any

@@ -166,12 +166,9 @@ def _view(engine: Engine, model: Any, backends: Sequence[Backend], sim_state: Si
         reference, index = _reference_position(sim_state.reference, sim_state.reference_index, sim_state.step, dt,
                                                components)
         new = new.replace(reference_index=index)
-    ctrl_now = _without_tables(new.ctrl)
-    on_arrays = tuple(components and not getattr(b, "components", False) for b in backends)
-    ok = metrics_mod.finite((physics, refs[0], tuple(c for c, a in zip(ctrl_now, on_arrays) if not a)), components)
-    if any(on_arrays):  # an array backend's own state keeps its arrays in the component loop
-        ok = ok & metrics_mod.finite(tuple(c for c, a in zip(ctrl_now, on_arrays) if a))
-    new = _frozen_unless(ok, new, sim_state)
+    ok = metrics_mod.finite((physics, refs[0]), components)
+    # a world whose step was not finite is held at its last finite vehicle state
+    new = new.replace(physics=jax.tree_util.tree_map(lambda a, b: jnp.where(ok, a, b), physics, sim_state.physics))
     stats = _first_statistics(new.ctrl)
     if reference is None and stats is not None:
         reference = stats.desired_p
@@ -218,16 +215,6 @@ def _without_tables(ctrl: tuple) -> tuple:
     """The backend states without their tabulated trajectories (inputs; a padded table may hold
     anything past its length)."""
     return _with_trajectories(ctrl, (None,) * len(ctrl))
-
-
-def _frozen_unless(ok: Array, new: SimState, old: SimState) -> SimState:
-    """``new`` where the step's results are finite, else ``old`` (the world is held at its last
-    finite state; the step counter, shared by the batch's schedules, still advances)."""
-    tables = tuple(_trajectory_of(cs) for cs in new.ctrl)  # inputs: never selected per step
-    a = new.replace(step=old.step, ctrl=_without_tables(new.ctrl))
-    b = old.replace(ctrl=_without_tables(old.ctrl))
-    held = jax.tree_util.tree_map(lambda x, y: jnp.where(ok, x, y), a, b)
-    return held.replace(step=new.step, ctrl=_with_trajectories(held.ctrl, tables))
 
 
 def _checked_output(backend: Backend, index: int, out: Any, model: Any, components: bool) -> tuple:
