@@ -197,6 +197,15 @@ def _check_tune(parser: argparse.ArgumentParser, args: argparse.Namespace) -> di
 
 
 # ---------------------------------------------------------------------------------- commands
+def _health_text(health, dt: float) -> str:
+    """One line: "ok", or each event of :class:`quadjax.health.Health` with its first time."""
+    from quadjax.health import EVENTS
+
+    events = [(name, int(getattr(health, name))) for name in EVENTS]
+    seen = [f"{name.replace('_', '-')} at {step * dt:.2f} s" for name, step in events if step >= 0]
+    return "; ".join(seen) if seen else "ok"
+
+
 def _fly(args: argparse.Namespace, checked: dict) -> int:
     if not args.xla_defaults:
         from quadjax.compile_options import fast_cpu_compile
@@ -235,6 +244,7 @@ def _fly(args: argparse.Namespace, checked: dict) -> int:
         "max_position_error_m": float(np.max(err)),
         "final_position_error_m": float(err[-1]),
         "diverged": bool(result.diverged),
+        "health": _health_text(result.health, args.dt),
         "wall_time_s": wall,
     }
     for path in drone.stop(result, overwrite=args.overwrite):

@@ -28,6 +28,7 @@ def test_cli_fly(tmp_path, capsys):
     # --start defaults to the trajectory's first point
     np.testing.assert_allclose(stats["p"][0], qj.load_csv(traj).p[0], atol=1e-5)
     assert summary["steps"] == 750 and summary["rms_position_error_m"] < 0.2
+    assert summary["health"] == "ok" and summary["diverged"] is False
 
 
 def test_cli_bad_input(tmp_path, capsys):
