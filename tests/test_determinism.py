@@ -49,7 +49,7 @@ SETUP = textwrap.dedent("""
 _ns: dict = {}
 exec(SETUP, _ns)  # noqa: S102  (the same code as the subprocess's)
 ENGINE = _ns["ENGINE"]
-ELLIPSE = str(PROJECT_DIR / "trajectories" / "ellipse.csv")
+ELLIPSE = "ellipse"  # a built-in trajectory, by name
 
 
 def _fly(model, backends, worlds, **kw):

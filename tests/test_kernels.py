@@ -189,7 +189,8 @@ def test_kernel_flies_wind_and_gusts_and_monte_carlo_metrics():
     wind = jax.vmap(lambda k, s: qj.wind.Wind.create(mean=(2.0 * s, -1.0, 0.0), gust_std=0.8, key=k))(
         keys, jnp.linspace(0.0, 1.0, 8))
     worlds = worlds.replace(wind=wind)
-    extra = dict(metrics={"loss": metrics.tracking_losses(jnp.int32(150), qj.IRIS.max_rotor_speed * 0.5)}, **KW)
+    hover = tuple(float(x) * 0.5 for x in np.asarray(qj.IRIS.max_rotor_speed))  # Python numbers: no captured constants
+    extra = dict(metrics={"loss": metrics.tracking_losses(150, hover)}, **KW)
     ref = batch.rollout(engine, model, backends, worlds, 200, fused=True, **extra)
     ker = batch.rollout(engine, model, backends, worlds, 200, fused="kernel", block=8, **extra)
     _compare(ref, ker, atol=1e-5)

@@ -75,8 +75,10 @@ def test_gain_validation():
         qt.as_gains({"Kq": 1.0})
     with pytest.raises(ValueError, match="gain Ki .* not positive"):
         qt.as_gains({"Ki": 0.0})
-    with pytest.raises(ValueError, match="gain Kr .* not positive"):
+    with pytest.raises(ValueError, match=r"gain Kr must be finite and >= 0 on every axis; got \[1.0, -1.0, 1.0\]"):
         qt.as_gains(qj.Gains.create(Kr=[1.0, -1.0, 1.0]))
+    with pytest.raises(ValueError, match="gain Kr .* not positive"):
+        qt.as_gains({"Kr": [1.0, 0.0, 1.0]})
     with pytest.raises(ValueError, match="no trajectories"):
         qt.tune([], iterations=1)
     with pytest.raises(ValueError, match="unknown optimizer 'adamm'"):
