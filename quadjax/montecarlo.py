@@ -764,7 +764,8 @@ def run(
         refused without it. Default: the first recording backend's desired position.
     steps_per_call: :func:`quadjax.batch.rollout`'s (each chunk flown in calls of that many
         steps, so the progress bar moves during a chunk); ``"auto"`` (default): about ten calls
-        per chunk when ``progress`` is on (a divisor of ``num_steps``), else one.
+        per chunk when ``progress`` is on (a divisor of ``num_steps``) on a CPU, else one (on a
+        GPU the Pallas kernel flies whole flights).
     resume_dir: a directory where each chunk's results are written as soon as it is flown
         (``chunk_<first world>.npz``, atomically, with ``manifest.json`` describing the sweep);
         a run given a directory that holds some chunks of the same sweep loads them and flies
@@ -819,7 +820,8 @@ def run(
     chunk = n if chunk is None else min(int(chunk), n)
     every = int(record_every) if record else 1
     if steps_per_call == "auto":
-        steps_per_call = _auto_steps_per_call(num_steps, every) if progress else None
+        on_gpu = jax.devices()[0].platform == "gpu"  # there the Pallas kernel flies whole flights
+        steps_per_call = _auto_steps_per_call(num_steps, every) if progress and not on_gpu else None
 
     def fly(part):
         _, out = batch.rollout(engine, model, backends, part, num_steps, chunk_size=chunk, shard=shard,
