@@ -667,6 +667,26 @@ def load_statistics(path: str | os.PathLike) -> dict[str, np.ndarray]:
 
 
 # ------------------------------------------------------------------------ Pegasus-style API
+def _steps_of(duration: Any, dt: float) -> int:
+    """Whole physics steps in ``duration`` seconds, checked (finite, at least one step, within the
+    loop's int32 step count)."""
+    import math
+
+    try:
+        seconds = float(duration)
+    except (TypeError, ValueError):
+        raise TypeError(f"duration must be a number of seconds; got {duration!r}") from None
+    if not math.isfinite(seconds) or seconds <= 0:
+        raise ValueError(f"duration must be a finite number of seconds > 0; got {duration!r}")
+    steps = round(seconds / dt)
+    if steps < 1:
+        raise ValueError(f"duration {seconds} s is shorter than one physics step ({dt} s)")
+    if steps > 2**31 - 2:
+        raise ValueError(f"duration {seconds:g} s is {steps:,} steps of {dt} s; the loop counts steps in int32 "
+                         f"(at most {2**31 - 2:,})")
+    return int(steps)
+
+
 @dataclasses.dataclass(frozen=True)
 class MultirotorConfig:
     """Pegasus' ``MultirotorConfig``: the backends, and here also engine, scene and step size."""
@@ -737,9 +757,7 @@ class Multirotor:
         """Fly for ``duration`` seconds (rounded to whole physics steps). Warns if it diverged."""
         if sim_state is None:
             sim_state = self.start()
-        num_steps = int(round(duration / self.dt))
-        if num_steps < 1:
-            raise ValueError(f"duration {duration} s is shorter than one physics step ({self.dt} s)")
+        num_steps = _steps_of(duration, self.dt)
         final, result = self._rollout(self.model, sim_state, num_steps)
         if bool(result.diverged):
             warnings.warn("the simulation diverged (non-finite state); statistics contain NaN",
@@ -795,9 +813,7 @@ class World:
         """Fly every vehicle for ``duration`` seconds; warns if the simulation diverged."""
         if sim_state is None:
             sim_state = self.start()
-        num_steps = int(round(duration / self.dt))
-        if num_steps < 1:
-            raise ValueError(f"duration {duration} s is shorter than one physics step ({self.dt} s)")
+        num_steps = _steps_of(duration, self.dt)
         final, result = self._rollout(self.model, sim_state, num_steps)
         if bool(result.diverged):
             warnings.warn("the simulation diverged (non-finite state); statistics contain NaN",

@@ -255,3 +255,17 @@ def test_batch_shapes_are_checked(rigid):
         batch.rollout(engine, model, ctrl, batch.Worlds(state=qj.State.create([0.0, 0.0, 1.0])), 10)
     with pytest.raises(TypeError, match="worlds must be a quadjax.batch.Worlds; got State"):
         batch.rollout(engine, model, ctrl, qj.State.create([0.0, 0.0, 1.0]), 10)
+
+
+@pytest.mark.parametrize("duration, message", [
+    (float("inf"), r"duration must be a finite number of seconds > 0; got inf"),
+    (float("nan"), r"duration must be a finite number of seconds > 0; got nan"),
+    (-1.0, r"got -1.0"),
+    (1e-4, r"shorter than one physics step"),
+    (1e8, r"duration 1e\+08 s is 25,000,000,000 steps"),
+    ("long", r"duration must be a number of seconds; got 'long'"),
+])
+def test_multirotor_durations_are_checked(duration, message):
+    drone = qj.Multirotor(config=qj.MultirotorConfig(backends=[_constant(0.0)], engine="rigid"))
+    with pytest.raises((ValueError, TypeError), match=message):
+        drone.run(duration=duration)
