@@ -379,8 +379,16 @@ class Sweep:
         return {name: repr(getattr(self, name)) for name in _FIELDS}
 
 
-def sample(key: Array, n: int, vehicle: Vehicle, start: State, sweep: Sweep, sensors: Any = None) -> Worlds:
+def sample(key: Array, n: int, vehicle: Vehicle, start: State, sweep: Sweep, sensors: Any = None,
+           stratified: bool = False) -> Worlds:
     """``n`` worlds drawn from ``sweep`` around ``vehicle`` and the ``start`` state.
+
+    ``stratified=True`` draws a Latin hypercube instead of independent samples: for every sampled
+    quantity (each axis of a per-axis one) the ``n`` worlds fall one in each of the ``n``
+    equal-probability strata of its distribution (uniform within the stratum, strata paired at
+    random across quantities), so that even a few samples cover each range, its ends included.
+    Each world's marginal distribution is the sweep's; the worlds are no longer independent.
+    The default (False) draws exactly what it did before the option existed.
 
     ``sensors`` (a :class:`quadjax.sensors.SensorSuite`): every world carries it, its noise scaled
     by the sweep's ``*_noise`` fields, with its own noise key (``Worlds.sensor_key``).
@@ -400,10 +408,21 @@ def sample(key: Array, n: int, vehicle: Vehicle, start: State, sweep: Sweep, sen
             raise TypeError(f"sensors must be a quadjax.sensors.SensorSuite; got {type(sensors).__name__}")
         sensors = to_jax(sensors, jnp.asarray(vehicle.mass).dtype)
     fn = _sample_cpu if jax.default_backend() == "cpu" else _sample_jit
-    return fn(key, int(n), vehicle, start, sweep, sensors)
+    return fn(key, int(n), vehicle, start, sweep, sensors, bool(stratified))
 
 
-def _sample(key: Array, n: int, vehicle: Vehicle, start: State, sweep: Sweep, sensors: Any = None) -> Worlds:
+def _latin_hypercube(key: Array, u: Array) -> Array:
+    """Map iid uniforms ``u`` (n, k) to a Latin hypercube: column j becomes
+    ``(perm_j + u[:, j]) / n`` with an independent random permutation per column."""
+    n, k = u.shape
+    perms = jax.vmap(lambda kk: jax.random.permutation(kk, n))(jax.random.split(key, k)).T  # (n, k)
+    v = (perms.astype(u.dtype) + u) / n
+    tiny = jnp.finfo(u.dtype).eps
+    return jnp.clip(v, tiny, 1.0 - tiny)
+
+
+def _sample(key: Array, n: int, vehicle: Vehicle, start: State, sweep: Sweep, sensors: Any = None,
+            stratified: bool = False) -> Worlds:
     nominal = jax.tree_util.tree_map(jnp.asarray, vehicle)
     dtype = jnp.asarray(nominal.mass).dtype
     noise_names = [f for f, _ in _NOISE_FIELDS.values()]
@@ -414,6 +433,8 @@ def _sample(key: Array, n: int, vehicle: Vehicle, start: State, sweep: Sweep, se
     # CDF: one PRNG kernel instead of one per field keeps the compile well under a second.
     cols = 3 * len(names)
     u = _uniform01(key, (n, cols + 4), dtype)
+    if stratified:
+        u = _latin_hypercube(jax.random.fold_in(key, 5), u)
     u_noise = _uniform01(jax.random.fold_in(key, 3), (n, len(noise_names)), dtype)  # unused without sensors
 
     def draw(name: str) -> Array:
@@ -474,11 +495,11 @@ def _sample(key: Array, n: int, vehicle: Vehicle, start: State, sweep: Sweep, se
     return Worlds(state=states, vehicle=vehicles, wind=wind, sensors=suite, sensor_key=sensor_keys)
 
 
-_sample_jit = jax.jit(_sample, static_argnums=(1, 4))
+_sample_jit = jax.jit(_sample, static_argnums=(1, 4, 6))
 # sampling runs once per sweep: on the CPU its compile is most of its time, so it takes XLA's
 # quick-compile options (quadjax.compile_options; values to float32 rounding, slower code it
 # never needs)
-_sample_cpu = jax.jit(_sample, static_argnums=(1, 4), compiler_options=FAST_CPU_COMPILE)
+_sample_cpu = jax.jit(_sample, static_argnums=(1, 4, 6), compiler_options=FAST_CPU_COMPILE)
 
 
 def world_parameters(worlds: Worlds) -> dict[str, np.ndarray]:

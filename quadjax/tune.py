@@ -107,18 +107,25 @@ class LossWeights:
     attitude: weight of the RMS attitude error ``|e_R|`` (dimensionless).
     effort: weight of the RMS normalised rotor command deviation from hover (dimensionless).
     diverged: loss charged for a diverged world instead of its (non-finite) loss.
+    tail, tail_fraction: weight of a tail term added to the mean over worlds: per trajectory the
+        mean of the worst ``ceil(tail_fraction * samples)`` world losses (the conditional value at
+        risk of its samples), averaged over trajectories. ``tail=0`` (the default) is the plain mean.
     """
 
     position: float = 1.0
     attitude: float = 0.1
     effort: float = 0.1
     diverged: float = 10.0
+    tail: float = 0.0
+    tail_fraction: float = 0.25
 
     def __post_init__(self):
         for f in dataclasses.fields(self):
             v = getattr(self, f.name)
             if not (isinstance(v, (int, float)) and math.isfinite(v) and v >= 0):
                 raise ValueError(f"loss weight {f.name} must be a finite number >= 0; got {v!r}")
+        if not 0 < self.tail_fraction <= 1:
+            raise ValueError(f"tail_fraction must be in (0, 1]; got {self.tail_fraction!r}")
 
 
 # --------------------------------------------------------------------------------- gains
@@ -277,8 +284,13 @@ def make_problem(
     settle: float = 1.0,
     landing_height: float = Scene().landing_height,
     sensors: Any = None,
+    stratified: bool = False,
 ) -> Problem:
     """Sample ``samples`` worlds per trajectory from ``sweep`` (explicit PRNG ``key``).
+
+    ``stratified=True``: each trajectory's samples are a Latin hypercube
+    (:func:`quadjax.montecarlo.sample`), so every sampled range is covered, its ends included,
+    even with a few samples (what :func:`tune` trains on by default).
 
     ``sensors`` (a :class:`quadjax.sensors.SensorSuite`): every world carries it, with its own
     noise seed (and the sweep's sensor-noise scales), for tuning a controller that flies on an
@@ -300,7 +312,8 @@ def make_problem(
     parts, steps = [], []
     for i, t in enumerate(trajs):
         start = State.create(np.asarray(t.p[0]), dtype=dtype)
-        w = mc_sample(jax.random.fold_in(key, i), samples, vehicle, start, sweep, sensors=sensors)
+        w = mc_sample(jax.random.fold_in(key, i), samples, vehicle, start, sweep, sensors=sensors,
+                      stratified=stratified)
         pos = w.state.position
         pos = pos.at[:, 2].set(jnp.maximum(pos[:, 2], landing_height))
         parts.append(w.replace(state=w.state.replace(position=pos)))
@@ -366,10 +379,26 @@ def make_loss(
         value, m = jax.vmap(one, in_axes=(None, 0, 0), axis_name=WORLD_AXIS)(log_gains, problem.worlds, problem.steps)
         bad = m["diverged"] | ~jnp.isfinite(value)
         value = jnp.where(bad, jnp.asarray(weights.diverged, value.dtype), value)
-        return jnp.mean(value), {**m, "loss": value, "diverged": bad}
+        return jnp.sum(_world_weights(value, problem, weights) * value), {**m, "loss": value, "diverged": bad}
 
     loss.per_world = per_world  # type: ignore[attr-defined]
     return loss
+
+
+def _world_weights(value: Array, problem: Problem, weights: LossWeights) -> Array:
+    """(B,) weights of the world losses in the tuning loss: ``1/B`` each (the mean) plus, with
+    ``weights.tail``, ``tail / (k T)`` on each trajectory's ``k`` worst worlds (held constant in
+    the gradient: the gradient of a mean of the k largest values almost everywhere)."""
+    n = value.shape[0]
+    w = jnp.full((n,), 1.0 / n, value.dtype)
+    if weights.tail == 0:
+        return w
+    t, s = problem.num_trajectories, problem.samples
+    k = max(1, int(math.ceil(weights.tail_fraction * s)))
+    per = jax.lax.stop_gradient(value).reshape(t, s)
+    rank = jnp.argsort(jnp.argsort(-per, axis=1), axis=1)  # 0 = the worst world of its trajectory
+    tail = jnp.where(rank < k, weights.tail / (k * t), 0.0).astype(value.dtype).reshape(n)
+    return w + tail
 
 
 def _value_and_grad_impl(engine, model, backends, weights, checkpoint):
@@ -382,9 +411,9 @@ def _value_and_grad_impl(engine, model, backends, weights, checkpoint):
         g_ok = jnp.all(jnp.stack([jnp.all(jnp.isfinite(x), axis=-1) for x in jax.tree_util.tree_leaves(g)]), axis=0)
         bad = m["diverged"] | ~jnp.isfinite(value) | ~g_ok
         value = jnp.where(bad, jnp.asarray(weights.diverged, value.dtype), value)
-        n = value.shape[0]
-        grad = jax.tree_util.tree_map(lambda x: jnp.sum(jnp.where(bad[:, None], 0.0, x), axis=0) / n, g)
-        return (jnp.mean(value), {**m, "loss": value, "diverged": bad}), grad
+        w = _world_weights(value, problem, weights)
+        grad = jax.tree_util.tree_map(lambda x: jnp.sum(jnp.where(bad[:, None], 0.0, w[:, None] * x), axis=0), g)
+        return (jnp.sum(w * value), {**m, "loss": value, "diverged": bad}), grad
 
     return value_and_grad
 
@@ -579,6 +608,7 @@ def tune(
     checkpoint: bool | str = "auto",
     progress: bool = True,
     sensors: Any = None,
+    stratified: bool = True,
 ) -> TuneResult:
     """Tune the geometric controller's gains by gradient descent on :func:`make_loss`.
 
@@ -617,6 +647,10 @@ def tune(
     sensors: a :class:`quadjax.sensors.SensorSuite`: every world carries it (a noise seed each) and
         the controller flies on the EKF's estimate (``chain(ekf(sensors), controller)``); the
         gains are tuned for flight on the estimate.
+    stratified: draw the training and validation samples as a Latin hypercube per trajectory
+        (:func:`make_problem`; default True) rather than independently (False, what ``tune`` did
+        before the option existed): with a few samples, independent draws can miss an end of a
+        range (e.g. every light vehicle) that the tuned gains then fail on.
     """
     t_start = time.perf_counter()
     if int(iterations) < 0:
@@ -638,10 +672,10 @@ def tune(
 
         check_rates(sensors, dt)
     problem = make_problem(trajectories, key, samples, sweep=sweep, vehicle=vehicle, dt=dt, settle=settle,
-                           sensors=sensors)
+                           sensors=sensors, stratified=stratified)
     if validation is not None and not isinstance(validation, Problem):
         validation = make_problem(trajectories, jax.random.fold_in(key, 2**30), validation, sweep=sweep,
-                                  vehicle=vehicle, dt=dt, settle=settle, sensors=sensors)
+                                  vehicle=vehicle, dt=dt, settle=settle, sensors=sensors, stratified=stratified)
     engine, model = _setup(engine, scene, vehicle, dt)
     suite = None if sensors is None else _ByValue(sensors)
     compiled = _compiled("value_and_grad", engine, _ByValue(vehicle), weights, _checkpoint(engine, checkpoint),

@@ -1,0 +1,101 @@
+#!/usr/bin/env python
+"""Run the README's tuning recipe and compare the tuned gains with two baselines on held-out data.
+
+Baselines: the controller's default gains (``quadjax.constants.DEFAULT_GAINS``: Kp 10, Kd 8.5,
+Ki 1.5, Kr 3.5, Kw 0.5) and the tutorial's gains (``quadjax.tune.TUTORIAL_GAINS``: Ki 0.5,
+Kr 2.0). Held out: the ellipse and the mirrored relay (never trained on), samples from
+``--eval-seed`` (a different PRNG key from the training and validation samples).
+
+    python benchmarks/tune_recipe.py --samples 8 --iterations 30 --out benchmarks/results/tune_recipe_cpu.json
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+
+TRAIN = ("relay_90deg", "back_and_forth_fast")
+HELD_OUT = ("ellipse", "relay_90deg_mirrored")
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0],
+                                formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    p.add_argument("--samples", type=int, default=8, help="training samples per trajectory")
+    p.add_argument("--iterations", type=int, default=30, help="maximum optimiser iterations")
+    p.add_argument("--validation", type=int, default=64, help="validation samples per trajectory")
+    p.add_argument("--validation-statistic", default="p95")
+    p.add_argument("--eval-seed", type=int, default=1, help="PRNG seed of the held-out samples")
+    p.add_argument("--eval-samples", type=int, default=32, help="held-out samples per trajectory")
+    p.add_argument("--extra", default="{}", help="JSON dict of further qt.tune keyword arguments")
+    p.add_argument("--b2", type=float, default=None, help="Adam's b2 (default: optax's)")
+    p.add_argument("--clip", type=float, default=None, help="clip the gradient's global norm to this")
+    p.add_argument("--tail", type=float, default=None, help="LossWeights.tail")
+    p.add_argument("--trajectories", nargs="+", default=list(TRAIN), help="training trajectories")
+    p.add_argument("--out", default=None, help="write the figures as JSON here")
+    args = p.parse_args()
+
+    import jax
+    import numpy as np
+
+    from quadjax import tune as qt
+    from quadjax.constants import DEFAULT_GAINS
+
+    import optax
+
+    extra = json.loads(args.extra)
+    lr = extra.pop("learning_rate", 0.05)
+    if args.b2 is not None or args.clip is not None:
+        opt = optax.adam(lr, b2=args.b2 if args.b2 is not None else 0.999)
+        extra["optimizer"] = opt if args.clip is None else optax.chain(optax.clip_by_global_norm(args.clip), opt)
+    else:
+        extra["learning_rate"] = lr
+    if args.tail is not None:
+        extra["weights"] = qt.LossWeights(tail=args.tail)
+    t0 = time.perf_counter()
+    result = qt.tune(list(args.trajectories), samples=args.samples, iterations=args.iterations, validation=args.validation,
+                     validation_statistic=args.validation_statistic, progress=False, **extra)
+    tune_s = time.perf_counter() - t0
+    vh = result.validation_history
+    print(f"tune: {tune_s:.0f} s, {len(result.loss_history) - 1} iterations, best {result.best_iteration}, "
+          f"stopped_early {result.stopped_early}")
+    print("validation:", " ".join(f"{v:.4f}" for v in vh))
+    print("training:  ", " ".join(f"{v:.4f}" for v in result.loss_history))
+    print("gains:", qt.gains_string(result.gains, 4))
+    problem = qt.make_problem(list(HELD_OUT), jax.random.PRNGKey(args.eval_seed), args.eval_samples)
+    cands = {"default": qt.as_gains(DEFAULT_GAINS), "tutorial": qt.as_gains(qt.TUTORIAL_GAINS),
+             "tuned": result.gains}
+    ev = {k: qt.evaluate(g, problem=problem) for k, g in cands.items()}
+    rows = {}
+    ok = True
+    for i, name in enumerate(HELD_OUT):
+        r = {}
+        for k in cands:
+            x = ev[k].position[i]
+            r[k] = dict(mean=float(np.mean(x)), p95=float(np.percentile(x, 95)), max=float(np.max(x)),
+                        diverged=int(ev[k].diverged[i].sum()))
+        for b in ("default", "tutorial"):
+            r[f"mean_change_vs_{b}"] = r["tuned"]["mean"] / r[b]["mean"] - 1
+            good = (r[f"mean_change_vs_{b}"] <= -0.40 and r["tuned"]["p95"] <= r[b]["p95"]
+                    and r["tuned"]["max"] <= r[b]["max"])
+            r[f"targets_vs_{b}"] = bool(good)
+            ok &= good
+        rows[name] = r
+        print(f"{name}: " + "; ".join(f"{k} mean {r[k]['mean']:.4f} p95 {r[k]['p95']:.4f} max {r[k]['max']:.4f}"
+                                       for k in cands)
+              + f"; change vs default {100 * r['mean_change_vs_default']:.1f} %, vs tutorial "
+                f"{100 * r['mean_change_vs_tutorial']:.1f} %")
+    print("targets met:", ok, f"(total {time.perf_counter() - t0:.0f} s)")
+    if args.out:
+        doc = dict(args=vars(args), tune_s=tune_s, total_s=time.perf_counter() - t0,
+                   best_iteration=result.best_iteration, iterations_run=len(result.loss_history) - 1,
+                   stopped_early=result.stopped_early, validation_history=[float(v) for v in vh],
+                   loss_history=[float(v) for v in result.loss_history], gains=qt.gains_dict(result.gains),
+                   held_out=rows, targets_met=ok)
+        with open(args.out, "w") as f:
+            json.dump(doc, f, indent=1)
+
+
+if __name__ == "__main__":
+    main()
