@@ -26,6 +26,7 @@ def main() -> None:
     p.add_argument("--iterations", type=int, default=30, help="maximum optimiser iterations")
     p.add_argument("--validation", type=int, default=64, help="validation samples per trajectory")
     p.add_argument("--validation-statistic", default="p95")
+    p.add_argument("--seed", type=int, default=0, help="PRNG seed of the training (and validation) samples")
     p.add_argument("--eval-seed", type=int, default=1, help="PRNG seed of the held-out samples")
     p.add_argument("--eval-samples", type=int, default=32, help="held-out samples per trajectory")
     p.add_argument("--extra", default="{}", help="JSON dict of further qt.tune keyword arguments")
@@ -54,7 +55,9 @@ def main() -> None:
     if args.tail is not None:
         extra["weights"] = qt.LossWeights(tail=args.tail)
     t0 = time.perf_counter()
-    result = qt.tune(list(args.trajectories), samples=args.samples, iterations=args.iterations, validation=args.validation,
+    if args.eval_seed == args.seed:
+        p.error("--eval-seed must differ from --seed")
+    result = qt.tune(list(args.trajectories), key=jax.random.PRNGKey(args.seed), samples=args.samples, iterations=args.iterations, validation=args.validation,
                      validation_statistic=args.validation_statistic, progress=False, **extra)
     tune_s = time.perf_counter() - t0
     vh = result.validation_history
@@ -62,6 +65,7 @@ def main() -> None:
           f"stopped_early {result.stopped_early}")
     print("validation:", " ".join(f"{v:.4f}" for v in vh))
     print("training:  ", " ".join(f"{v:.4f}" for v in result.loss_history))
+    print("grad_norm: ", " ".join(f"{e['grad_norm']:.3g}" for e in result.info))
     print("gains:", qt.gains_string(result.gains, 4))
     problem = qt.make_problem(list(HELD_OUT), jax.random.PRNGKey(args.eval_seed), args.eval_samples)
     cands = {"default": qt.as_gains(DEFAULT_GAINS), "tutorial": qt.as_gains(qt.TUTORIAL_GAINS),

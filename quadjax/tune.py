@@ -553,6 +553,33 @@ class TuneResult:
                           stopped_early=self.stopped_early, **metadata)
 
 
+# ------------------------------------------------------------------------- early stopping
+def smoothed(values: Sequence[float], window: int = 1) -> np.ndarray:
+    """The trailing median of ``values`` over ``window`` entries (fewer at the start): what
+    :func:`should_stop` compares. A median ignores an isolated spike (one noisy iterate) but
+    follows a rise that lasts more than half the window."""
+    v = np.asarray(values, float)
+    if int(window) < 1:
+        raise ValueError(f"smoothing window must be at least 1; got {window}")
+    return np.array([np.median(v[max(0, i + 1 - int(window)):i + 1]) for i in range(len(v))])
+
+
+def should_stop(values: Sequence[float], patience: int, min_delta: float = 0.0, window: int = 1) -> bool:
+    """The early-stopping rule of :func:`tune` on a criterion history (lower is better).
+
+    Stop when the :func:`smoothed` criterion (trailing median over ``window`` iterates) has not
+    fallen below its lowest earlier value minus ``min_delta`` for ``patience`` consecutive
+    iterates. ``window=1`` is the unsmoothed rule (what :func:`tune` used before ``smoothing``
+    existed). Non-finite values count as no improvement.
+    """
+    s = smoothed(np.where(np.isfinite(np.asarray(values, float)), values, np.inf), window)
+    best, best_i = math.inf, 0
+    for i, x in enumerate(s):
+        if x < best - min_delta:
+            best, best_i = x, i
+    return len(s) - 1 - best_i >= int(patience)
+
+
 def _checkpoint(engine: Any, checkpoint: bool | str) -> bool | str:
     """``tune``'s ``checkpoint`` resolved: ``"auto"`` is ``"pinned"`` for the rigid engine on the
     CPU, ``False`` otherwise (``docs/tuning.md``)."""
@@ -573,6 +600,8 @@ def _setup(engine, scene, vehicle, dt):
 def _percentile(statistic: str) -> float | None:
     if statistic == "mean":
         return None
+    if statistic == "max":
+        return 100.0
     if isinstance(statistic, str) and statistic.startswith("p"):
         try:
             q = float(statistic[1:])
@@ -580,7 +609,8 @@ def _percentile(statistic: str) -> float | None:
             q = -1.0
         if 0 <= q <= 100:
             return q
-    raise ValueError(f"unknown validation_statistic {statistic!r}; use 'mean' or 'pNN' with 0 <= NN <= 100 (e.g. 'p95')")
+    raise ValueError(f"unknown validation_statistic {statistic!r}; use 'mean', 'max' or 'pNN' with 0 <= NN <= 100 "
+                     "(e.g. 'p95')")
 
 
 def tune(
@@ -603,6 +633,8 @@ def tune(
     iterations: int = 100,
     patience: int = 10,
     min_delta: float = 1e-4,
+    smoothing: int = 5,
+    clip: float | None = 0.1,
     validation: int | Problem | None = None,
     validation_statistic: str = "mean",
     checkpoint: bool | str = "auto",
@@ -627,18 +659,28 @@ def tune(
     share: which axes share a parameter (:data:`SHARE_MODES`; default ``"xy"``: x = y and
         roll = pitch). Tied axes of the starting gains start from their geometric mean.
     optimizer, learning_rate: see :func:`make_optimizer` (default Adam, 0.05 in log-gain units).
+    clip: for the default or a named optimiser, clip the gradient's global norm to ``clip``
+        before it (``optax.clip_by_global_norm``; default 0.1, None: no clipping). A world that
+        falls off a cliff of the loss (rotor saturation) can give gradients 1e5 times the usual;
+        unclipped, one such step inflates Adam's second moment and the steps that follow shrink to
+        nothing. An ``optax.GradientTransformation`` passed as ``optimizer`` is used as it is.
     iterations: maximum number of optimiser updates.
-    patience, min_delta: stop when the loss has not fallen below (best - ``min_delta``) for
-        ``patience`` consecutive iterations.
+    patience, min_delta, smoothing: stop when the criterion (the validation loss, else the
+        training loss) smoothed by a trailing median over ``smoothing`` iterates
+        (:func:`should_stop`) has not fallen below its best - ``min_delta`` for ``patience``
+        consecutive iterations, so that one noisy iterate neither resets nor triggers the count
+        (``smoothing=1``: the unsmoothed rule). The returned gains are those of the lowest
+        unsmoothed criterion seen.
     validation: a number of validation samples per trajectory (drawn with
         ``fold_in(key, 2**30)``, disjoint from the training samples) or a ready :class:`Problem`.
         With it, early stopping and the returned gains use the validation loss (forward only,
         each iteration) instead of the training loss: the guard against gains that fit the
         training samples and fail on others.
     validation_statistic: how the validation worlds' losses are reduced: ``"mean"`` (the
-        training loss's own reduction) or ``"pNN"`` (e.g. ``"p95"``: per trajectory the NNth
+        training loss's own reduction), ``"pNN"`` (e.g. ``"p95"``: per trajectory the NNth
         percentile over its samples, then the mean over trajectories), which guards the tail of
-        the sample distribution rather than its mean.
+        the sample distribution rather than its mean, or ``"max"`` (= ``"p100"``: the worst
+        sample), which guards the worst case.
     checkpoint: rematerialise the rollout's steps in the backward pass: ``"auto"`` (default:
         ``"pinned"`` for the rigid engine on the CPU, else ``False``), ``False``, ``True``
         (``jax.checkpoint``) or ``"pinned"`` (:func:`quadjax.sim.rollout`; the module docstring
@@ -659,9 +701,15 @@ def tune(
         raise ValueError(f"patience must be at least 1 iteration; got {patience}")
     if not (math.isfinite(min_delta) and min_delta >= 0):
         raise ValueError(f"min_delta must be a number >= 0; got {min_delta}")
+    if isinstance(smoothing, bool) or not isinstance(smoothing, (int, np.integer)) or smoothing < 1:
+        raise ValueError(f"smoothing must be a whole number of iterates >= 1; got {smoothing!r}")
+    if clip is not None and not (isinstance(clip, (int, float)) and math.isfinite(clip) and clip > 0):
+        raise ValueError(f"clip must be a positive number or None; got {clip!r}")
     if not isinstance(weights, LossWeights):
         raise TypeError(f"weights must be a quadjax.tune.LossWeights; got {type(weights).__name__}")
     opt = make_optimizer(optimizer, learning_rate)
+    if clip is not None and not isinstance(optimizer, optax.GradientTransformation):
+        opt = optax.chain(optax.clip_by_global_norm(float(clip)), opt)
     idx = _share_index(share)
     _percentile(validation_statistic)
     dtype = dtype_of(vehicle.mass)
@@ -706,7 +754,7 @@ def tune(
 
     params = tie(to_log(gains0), share)
     opt_state = opt.init(params)
-    history, val_history, info = [], [], []
+    history, val_history, info, criteria = [], [], [], []
     best, best_i, best_params = math.inf, 0, params
     stopped_early = False
     from tqdm.auto import tqdm
@@ -750,7 +798,8 @@ def tune(
             bar.update(1)
             if i == int(iterations):
                 break
-            if i - best_i >= int(patience):
+            criteria.append(criterion)
+            if should_stop(criteria, patience, min_delta, smoothing):
                 stopped_early = True
                 break
             params, opt_state = update(params, opt_state, grad)
