@@ -559,9 +559,12 @@ def smoothed(values: Sequence[float], window: int = 1) -> np.ndarray:
     :func:`should_stop` compares. A median ignores an isolated spike (one noisy iterate) but
     follows a rise that lasts more than half the window."""
     v = np.asarray(values, float)
-    if int(window) < 1:
+    window = int(window)
+    if window < 1:
         raise ValueError(f"smoothing window must be at least 1; got {window}")
-    return np.array([np.median(v[max(0, i + 1 - int(window)):i + 1]) for i in range(len(v))])
+    head = [np.median(v[:i + 1]) for i in range(min(window - 1, len(v)))]
+    tail = np.median(np.lib.stride_tricks.sliding_window_view(v, window), axis=1) if len(v) >= window else []
+    return np.concatenate([np.asarray(head, float), np.asarray(tail, float)])
 
 
 def should_stop(values: Sequence[float], patience: int, min_delta: float = 0.0, window: int = 1) -> bool:
@@ -635,6 +638,7 @@ def tune(
     min_delta: float = 1e-4,
     smoothing: int = 5,
     clip: float | None = 0.1,
+    backtrack: float | None = 0.05,
     validation: int | Problem | None = None,
     validation_statistic: str = "mean",
     checkpoint: bool | str = "auto",
@@ -664,6 +668,13 @@ def tune(
         falls off a cliff of the loss (rotor saturation) can give gradients 1e5 times the usual;
         unclipped, one such step inflates Adam's second moment and the steps that follow shrink to
         nothing. An ``optax.GradientTransformation`` passed as ``optimizer`` is used as it is.
+    backtrack: reject an iterate whose training loss exceeds the lowest training loss so far by
+        more than this fraction (default 0.05; None: never): the next step is taken again from
+        the lowest-loss iterate (its parameters, optimiser state and gradient) at half the scale
+        (each rejection halves it again; it never grows back). The training worlds are fixed,
+        so such a rise is no noise: it is a step over a cliff of the loss, from which the
+        gradients of fallen worlds would not lead back. Rejected iterates stay in the histories
+        (``info[i]["rejected"]``, ``info[i]["step_scale"]``).
     iterations: maximum number of optimiser updates.
     patience, min_delta, smoothing: stop when the criterion (the validation loss, else the
         training loss) smoothed by a trailing median over ``smoothing`` iterates
@@ -703,6 +714,9 @@ def tune(
         raise ValueError(f"min_delta must be a number >= 0; got {min_delta}")
     if isinstance(smoothing, bool) or not isinstance(smoothing, (int, np.integer)) or smoothing < 1:
         raise ValueError(f"smoothing must be a whole number of iterates >= 1; got {smoothing!r}")
+    if backtrack is not None and not (isinstance(backtrack, (int, float)) and math.isfinite(backtrack)
+                                      and backtrack >= 0):
+        raise ValueError(f"backtrack must be a number >= 0 or None; got {backtrack!r}")
     if clip is not None and not (isinstance(clip, (int, float)) and math.isfinite(clip) and clip > 0):
         raise ValueError(f"clip must be a positive number or None; got {clip!r}")
     if not isinstance(weights, LossWeights):
@@ -746,16 +760,18 @@ def tune(
     groups = int(idx.max()) + 1
 
     @jax.jit
-    def update(params, opt_state, grad):
+    def update(params, opt_state, grad, scale):
         # chain rule through untie: a shared parameter collects the gradients of its axes
         grad = jax.tree_util.tree_map(lambda g: jax.ops.segment_sum(g, jnp.asarray(idx), groups), grad)
         updates, opt_state = opt.update(grad, opt_state, params)
+        updates = jax.tree_util.tree_map(lambda u: u * scale, updates)
         return optax.apply_updates(params, updates), opt_state
 
     params = tie(to_log(gains0), share)
     opt_state = opt.init(params)
     history, val_history, info, criteria = [], [], [], []
     best, best_i, best_params = math.inf, 0, params
+    best_train, saved, scale = math.inf, None, 1.0
     stopped_early = False
     from tqdm.auto import tqdm
 
@@ -782,6 +798,8 @@ def tune(
             )
             for k in ("position", "attitude", "effort"):
                 entry[k] = float(np.mean(np.asarray(m[k])[ok])) if ok.any() else float("nan")
+            rejected = backtrack is not None and value > best_train * (1 + backtrack)
+            entry["rejected"], entry["step_scale"] = bool(rejected), scale
             criterion = value
             if validation is not None:
                 criterion, entry["validation_diverged"] = validation_loss(untie(params, share))
@@ -802,7 +820,12 @@ def tune(
             if should_stop(criteria, patience, min_delta, smoothing):
                 stopped_early = True
                 break
-            params, opt_state = update(params, opt_state, grad)
+            if value < best_train:
+                best_train, saved = value, (params, opt_state, grad)
+            if rejected:  # back to the lowest training loss, half the step from there
+                params, opt_state, grad = saved
+                scale *= 0.5
+            params, opt_state = update(params, opt_state, grad, jnp.asarray(scale, dtype))
     finally:
         bar.close()
     return TuneResult(

@@ -46,7 +46,7 @@ def csvs(tmp_path_factory, pieces):
 
 @pytest.fixture(scope="module")
 def problem(pieces):
-    # the worlds tune(pieces, samples=2, settle=0) flies (key PRNGKey(0)); every test below uses
+    # the worlds tune(pieces, samples=2, settle=0, stratified=False) flies (key PRNGKey(0)); every test below uses
     # this shape so that the loss and its gradient compile once
     return qt.make_problem(pieces, jax.random.PRNGKey(0), samples=2, settle=0.0)
 
@@ -266,8 +266,10 @@ def test_tuning_lowers_the_loss(tuned):
         assert g[0] == g[1] and g[0] != g[2]
 
 
-def test_evaluate_reproduces_the_tuning_loss(tuned, problem):
-    # the same worlds (same key, samples, settle) flown forward only give the recorded loss
+def test_evaluate_reproduces_the_tuning_loss(tuned, pieces):
+    # the same worlds (same key, samples, settle; tune stratifies its samples by default) flown
+    # forward only give the recorded loss
+    problem = qt.make_problem(pieces, jax.random.PRNGKey(0), samples=2, settle=0.0, stratified=True)
     for i in (0, tuned.best_iteration):
         gains = qj.Gains.create(**tuned.info[i]["gains"])
         ev = qt.evaluate(gains, problem=problem)
@@ -289,6 +291,71 @@ def test_early_stopping(pieces):
     assert r.best_loss == pytest.approx(float(np.min(r.loss_history)))
 
 
+def _first_stop(values, patience, window):
+    """The iterate at which tune's rule would stop on this criterion history, or None."""
+    for i in range(1, len(values) + 1):
+        if qt.should_stop(values[:i], patience, 1e-4, window):
+            return i - 1
+    return None
+
+
+def test_early_stopping_rule_on_synthetic_histories():
+    # a steadily improving criterion (-0.002 per iterate) with one lucky low iterate (10) and three
+    # isolated spikes: the unsmoothed rule stops at iterate 20 (10 iterates without beating the lucky
+    # value), the trailing median never stops
+    i = np.arange(81)
+    v = 0.5 - 0.002 * i
+    v[10] -= 0.1
+    v[[20, 33, 47]] += 0.5
+    assert _first_stop(v, 10, 1) == 20
+    assert _first_stop(v, 10, 5) is None
+    # a real, lasting rise after iterate 30 is caught by both, `patience` iterates after the minimum
+    w = np.where(i <= 30, 0.5 - 0.002 * i, 0.44 + 0.01 * (i - 30))
+    assert _first_stop(w, 10, 1) == 40 and _first_stop(w, 10, 5) == 40
+    # the same trend with Gaussian noise 5x the per-iterate improvement, 50 fixed seeds: the median
+    # stops a still-improving run less often than the unsmoothed rule (measured 8 vs 14 of 50)
+    stops = {1: 0, 5: 0}
+    for seed in range(50):
+        u = 0.5 - 0.002 * i + np.random.default_rng(seed).normal(0, 0.01, i.size)
+        for window in stops:
+            stops[window] += _first_stop(u, 10, window) is not None
+    assert stops[5] <= 10 and stops[1] >= 12, stops
+    # window 1 is the pre-smoothing rule; non-finite values never count as an improvement
+    assert qt.should_stop([1.0, 0.5, np.nan, np.inf], patience=2)
+    np.testing.assert_array_equal(qt.smoothed([3.0, 1.0, 2.0, 9.0], 3), [3.0, 2.0, 2.0, 2.0])
+    with pytest.raises(ValueError, match="smoothing window"):
+        qt.smoothed([1.0], 0)
+
+
+def test_stratified_samples_cover_every_stratum():
+    # Latin hypercube: each sampled quantity has one world in each of the n equal-probability strata
+    n = 16
+    start = qj.State.create([0.0, 0.0, 1.0])
+    w = qj.montecarlo.sample(jax.random.PRNGKey(3), n, qj.IRIS, start, qt.DEFAULT_SWEEP, stratified=True)
+    mass = np.asarray(w.vehicle.mass) / float(qj.IRIS.mass)  # Uniform(0.8, 1.2)
+    np.testing.assert_array_equal(np.sort(np.floor((mass - 0.8) / 0.4 * n)), np.arange(n))
+    # the start offset: Normal(0, 0.1) per axis, one world per stratum on each axis
+    u = np.asarray(jax.scipy.stats.norm.cdf(w.state.position - start.position, scale=0.1))
+    for axis in range(3):
+        np.testing.assert_array_equal(np.sort(np.floor(u[:, axis] * n)), np.arange(n))
+    iid = qj.montecarlo.sample(jax.random.PRNGKey(3), n, qj.IRIS, start, qt.DEFAULT_SWEEP)
+    assert len(np.unique(np.floor((np.asarray(iid.vehicle.mass) / float(qj.IRIS.mass) - 0.8) / 0.4 * n))) < n
+
+
+def test_tail_term_weights():
+    # loss = mean over worlds + tail * mean over trajectories of the mean of its k worst worlds
+    value = jnp.asarray([0.1, 0.5, 0.2, 0.3, 0.9, 0.4, 0.8, 0.6])  # 2 trajectories x 4 samples
+    problem = qt.Problem(worlds=None, steps=None, trajectory_index=None, num_trajectories=2, samples=4)
+    for tail, frac in ((0.0, 0.25), (1.0, 0.25), (2.0, 0.5)):
+        w = qt._world_weights(value, problem, qt.LossWeights(tail=tail, tail_fraction=frac))
+        per = np.asarray(value).reshape(2, 4)
+        k = int(np.ceil(frac * 4))
+        ref = per.mean() + tail * np.mean(np.sort(per, axis=1)[:, -k:].mean(axis=1))
+        np.testing.assert_allclose(float(jnp.sum(w * value)), ref, rtol=1e-6)
+    with pytest.raises(ValueError, match="tail_fraction"):
+        qt.LossWeights(tail_fraction=0.0)
+
+
 def test_validation_decides_early_stopping(pieces, problem):
     # validation worlds of the same shape as the training ones (2 per trajectory): one compile
     val = qt.make_problem(pieces, jax.random.PRNGKey(9), samples=2, settle=0.0)
@@ -299,6 +366,7 @@ def test_validation_decides_early_stopping(pieces, problem):
     # the recorded validation loss is evaluate()'s per-world loss, p95 per trajectory, averaged
     ev = qt.evaluate(qj.Gains.create(**r.info[2]["gains"]), problem=val)
     np.testing.assert_allclose(r.info[2]["validation_loss"], np.percentile(ev.loss, 95, axis=1).mean(), rtol=1e-5)
+    assert qt._percentile("max") == 100.0
     with pytest.raises(ValueError, match="unknown validation_statistic 'p200'"):
         qt.tune(pieces, validation=2, validation_statistic="p200")
 
