@@ -110,8 +110,8 @@ def _statistic(text: str) -> str:
             q = float(text[1:])
         except ValueError:
             pass
-    if text != "mean" and not 0 <= q <= 100:
-        raise argparse.ArgumentTypeError(f"expected 'mean' or 'pNN' with 0 <= NN <= 100 (e.g. p95); got {text!r}")
+    if text not in ("mean", "max") and not 0 <= q <= 100:
+        raise argparse.ArgumentTypeError(f"expected 'mean', 'max' or 'pNN' with 0 <= NN <= 100 (e.g. p95); got {text!r}")
     return text
 
 
@@ -271,7 +271,7 @@ def _tune(args: argparse.Namespace, checked: dict) -> int:
     sweep = mc.Sweep(mass=mc.Uniform(1 - args.mass_range, 1 + args.mass_range),
                      drag=mc.Uniform(max(0.0, 1 - args.drag_range), 1 + args.drag_range),
                      position=mc.Normal(0.0, args.start_offset))
-    weights = qt.LossWeights(attitude=args.attitude_weight, effort=args.effort_weight)
+    weights = qt.LossWeights(attitude=args.attitude_weight, effort=args.effort_weight, tail=args.tail)
     result = qt.tune(
         checked["trajectories"], gains=gains, key=jax.random.PRNGKey(args.seed), samples=args.samples,
         sweep=sweep, engine=args.engine, scene=qj.Scene(ground=not args.no_ground), vehicle=qj.ROBOTS[args.vehicle],
@@ -401,7 +401,10 @@ def build_parser() -> argparse.ArgumentParser:
                       help="validation samples per trajectory; early stopping and the result then use the "
                            "validation loss (0: the training loss)")
     tune.add_argument("--validation-statistic", type=_statistic, default="mean",
-                      help="reduction of the validation losses over samples: mean or pNN, e.g. p95")
+                      help="reduction of the validation losses over samples: mean, max or pNN, e.g. p95")
+    tune.add_argument("--tail", type=_number("", minimum=0.0), default=0.0,
+                      help="weight of the tail term: per trajectory the mean of its worst quarter of samples' "
+                           "losses, added to the mean (docs/tuning.md)")
     tune.add_argument("--mass-range", type=_number("a fraction of the mass", minimum=0.0, below=1.0), default=0.2,
                       help="mass scale uniform in 1 +- this")
     tune.add_argument("--drag-range", type=_number("", minimum=0.0), default=0.5, help="drag scale uniform in 1 +- this")

@@ -466,3 +466,28 @@ def test_tune_on_the_ekf_estimate_with_sensor_noise():
                   settle=0.0)
     assert all(np.isfinite(r.loss_history)) and r.loss_history[-1] < r.loss_history[0]
     assert all(i["grad_norm"] > 0 and i["diverged"] == 0 for i in r.info)
+
+
+@pytest.mark.slow
+def test_documented_recipe_meets_its_targets():
+    """The README's / docs/tuning.md's recipe, held-out trajectories and held-out samples (key 1,
+    iid, 32 per trajectory): >= 40 % lower mean RMS position error than both the controller's
+    default gains and the tutorial's, 95th percentile and worst sample no worse than either's
+    (measured on the 2-core CPU: -54.7 / -63.5 % on the ellipse, -69.4 / -63.1 % on the mirrored
+    relay; ~40 s)."""
+    from quadjax.constants import DEFAULT_GAINS
+
+    result = qt.tune(["relay_90deg", "back_and_forth_fast"], samples=16, iterations=60,
+                     weights=qt.LossWeights(tail=1.0), validation=64, validation_statistic="max", progress=False)
+    assert all(e["diverged"] == 0 for e in result.info[:result.best_iteration + 1])
+    held_out = ["ellipse", "relay_90deg_mirrored"]
+    problem = qt.make_problem(held_out, jax.random.PRNGKey(1), 32)  # iid, another key than training
+    tuned = qt.evaluate(result.gains, problem=problem)
+    assert not tuned.diverged.any()
+    for label, gains in (("default", DEFAULT_GAINS), ("tutorial", qt.TUTORIAL_GAINS)):
+        base = qt.evaluate(gains, problem=problem)
+        for i, name in enumerate(held_out):
+            t, b = tuned.position[i], base.position[i]
+            assert t.mean() <= 0.6 * b.mean(), (name, label, t.mean(), b.mean())
+            assert np.percentile(t, 95) <= np.percentile(b, 95), (name, label)
+            assert t.max() <= b.max(), (name, label, t.max(), b.max())
