@@ -29,7 +29,11 @@ The pipeline, one stage per function::
   the world's vehicle, both normalised by
   the rotor speed limit (dimensionless effort). Weights in :class:`LossWeights` (default
   ``position=1, attitude=0.1, effort=0.1``: metres, metres per unit of ``|e_R|``, metres per unit
-  of normalised rotor speed). The tuning loss is the mean of ``loss_w`` over all worlds.
+  of normalised rotor speed). The tuning loss is the mean of ``loss_w`` over all worlds, plus
+  ``LossWeights.tail`` times the tail term (per trajectory the mean of its worst
+  ``tail_fraction`` of samples, averaged over trajectories; off by default).
+* **Samples.** :func:`tune` draws its training and validation samples as a Latin hypercube per
+  trajectory (``stratified=True``), so that each sampled range is covered, its ends included.
 * **Diverged worlds.** A world whose state or commands became non-finite, or whose loss or
   gradient is non-finite, is *flagged*, contributes the constant ``LossWeights.diverged``
   (default 10) to the mean and nothing to the gradient. The count is in every iteration's info;
@@ -37,9 +41,13 @@ The pipeline, one stage per function::
 * **Gradient.** ``jax.vmap(jax.value_and_grad(world_loss))`` over the worlds gives per-world
   gradients in one batched reverse pass (that is what allows masking diverged worlds); it is
   ``jax.jit``-compiled once. The optimiser loop (``iterations``, not a time loop) runs in Python
-  with a tqdm progress bar, early stopping (stop when the loss has not improved by ``min_delta``
-  for ``patience`` iterations) and keeps the gains of the lowest loss seen; with ``validation``
-  samples, early stopping and the choice of gains use their loss (mean or a percentile).
+  with a tqdm progress bar; the gradient's norm is clipped before the built-in optimisers
+  (``clip``), a step that raises the training loss by more than ``backtrack`` is taken again at
+  half the scale from the lowest-loss iterate, early stopping (:func:`should_stop`: the
+  criterion, median-smoothed over ``smoothing`` iterates, has not improved by ``min_delta`` for
+  ``patience`` iterations) ends the run, and the gains of the lowest criterion seen are kept;
+  with ``validation`` samples, early stopping and the choice of gains use their loss (mean, a
+  percentile or the worst sample).
 
 **Rematerialisation** (``tune(checkpoint="auto")``, the default): on the rigid engine with JAX on
 the CPU the rollout's step is rematerialised with :mod:`quadjax.remat`'s "pinned" VJP, elsewhere
@@ -362,7 +370,8 @@ def make_loss(
     """The tuning loss as a pure function ``loss(log_gains, problem) -> (loss, metrics)``.
 
     ``loss`` is the mean over the problem's worlds of each world's weighted loss (diverged worlds
-    count ``weights.diverged``); ``metrics`` holds the per-world arrays (``position``,
+    count ``weights.diverged``), plus ``weights.tail`` times the tail term (:class:`LossWeights`);
+    ``metrics`` holds the per-world arrays (``position``,
     ``attitude``, ``effort``, ``max_position``, ``loss``, ``diverged``). It jits, and it is
     differentiable (``jax.grad(lambda lg: loss(lg, problem)[0])``), but one diverged world's NaN
     would poison that gradient: :func:`make_value_and_grad` masks per-world gradients instead.
