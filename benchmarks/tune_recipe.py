@@ -6,7 +6,13 @@ Ki 1.5, Kr 3.5, Kw 0.5) and the tutorial's gains (``quadjax.tune.TUTORIAL_GAINS`
 Kr 2.0). Held out: the ellipse and the mirrored relay (never trained on), samples from
 ``--eval-seed`` (a different PRNG key from the training and validation samples).
 
-    python benchmarks/tune_recipe.py --samples 8 --iterations 30 --out benchmarks/results/tune_recipe_cpu.json
+    python benchmarks/tune_recipe.py --out benchmarks/results/tune_recipe_cpu.json      # the recipe
+    python benchmarks/tune_recipe.py --samples 8 --iterations 30 --tail 0 --validation-statistic p95 \
+           --extra '{"stratified": false, "clip": null, "backtrack": null, "smoothing": 1}'   # the old one
+
+Defaults: the documented recipe (docs/tuning.md): 16 samples, 60 iterations, ``LossWeights(tail=1.0)``,
+64 validation samples reduced by their worst (``max``). The figures and wall times it measured
+are in docs/tuning.md ("The recipe, measured").
 """
 
 from __future__ import annotations
@@ -22,17 +28,17 @@ HELD_OUT = ("ellipse", "relay_90deg_mirrored")
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0],
                                 formatter_class=argparse.ArgumentDefaultsHelpFormatter)
-    p.add_argument("--samples", type=int, default=8, help="training samples per trajectory")
-    p.add_argument("--iterations", type=int, default=30, help="maximum optimiser iterations")
+    p.add_argument("--samples", type=int, default=16, help="training samples per trajectory")
+    p.add_argument("--iterations", type=int, default=60, help="maximum optimiser iterations")
     p.add_argument("--validation", type=int, default=64, help="validation samples per trajectory")
-    p.add_argument("--validation-statistic", default="p95")
+    p.add_argument("--validation-statistic", default="max", help="'mean', 'max' or 'pNN'")
     p.add_argument("--seed", type=int, default=0, help="PRNG seed of the training (and validation) samples")
     p.add_argument("--eval-seed", type=int, default=1, help="PRNG seed of the held-out samples")
     p.add_argument("--eval-samples", type=int, default=32, help="held-out samples per trajectory")
     p.add_argument("--extra", default="{}", help="JSON dict of further qt.tune keyword arguments")
     p.add_argument("--b2", type=float, default=None, help="Adam's b2 (default: optax's)")
     p.add_argument("--clip", type=float, default=None, help="clip the gradient's global norm to this")
-    p.add_argument("--tail", type=float, default=None, help="LossWeights.tail")
+    p.add_argument("--tail", type=float, default=1.0, help="LossWeights.tail")
     p.add_argument("--trajectories", nargs="+", default=list(TRAIN), help="training trajectories")
     p.add_argument("--out", default=None, help="write the figures as JSON here")
     args = p.parse_args()
@@ -52,8 +58,7 @@ def main() -> None:
         extra["optimizer"] = opt if args.clip is None else optax.chain(optax.clip_by_global_norm(args.clip), opt)
     else:
         extra["learning_rate"] = lr
-    if args.tail is not None:
-        extra["weights"] = qt.LossWeights(tail=args.tail)
+    extra["weights"] = qt.LossWeights(tail=args.tail)
     t0 = time.perf_counter()
     if args.eval_seed == args.seed:
         p.error("--eval-seed must differ from --seed")

@@ -474,7 +474,7 @@ def test_documented_recipe_meets_its_targets():
     iid, 32 per trajectory): >= 40 % lower mean RMS position error than both the controller's
     default gains and the tutorial's, 95th percentile and worst sample no worse than either's
     (measured on the 2-core CPU: -54.7 / -63.5 % on the ellipse, -69.4 / -63.1 % on the mirrored
-    relay; ~40 s)."""
+    relay; 40-65 s)."""
     from quadjax.constants import DEFAULT_GAINS
 
     result = qt.tune(["relay_90deg", "back_and_forth_fast"], samples=16, iterations=60,
