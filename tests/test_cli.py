@@ -59,7 +59,7 @@ REJECTED = [
     (["tune", "--trajectory", "ellipse", "--out", "{tmp}/g.json", "--mass-range", "1"],
      "argument --mass-range: expected a finite number >= 0 and < 1 (a fraction of the mass); got '1'"),
     (["tune", "--trajectory", "ellipse", "--out", "{tmp}/g.json", "--validation-statistic", "p200"],
-     "argument --validation-statistic: expected 'mean' or 'pNN' with 0 <= NN <= 100"),
+     "argument --validation-statistic: expected 'mean', 'max' or 'pNN' with 0 <= NN <= 100"),
     (["tune", "--trajectory", "nope", "--out", "{tmp}/g.json"], "argument --trajectory: trajectory file not found: nope"),
 ]
 
