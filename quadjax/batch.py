@@ -290,46 +290,40 @@ def _host_memory() -> int:
         return 0
 
 
-def _check_fits(pieces: tuple, args: tuple, chunks: int, segments: int, streamed: bool, bar: Any) -> None:
-    """Refuse a rollout whose results (recorded rows included) cannot fit in host memory, with
-    the estimate, before anything is compiled or flown."""
-    def nbytes(tree):
-        return sum(int(np.prod(x.shape)) * np.dtype(x.dtype).itemsize for x in jax.tree_util.tree_leaves(tree))
+def _nbytes(tree: Any) -> int:
+    return sum(int(np.prod(x.shape)) * np.dtype(x.dtype).itemsize for x in jax.tree_util.tree_leaves(tree))
 
+
+def _compile(pieces: tuple, args: tuple, chunks: int, segments: int, streamed: bool, bar: Any) -> tuple:
+    """The compiled rollout pieces for these arguments, ahead of time: each piece is traced once,
+    its results' size is checked against host memory (a rollout whose results, recorded rows
+    included, cannot fit is refused with the estimate before anything is compiled or flown), then
+    it is compiled, so a progress bar shows compiling as its own phase and the flight apart."""
+    if bar is not None:
+        bar.set_description("compiling")
+    t0 = time.perf_counter()
     if len(pieces) == 1:
-        total = nbytes(jax.eval_shape(pieces[0], *args)) * chunks
+        lowered = (pieces[0].lower(*args),)
+        total = _nbytes(lowered[0].out_info) * chunks
     else:
-        carry = jax.eval_shape(pieces[0], *args)
-        rows = 0 if streamed else nbytes(jax.eval_shape(pieces[1], *args, carry)[1]) * segments
-        total = (nbytes(jax.eval_shape(pieces[2], *args, carry)) + rows) * chunks
+        begin, segment, finish = pieces
+        lb = begin.lower(*args)
+        carry = lb.out_info
+        lowered = (lb, segment.lower(*args, carry), finish.lower(*args, carry))
+        rows = 0 if streamed else _nbytes(lowered[1].out_info[1]) * segments
+        total = (_nbytes(lowered[2].out_info) + rows) * chunks
     memory = _host_memory()
     if memory and total > 0.8 * memory:
         raise ValueError(
             f"this rollout's results would take {total / 2**30:.1f} GiB, more than this host's memory "
             f"({memory / 2**30:.1f} GiB): record less (record_every, fewer recorded fields) or stream the rows to "
             "disk (steps_per_call with rows_sink=quadjax.recording.NpyRecorder(...))")
+    out = tuple(x.compile() for x in lowered)
     if bar is not None:
-        bar.set_postfix_str(f"results {total / 2**20:.1f} MiB; {bar.postfix or ''}".rstrip("; "))
-
-
-def _compile(pieces: tuple, args: tuple, bar: Any) -> tuple:
-    """The compiled rollout pieces for these arguments (ahead of time, so a progress bar shows
-    compiling as its own phase and the flight's steps apart from it)."""
-    if bar is not None:
-        bar.set_description("compiling")
-    t0 = time.perf_counter()
-    if len(pieces) == 1:
-        out = (pieces[0].lower(*args).compile(),)
-    else:
-        begin, segment, finish = pieces
-        carry = jax.eval_shape(begin, *args)
-        begin = begin.lower(*args).compile()
-        out = (begin, segment.lower(*args, carry).compile(), finish.lower(*args, carry).compile())
-    if bar is not None:
-        postfix = f"compiled in {time.perf_counter() - t0:.1f} s; {bar.postfix or ''}".rstrip("; ")
+        postfix = f"compiled in {time.perf_counter() - t0:.1f} s; results {total / 2**20:.1f} MiB; {bar.postfix or ''}"
         bar.reset(total=bar.total)  # the rate counts the flight's steps only
         bar.set_description("flying")
-        bar.set_postfix_str(postfix)
+        bar.set_postfix_str(postfix.rstrip("; "))
     return out
 
 
@@ -515,8 +509,7 @@ def rollout(
         if mesh is not None:
             part = _place(part, mesh)
         if compiled is None:  # compiling is its own phase, timed apart from the flight
-            _check_fits(pieces, (model, part, reference), len(starts), segments, rows_sink is not None, bar)
-            compiled = _compile(pieces, (model, part, reference), bar)
+            compiled = _compile(pieces, (model, part, reference), len(starts), segments, rows_sink is not None, bar)
         keep = min(chunk, n - start)
         to_host = host or chunk_size is not None or jax.process_count() > 1
         if steps_per_call is None:

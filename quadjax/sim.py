@@ -34,6 +34,7 @@ from quadjax._pytree import dtype_of, pytree_dataclass
 from quadjax.constants import DT, LANDING_HEIGHT
 from quadjax.controllers import Backend, StepStatistics
 from quadjax.engines import Engine, get_engine
+from quadjax.engines import base as engines_base
 from quadjax.scene import Scene
 from quadjax import sensors as sensors_mod
 from quadjax.sensors import Sensors
@@ -166,9 +167,9 @@ def _view(engine: Engine, model: Any, backends: Sequence[Backend], sim_state: Si
         reference, index = _reference_position(sim_state.reference, sim_state.reference_index, sim_state.step, dt,
                                                components)
         new = new.replace(reference_index=index)
-    ok = metrics_mod.finite((physics, refs[0]), components)
+    ok = metrics_mod.finite((engines_base.integrated(engine, physics), refs[0]), components)
     # a world whose step was not finite is held at its last finite vehicle state
-    new = new.replace(physics=jax.tree_util.tree_map(lambda a, b: jnp.where(ok, a, b), physics, sim_state.physics))
+    new = new.replace(physics=engines_base.hold(engine, ok, physics, sim_state.physics))
     stats = _first_statistics(new.ctrl)
     if reference is None and stats is not None:
         reference = stats.desired_p

@@ -20,6 +20,7 @@ import dataclasses
 from typing import Any, Callable, Protocol
 
 import jax
+import jax.numpy as jnp
 
 from quadjax.state import State
 from quadjax.vehicle import Vehicle
@@ -63,6 +64,24 @@ class Engine(Protocol):
     def with_vehicle(self, model: Any, vehicle: Vehicle) -> Any: ...
 
     def read_state(self, model: Any, pstate: Any) -> State: ...
+
+
+def integrated(engine: Any, pstate: Any) -> Any:
+    """The part of an engine state that a step integrates (the loop checks it for finiteness each
+    step): ``engine.integrated(pstate)`` where the engine defines it, else the whole state."""
+    own = getattr(engine, "integrated", None)
+    return pstate if own is None else own(pstate)
+
+
+def hold(engine: Any, ok: Array, new: Any, old: Any) -> Any:
+    """The engine state ``new`` where ``ok``, else ``old`` (a world whose step was not finite is
+    held at its last finite state). An engine may define ``hold(ok, new, old)`` to select only the
+    state it integrates (the rest is recomputed from it each step); the default selects every
+    leaf."""
+    own = getattr(engine, "hold", None)
+    if own is not None:
+        return own(ok, new, old)
+    return jax.tree_util.tree_map(lambda a, b: jnp.where(ok, a, b), new, old)
 
 
 def capabilities(engine: Any) -> Capabilities:

@@ -370,6 +370,25 @@ class MjxEngine:
         )
 
     # -------------------------------------------------------------------------- read state
+    def integrated(self, pstate: MjxState) -> tuple:
+        """What a step integrates (the rest of ``mjx.Data`` is recomputed from it): checked for
+        finiteness each step and held by :meth:`hold`."""
+        d = pstate.data
+        return d.qpos, d.qvel, d.act, pstate.rotor_speed
+
+    def hold(self, ok: Array, new: MjxState, old: MjxState) -> MjxState:
+        """``new`` where ``ok``, else ``old``, selecting only what a step integrates (positions,
+        velocities, activations, the solver's warm start, rotor speeds, acceleration); every
+        other field of ``mjx.Data`` is recomputed from them at the next step."""
+        def pick(a, b):
+            return jnp.where(ok, a, b)
+
+        d, e = new.data, old.data
+        data = d.replace(qpos=pick(d.qpos, e.qpos), qvel=pick(d.qvel, e.qvel), act=pick(d.act, e.act),
+                         qacc_warmstart=pick(d.qacc_warmstart, e.qacc_warmstart))
+        return MjxState(data=data, rotor_speed=pick(new.rotor_speed, old.rotor_speed),
+                        linear_acceleration=pick(new.linear_acceleration, old.linear_acceleration))
+
     def read_state(self, model: MjxModel, pstate: MjxState) -> State:
         data = pstate.data
         n = model.num_vehicles
