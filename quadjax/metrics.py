@@ -165,14 +165,13 @@ def outcome() -> Metric:
     def update(acc, view):
         err2 = _position_error_sq(view)
         err = linalg.safe_sqrt(err2)  # finite gradient at zero error
-        cmd = view.command
         saturated = _saturated(view)
         dt = acc["sq"].dtype
         new = dict(
             sq=acc["sq"] + err2.astype(dt), max=jnp.maximum(acc["max"], err.astype(dt)), last=err.astype(dt),
             zmin=jnp.minimum(acc["zmin"], _lowest(vec(view.state.position)[2], view).astype(dt)),
             sat=acc["sat"] + saturated.astype(dt),
-            bad=acc["bad"] | ~jnp.asarray(view.finite) | ~finite((view.state, cmd), _components(view)),
+            bad=acc["bad"] | ~jnp.asarray(view.finite),  # the loop's test of the step's results
         )
         return new, None
 

@@ -720,7 +720,6 @@ def reasons(outcome: Mapping[str, Any]) -> dict[int, list[str]]:
     """Why each world that is not clean is not: world index -> reasons, e.g.
     ``["invalid: mass", "non_finite at step 0"]`` (invalid parameters, then what the loop saw, with
     the step at which it first happened)."""
-    n = np.asarray(outcome["diverged"]).shape[0]
     out: dict[int, list[str]] = {}
     for key in sorted(k for k in outcome if k.startswith("invalid_")):
         for i in np.flatnonzero(np.asarray(outcome[key], bool)):
