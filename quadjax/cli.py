@@ -150,9 +150,23 @@ def _gains_file(parser: argparse.ArgumentParser, path: str | None, *, positive: 
         parser.error(f"argument --gains-file: {e}")
 
 
+def _controller_options(parser: argparse.ArgumentParser, args: argparse.Namespace) -> dict:
+    """The gains file's controller options, with ``--feedforward-floor`` over them."""
+    options = {}
+    if args.gains_file is not None:
+        try:
+            options = gain_io.read_controller_options(args.gains_file)
+        except (OSError, ValueError) as e:
+            parser.error(f"argument --gains-file: {e}")
+    if args.feedforward_floor is not None:
+        options["feedforward_floor"] = args.feedforward_floor
+    return options
+
+
 def _check_fly(parser: argparse.ArgumentParser, args: argparse.Namespace) -> dict:
     """Everything ``fly`` needs, checked; refuses (exit 2) before any JAX import."""
-    checked: dict = {"gains": {**_gains_file(parser, args.gains_file), **(args.gains or {})}}  # --gains wins
+    checked: dict = {"gains": {**_gains_file(parser, args.gains_file), **(args.gains or {})},  # --gains wins
+                     "controller": _controller_options(parser, args)}
     rows = None
     if args.trajectory is not None:
         checked["trajectory"], rows = _read_trajectory(parser, args.trajectory)
@@ -236,7 +250,7 @@ def _fly(args: argparse.Namespace, checked: dict) -> int:
         start = [float(x) for x in np.asarray(qj.trajectories.gaussian(np.float32(-5.0)).p)]
     duration = checked["duration"]
     ctrl = qj.NonlinearController(trajectory=trajectory, results_file=checked["results"],
-                                  sampling=args.sampling, **checked["gains"])
+                                  sampling=args.sampling, **checked["gains"], **checked["controller"])
     config = qj.MultirotorConfig(backends=[ctrl], scene=qj.Scene(ground=not args.no_ground), dt=args.dt)
     t0 = time.perf_counter()
     drone = qj.Multirotor("/World/quadrotor", vehicle, 0, start, [0.0, 0.0, 0.0, 1.0], config)
@@ -296,6 +310,7 @@ def _tune(args: argparse.Namespace, checked: dict) -> int:
         learning_rate=args.learning_rate, iterations=args.iterations, patience=args.patience,
         min_delta=args.min_delta, validation=args.validation_samples or None,
         validation_statistic=args.validation_statistic, progress=not args.no_progress,
+        feedforward_floor=args.feedforward_floor,
     )
     last = result.info[result.best_iteration]
     summary = {
@@ -374,7 +389,11 @@ def build_parser() -> argparse.ArgumentParser:
     fly.add_argument("--gains", type=_gains_text(positive=False),
                      help="e.g. Kp=10,Ki=0.5,Kr=2 (scalar: all axes; x/y/z: per axis); each finite and >= 0; "
                           f"unset gains keep the defaults {','.join(f'{k}={v:g}' for k, v in DEFAULT_GAINS.items())}")
-    fly.add_argument("--gains-file", help="gains JSON written by 'quadjax tune' (--gains overrides entries)")
+    fly.add_argument("--gains-file", help="gains JSON written by 'quadjax tune' (--gains overrides entries; its "
+                                          "controller options apply too)")
+    fly.add_argument("--feedforward-floor", type=_number("a fraction of the hover thrust", minimum=0.0),
+                     help="fade the jerk feed-forward where the thrust is below this fraction of hover thrust "
+                          "(none: the --gains-file's value, else 0, the tutorial's law; docs/tuning.md)")
     fly.add_argument("--results", help="write the statistics npz here (.npz appended if missing)")
     fly.add_argument("--plot", help="write a plot here (format by extension; .png appended if none)")
     fly.add_argument("--video", help="write a video of the flight here (.mp4 or .gif; MuJoCo's renderer, headless "
@@ -434,6 +453,9 @@ def build_parser() -> argparse.ArgumentParser:
                            "allocation was asked for before saturation (docs/tuning.md)")
     tune.add_argument("--saturation-threshold", type=_number("a fraction of omega_max^2", above=0.0), default=0.9,
                       help="demand above which the saturation-margin term grows")
+    tune.add_argument("--feedforward-floor", type=_number("a fraction of the hover thrust", minimum=0.0),
+                      default=0.0, help="the controller's feedforward_floor to tune for (docs/tuning.md's "
+                                        "recipe: 0.5); written into --out, which 'quadjax fly --gains-file' applies")
     tune.add_argument("--mass-range", type=_number("a fraction of the mass", minimum=0.0, below=1.0), default=0.2,
                       help="mass scale uniform in 1 +- this")
     tune.add_argument("--drag-range", type=_number("", minimum=0.0), default=0.5, help="drag scale uniform in 1 +- this")

@@ -73,24 +73,46 @@ class Gains:
 
 @pytree_dataclass
 class ControllerModel:
-    """What the controller believes about the vehicle (may differ from the simulated one)."""
+    """What the controller believes about the vehicle (may differ from the simulated one).
+
+    ``feedforward_floor``: the fraction ``f`` of the model's hover thrust ``m g`` below which the
+    jerk feed-forward of the desired body rates fades out (:func:`control`); 0 is the tutorial's
+    law exactly.
+    """
 
     mass: Array
     gravity: Array
     allocation: Allocation
+    feedforward_floor: Array
 
     @classmethod
     def from_vehicle(cls, vehicle: Vehicle, gravity: float = GRAVITY, mass: float | None = None,
-                     saturation: str = "exact", sharpness: float = 100.0, fault_tolerant: bool = False):
+                     saturation: str = "exact", sharpness: float = 100.0, fault_tolerant: bool = False,
+                     feedforward_floor: float = 0.0):
         """The controller's model of ``vehicle``; ``saturation`` / ``sharpness`` choose the
         allocation's saturation rule (:class:`quadjax.Allocation`: ``"exact"`` or ``"smooth"``),
-        ``fault_tolerant`` adds its rotor-out table (:func:`quadjax.vehicle.fault_table`)."""
+        ``fault_tolerant`` adds its rotor-out table (:func:`quadjax.vehicle.fault_table`),
+        ``feedforward_floor`` is the fraction of hover thrust below which the jerk feed-forward
+        fades (:func:`check_feedforward_floor`)."""
         dtype = dtype_of(vehicle.mass)
         m = to_jax(vehicle.mass if mass is None else mass, dtype)
         return cls(
             mass=m, gravity=to_jax(gravity, dtype),
             allocation=Allocation.from_vehicle(vehicle, saturation, sharpness, fault_tolerant=fault_tolerant),
+            feedforward_floor=to_jax(check_feedforward_floor(feedforward_floor), dtype),
         )
+
+
+def check_feedforward_floor(value: Any) -> Any:
+    """``value`` if it is a valid ``feedforward_floor`` (a finite number >= 0, a fraction of the
+    hover thrust; traced values are the caller's), else a ValueError that names it."""
+    if isinstance(value, jax.core.Tracer):
+        return value
+    ok = isinstance(value, (int, float, np.floating, np.integer, np.ndarray, jax.Array)) and not isinstance(value, bool)
+    if not ok or not np.all(np.isfinite(value) & (np.asarray(value) >= 0)):
+        raise ValueError(f"feedforward_floor must be a finite number >= 0 (a fraction of the hover thrust m g, "
+                         f"e.g. 0.5; 0: the tutorial's law); got {value!r}")
+    return value
 
 
 @pytree_dataclass
@@ -211,6 +233,12 @@ def geometric_control(
     normalise to zero (:func:`_normalize`), the ``m / u1`` factor of ``w_des`` is taken as 0 when
     ``|u1| < 1e-6`` N (both branches of the ``where`` stay finite), and the attitude quaternion is
     normalised by ``quadjax.rotations`` (a unit quaternion is never near zero).
+
+    The feed-forward ``(m / u1) (j - (z_b . j) z_b)`` grows without bound as the thrust ``u1``
+    nears 0 (a light vehicle told to fall faster than g asks for thousands of rad/s there). With
+    ``model.feedforward_floor = f > 0`` it is scaled by ``min(1, (u1 / (f m g))**2)``: unchanged
+    (bit for bit) where ``|u1| >= f m g``, fading smoothly to 0 at ``u1 = 0`` below, at most
+    ``1 / (f g)`` per unit of jerk. ``f = 0`` (the default) is the tutorial's law.
     """
     out = control(state, ref, integral, gains, model, dt)
     j = linalg.join
@@ -269,6 +297,10 @@ def control(state: State, ref: Reference, integral, gains: Gains, model: Control
     e_R = (0.5 * (M(2, 1) - M(1, 2)), 0.5 * (M(0, 2) - M(2, 0)), 0.5 * (M(1, 0) - M(0, 1)))
     ok = jnp.abs(u1) > 1e-6
     m_over_u1 = jnp.where(ok, m / jnp.where(ok, u1, 1.0), 0.0)
+    floor = model.feedforward_floor
+    faded = floor > 0
+    fade = jnp.minimum(1.0, (u1 / jnp.where(faded, floor * m * g, 1.0)) ** 2)
+    m_over_u1 = m_over_u1 * jnp.where(faded, fade, 1.0)  # x 1.0 exactly at or above the floor
     jz = L.vdot(zb, ref_j)
     hw = tuple(m_over_u1 * (ref_j[i] - jz * zb[i]) for i in range(3))
     w_des = (-L.vdot(hw, yb), L.vdot(hw, xb), yaw_rate * zb[2])
@@ -305,6 +337,7 @@ def NonlinearController(
     saturation: str = "exact",
     saturation_sharpness: float = 100.0,
     fault_tolerant: bool = False,
+    feedforward_floor: float = 0.0,
 ) -> Backend:
     """Pegasus' tutorial controller as a pure backend.
 
@@ -331,6 +364,11 @@ def NonlinearController(
         world with faults (``sensors.rotors``, :func:`quadjax.faults.telemetry`: each rotor's
         efficiency, reported after the schedule's detection delay). Without telemetry, or with no
         rotor reported down, it allocates exactly as the nominal controller (``docs/faults.md``).
+    feedforward_floor:
+        Fade the jerk feed-forward of the desired body rates where the thrust ``u1`` is below this
+        fraction of the model's hover thrust ``m g`` (:func:`control`); 0 (the default) is the
+        tutorial's law. ``docs/tuning.md``'s recipe tunes and flies with 0.5: it keeps light worlds
+        told to fall faster than g from asking for thousands of rad/s.
     """
     if trajectory_file is not None:
         if trajectory is not None:
@@ -349,13 +387,15 @@ def NonlinearController(
             raise ValueError(f"gain {name} must be finite and >= 0 on every axis; got {np.asarray(value).tolist()}")
     Allocation(pinv=None, max_rotor_speed=None, saturation=saturation,
                sharpness=saturation_sharpness)  # validates both (clear error now, not at init)
+    check_feedforward_floor(feedforward_floor)
     builtin = trajectory is None
     t0 = trajectories.GAUSSIAN_START_TIME if builtin else 0.0
 
     def init(vehicle: Vehicle) -> NonlinearControllerState:
         dtype = dtype_of(vehicle.mass)
         ctrl_model = ControllerModel.from_vehicle(model if model is not None else vehicle, gravity, mass,
-                                                  saturation, saturation_sharpness, fault_tolerant)
+                                                  saturation, saturation_sharpness, fault_tolerant,
+                                                  feedforward_floor)
         z3 = jnp.zeros(3, dtype)
         traj = None if builtin else jax.tree_util.tree_map(
             lambda x: x.astype(dtype) if jnp.issubdtype(x.dtype, jnp.floating) else x, trajectory

@@ -5,7 +5,8 @@ Two spellings, both read here so that they are checked before any JAX work:
 * gain text, ``quadjax fly --gains``: ``"Kp=10,Ki=0.5,Kr=2/2/3"`` (a scalar sets all three axes,
   ``x/y/z`` sets them one by one): :func:`parse_gains`;
 * gains JSON, as :func:`quadjax.tune.save_gains` writes it (``{"gains": {"Kp": [x, y, z], ...}}``)
-  or a plain ``{"Kp": ..., ...}`` object: :func:`read_gains_file`.
+  or a plain ``{"Kp": ..., ...}`` object: :func:`read_gains_file`; the controller options the
+  gains were tuned with (``"controller": {...}``): :func:`read_controller_options`.
 
 Every value must be a finite number ``>= 0`` (``> 0`` with ``positive=True``, as tuning in log
 space needs); the errors name the gain, the value and, for files, the file.
@@ -20,7 +21,7 @@ from typing import Any
 
 from quadjax.constants import DEFAULT_GAINS
 
-__all__ = ["GAIN_NAMES", "check_gain", "parse_gains", "read_gains_file"]
+__all__ = ["CONTROLLER_OPTIONS", "GAIN_NAMES", "check_gain", "parse_gains", "read_controller_options", "read_gains_file"]
 
 #: The gains, in order: position, velocity, integral, attitude, angular rate.
 GAIN_NAMES = tuple(DEFAULT_GAINS)
@@ -77,16 +78,7 @@ def parse_gains(text: str | None, *, positive: bool = False) -> dict:
     return gains
 
 
-def read_gains_file(path: str | os.PathLike, *, positive: bool = False) -> dict:
-    """The gains of a JSON file (``{"gains": {...}}`` or a plain object of gains), checked.
-
-    Raises
-    ------
-    FileNotFoundError
-        No such file.
-    ValueError
-        Not JSON, not an object, no gains, or a gain :func:`check_gain` refuses (named with the file).
-    """
+def _read_document(path: str | os.PathLike) -> tuple[str, dict]:
     path = os.fspath(path)
     if os.path.isdir(path):
         raise ValueError(f"gains file {path!r} is a directory; expected a JSON file")
@@ -99,6 +91,20 @@ def read_gains_file(path: str | os.PathLike, *, positive: bool = False) -> dict:
         raise ValueError(f"{path}: not a JSON file ({e})") from None
     if not isinstance(doc, dict):
         raise ValueError(f"{path}: expected a JSON object with the gains; got {type(doc).__name__}")
+    return path, doc
+
+
+def read_gains_file(path: str | os.PathLike, *, positive: bool = False) -> dict:
+    """The gains of a JSON file (``{"gains": {...}}`` or a plain object of gains), checked.
+
+    Raises
+    ------
+    FileNotFoundError
+        No such file.
+    ValueError
+        Not JSON, not an object, no gains, or a gain :func:`check_gain` refuses (named with the file).
+    """
+    path, doc = _read_document(path)
     gains = doc.get("gains", doc)
     if not isinstance(gains, dict):
         raise ValueError(f"{path}: 'gains' must be an object like {{\"Kp\": [10, 10, 10], ...}}")
@@ -106,3 +112,32 @@ def read_gains_file(path: str | os.PathLike, *, positive: bool = False) -> dict:
     if not gains:
         raise ValueError(f"{path}: no gains found (expected keys {', '.join(GAIN_NAMES)})")
     return {k: check_gain(k, v, positive=positive, where=path) for k, v in gains.items()}
+
+
+#: The controller options a gains file may carry (``"controller": {...}``, as
+#: :meth:`quadjax.tune.TuneResult.save` writes the ones the gains were tuned with).
+CONTROLLER_OPTIONS = ("feedforward_floor",)
+
+
+def read_controller_options(path: str | os.PathLike) -> dict:
+    """The controller options of a gains file (``{"controller": {"feedforward_floor": 0.5}}``),
+    checked; ``{}`` when it has none.
+
+    Raises
+    ------
+    ValueError
+        ``controller`` is not an object, names an unknown option, or a value is not a finite
+        number >= 0 (named with the file).
+    """
+    path, doc = _read_document(path)
+    options = doc.get("controller", {})
+    if not isinstance(options, dict):
+        raise ValueError(f"{path}: 'controller' must be an object like {{\"feedforward_floor\": 0.5}}")
+    unknown = sorted(set(options) - set(CONTROLLER_OPTIONS))
+    if unknown:
+        raise ValueError(f"{path}: unknown controller option(s) {unknown}; known: {', '.join(CONTROLLER_OPTIONS)}")
+    for name, value in options.items():
+        if not (isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value)
+                and value >= 0):
+            raise ValueError(f"{path}: controller option {name} = {value!r}; expected a finite number >= 0")
+    return {k: float(v) for k, v in options.items()}

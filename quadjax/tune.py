@@ -80,7 +80,7 @@ from quadjax import batch, remat, sim, trajectories as traj_mod
 from quadjax import metrics as metrics_mod
 from quadjax._pytree import dtype_of, pytree_dataclass, static_field
 from quadjax.batch import Worlds
-from quadjax.controllers import DEFAULT_GAINS, Gains, NonlinearController
+from quadjax.controllers import DEFAULT_GAINS, Gains, NonlinearController, check_feedforward_floor
 from quadjax.montecarlo import Normal, Sweep, Uniform, sample as mc_sample
 from quadjax.engines import WORLD_AXIS, get_engine
 from quadjax.scene import Scene
@@ -503,11 +503,12 @@ class _ByValue:
         return isinstance(other, _ByValue) and self._key == other._key
 
 
-def _controller(vehicle: Vehicle, sampling: str, sensors: Any = None) -> tuple:
+def _controller(vehicle: Vehicle, sampling: str, sensors: Any = None, feedforward_floor: float = 0.0) -> tuple:
     # a nominal controller; its placeholder trajectory is replaced by each world's own; with
     # sensors, it flies on the EKF's estimate
     placeholder = traj_mod.from_array(np.array([[0.0] * 15, [1.0] + [0.0] * 14]), source="placeholder")
-    controller = NonlinearController(trajectory=placeholder, model=vehicle, sampling=sampling)
+    controller = NonlinearController(trajectory=placeholder, model=vehicle, sampling=sampling,
+                                     feedforward_floor=feedforward_floor)
     if sensors is None:
         return (controller,)
     from quadjax.backends import chain
@@ -518,9 +519,9 @@ def _controller(vehicle: Vehicle, sampling: str, sensors: Any = None) -> tuple:
 
 @functools.lru_cache(maxsize=16)
 def _compiled(kind: str, engine: Any, vehicle: _ByValue, weights: LossWeights, checkpoint: bool | str,
-              sampling: str, sensors: _ByValue | None = None):
+              sampling: str, sensors: _ByValue | None = None, feedforward_floor: float = 0.0):
     """Jitted ``f(log_gains or gains, problem, model)``, cached so repeated calls compile once."""
-    backends = _controller(vehicle.value, sampling, None if sensors is None else sensors.value)
+    backends = _controller(vehicle.value, sampling, None if sensors is None else sensors.value, feedforward_floor)
     if kind == "value_and_grad":
         return jax.jit(lambda lg, problem, model: _value_and_grad_impl(
             engine, model, backends, weights, checkpoint)(lg, problem))
@@ -580,6 +581,8 @@ class TuneResult:
     stopped_early: whether early stopping ended the run before ``iterations``.
     wall_time_s: total time, compile included.
     validation_history: (k,) the validation loss at every iterate, or None without validation.
+    feedforward_floor: the controller's ``feedforward_floor`` the gains were tuned with (fly them
+        with it: ``NonlinearController(..., feedforward_floor=result.feedforward_floor)``).
     """
 
     gains: Gains
@@ -590,6 +593,7 @@ class TuneResult:
     stopped_early: bool
     wall_time_s: float
     validation_history: np.ndarray | None = None
+    feedforward_floor: float = 0.0
 
     @property
     def initial_loss(self) -> float:
@@ -600,10 +604,13 @@ class TuneResult:
         return float(self.loss_history[self.best_iteration])
 
     def save(self, path: str | os.PathLike, *, overwrite: bool = False, **metadata: Any) -> str:
-        """:func:`save_gains` of the tuned gains, with the loss history and initial gains (an
-        existing file is refused unless ``overwrite=True``)."""
+        """:func:`save_gains` of the tuned gains, with the loss history, the initial gains and the
+        controller options they were tuned with (``"controller": {"feedforward_floor": ...}``,
+        which ``quadjax fly --gains-file`` applies); an existing file is refused unless
+        ``overwrite=True``."""
         if self.validation_history is not None:
             metadata = {"validation_history": [float(x) for x in self.validation_history], **metadata}
+        metadata = {"controller": {"feedforward_floor": float(self.feedforward_floor)}, **metadata}
         return save_gains(path, self.gains, overwrite=overwrite, initial_gains=gains_dict(self.initial_gains),
                           loss_history=[float(x) for x in self.loss_history], best_iteration=self.best_iteration,
                           stopped_early=self.stopped_early, **metadata)
@@ -701,6 +708,7 @@ def tune(
     progress: bool = True,
     sensors: Any = None,
     stratified: bool = True,
+    feedforward_floor: float = 0.0,
 ) -> TuneResult:
     """Tune the geometric controller's gains by gradient descent on :func:`make_loss`.
 
@@ -760,8 +768,14 @@ def tune(
         (:func:`make_problem`; default True) rather than independently (False, what ``tune`` did
         before the option existed): with a few samples, independent draws can miss an end of a
         range (e.g. every light vehicle) that the tuned gains then fail on.
+    feedforward_floor: the controller's ``feedforward_floor`` (:func:`quadjax.NonlinearController`:
+        the jerk feed-forward fades where the thrust is below this fraction of hover thrust; 0,
+        the default, is the tutorial's law). The gains are tuned for that law and should be flown
+        with it: :meth:`TuneResult.save` records it and ``quadjax fly --gains-file`` applies it.
+        ``docs/tuning.md``'s recipe uses 0.5.
     """
     t_start = time.perf_counter()
+    check_feedforward_floor(feedforward_floor)
     if int(iterations) < 0:
         raise ValueError(f"iterations must be >= 0; got {iterations}")
     if int(patience) < 1:
@@ -796,9 +810,11 @@ def tune(
                                   vehicle=vehicle, dt=dt, settle=settle, sensors=sensors, stratified=stratified)
     engine, model = _setup(engine, scene, vehicle, dt)
     suite = None if sensors is None else _ByValue(sensors)
+    floor = float(feedforward_floor)
     compiled = _compiled("value_and_grad", engine, _ByValue(vehicle), weights, _checkpoint(engine, checkpoint),
-                         sampling, suite)
-    forward = _compiled("metrics", engine, _ByValue(vehicle), _forward_weights(weights), False, sampling, suite)
+                         sampling, suite, floor)
+    forward = _compiled("metrics", engine, _ByValue(vehicle), _forward_weights(weights), False, sampling, suite,
+                        floor)
 
     percentile = _percentile(validation_statistic)
 
@@ -892,6 +908,7 @@ def tune(
         info=tuple(info), best_iteration=best_i, stopped_early=stopped_early,
         wall_time_s=time.perf_counter() - t_start,
         validation_history=np.asarray(val_history) if validation is not None else None,
+        feedforward_floor=floor,
     )
 
 
@@ -945,10 +962,14 @@ def evaluate(
     settle: float = 1.0,
     sampling: str = "row",
     weights: LossWeights = LossWeights(),
+    feedforward_floor: float = 0.0,
 ) -> Evaluation:
     """Fly ``gains`` on every (trajectory, sample) world with the tuning's own machinery
     (:func:`world_metrics`, forward only). Give ``trajectories`` (and ``key``, ``samples``,
-    ``sweep``) or a ready ``problem``; use another ``key`` than the tuning's for held-out samples."""
+    ``sweep``) or a ready ``problem``; use another ``key`` than the tuning's for held-out samples.
+    ``feedforward_floor``: the controller's (:func:`tune`); evaluate tuned gains with the value
+    they were tuned with."""
+    check_feedforward_floor(feedforward_floor)
     dtype = dtype_of(vehicle.mass)
     gains = as_gains(gains, dtype)
     if problem is None:
@@ -957,7 +978,8 @@ def evaluate(
         key = jax.random.PRNGKey(0) if key is None else key
         problem = make_problem(trajectories, key, samples, sweep=sweep, vehicle=vehicle, dt=dt, settle=settle)
     engine, model = _setup(engine, scene, vehicle, dt)
-    run = _compiled("metrics", engine, _ByValue(vehicle), _forward_weights(weights, margin=True), False, sampling)
+    run = _compiled("metrics", engine, _ByValue(vehicle), _forward_weights(weights, margin=True), False, sampling,
+                    None, float(feedforward_floor))
     m = jax.device_get(run(gains, problem, model))
     loss = np.asarray(_combine(m, weights))
     bad = np.asarray(m["diverged"]) | ~np.isfinite(loss)

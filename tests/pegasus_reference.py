@@ -40,8 +40,10 @@ def _vee(S):
     return np.array([-S[1, 2], S[0, 2], -S[0, 1]])
 
 
-def control(p, q_xyzw, v, w, ref, integral, dt, Kp, Kd, Ki, Kr, Kw, m=1.5, g=9.81):
+def control(p, q_xyzw, v, w, ref, integral, dt, Kp, Kd, Ki, Kr, Kw, m=1.5, g=9.81, feedforward_floor=0.0):
     """One update of the tutorial's controller; ``ref`` is (p, v, a, j, yaw, yaw_rate).
+    ``feedforward_floor`` (quadjax's option, not the tutorial's): the jerk feed-forward scaled by
+    ``min(1, (u1 / (floor m g))**2)``.
 
     Returns (rotor speeds, u1, tau, new integral, e_R, e_w).
     """
@@ -62,6 +64,8 @@ def control(p, q_xyzw, v, w, ref, integral, dt, Kp, Kd, Ki, Kr, Kw, m=1.5, g=9.8
     R_des = np.column_stack([X_b_des, Y_b_des, Z_b_des])
     e_R = 0.5 * _vee(R_des.T @ Rm - Rm.T @ R_des)
     hw = (m / u_1) * (j_ref - np.dot(Z_b_des, j_ref) * Z_b_des)
+    if feedforward_floor > 0:
+        hw = hw * min(1.0, (u_1 / (feedforward_floor * m * g)) ** 2)
     w_des = np.array([-np.dot(hw, Y_b_des), np.dot(hw, X_b_des), yaw_rate_ref * Z_b_des[2]])
     e_w = w - w_des
     tau = -np.diag(Kr) @ e_R - np.diag(Kw) @ e_w

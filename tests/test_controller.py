@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -168,3 +170,57 @@ def test_unknown_gain_and_sampling_rejected():
         qj.NonlinearController(sampling="cubic")
     with pytest.raises(ValueError, match="gain Kp must be a scalar or 3 values"):
         qj.NonlinearController(Kp=[1.0, 2.0])
+
+
+def test_feedforward_floor_matches_numpy_port_float64():
+    """With ``feedforward_floor`` the jerk feed-forward fades as ``(u1 / (f m g))**2`` below the
+    floor and is the tutorial's above it (float64 port, both regimes hit)."""
+    rng = np.random.default_rng(2)
+    gains = GAIN_SETS[1]
+    floor = 0.5
+    with jax.enable_x64(True):
+        model = qj.ControllerModel.from_vehicle(qj.astype(qj.IRIS, jnp.float64), feedforward_floor=floor)
+        assert model.feedforward_floor.dtype == jnp.float64
+        g = qj.Gains.create(dtype=jnp.float64, **gains)
+        run = jax.jit(lambda s, r, i, dt: qj.geometric_control(s, r, i, g, model, dt))
+        below = above = 0
+        for _ in range(200):
+            p, q, v, w, ref, integral, dt = _random_case(rng)
+            ref = (ref[0], ref[1], ref[2] * 2.0, ref[3], ref[4], ref[5])  # more thrusts near 0
+            _, u1, tau, _, _, e_w = ref_impl.control(p, q, v, w, ref, integral, dt, **gains, feedforward_floor=floor)
+            out = run(qj.State.create(p, q, v, w, dtype=jnp.float64),
+                      qj.Reference(*(jnp.asarray(x, jnp.float64) for x in ref)), jnp.asarray(integral),
+                      jnp.asarray(dt))
+            np.testing.assert_allclose(out.torque, tau, rtol=1e-9, atol=1e-10)
+            np.testing.assert_allclose(out.statistics.ew, e_w, rtol=1e-9, atol=1e-12)
+            below += abs(u1) < floor * 1.5 * 9.81
+            above += abs(u1) >= floor * 1.5 * 9.81
+        assert below >= 10 and above >= 10, (below, above)
+
+
+def test_feedforward_floor_bounds_the_rate_demand_near_zero_thrust():
+    """Near zero thrust the tutorial's feed-forward asks for huge body rates; the floor keeps the
+    desired rates within ``|j| / (f g)``; above the floor the two laws agree bit for bit."""
+    ref = qj.Reference(p=jnp.zeros(3), v=jnp.zeros(3), a=jnp.array([0.0, 0.0, -9.81 + 1e-3]),
+                       j=jnp.array([5.0, 0.0, 0.0]), yaw=jnp.float32(0.0), yaw_rate=jnp.float32(0.0))
+    g = qj.Gains.create(Kp=0.0, Kd=0.0, Ki=0.0)
+    state = qj.State.create()
+
+    def w_des(floor, r):
+        model = qj.ControllerModel.from_vehicle(qj.IRIS, feedforward_floor=floor)
+        out = qj.geometric_control(state, r, jnp.zeros(3), g, model, 0.004)
+        return np.asarray(state.angular_velocity - out.statistics.ew)
+
+    m, grav, f = 1.5, 9.81, 0.5
+    u1 = m * 1e-3  # 1.5 mN along the body z axis, level
+    assert np.max(np.abs(w_des(0.0, ref))) == pytest.approx(m / u1 * 5.0, rel=1e-3)  # 5,000 rad/s
+    # faded: m / u1 * (u1 / (f m g))^2 * |j| = u1 |j| / (f^2 m g^2), 2e-4 rad/s
+    assert np.max(np.abs(w_des(f, ref))) == pytest.approx(u1 * 5.0 / (f**2 * m * grav**2), rel=1e-3)
+    climb = dataclasses.replace(ref, a=jnp.array([0.0, 0.0, 1.0]))  # u1 = m (g + 1) > f m g
+    np.testing.assert_array_equal(w_des(0.0, climb), w_des(f, climb))  # above the floor: bit for bit
+
+
+@pytest.mark.parametrize("bad", [-0.1, float("nan"), float("inf"), "0.5", True])
+def test_feedforward_floor_refused(bad):
+    with pytest.raises(ValueError, match="feedforward_floor must be a finite number >= 0"):
+        qj.NonlinearController(feedforward_floor=bad)
