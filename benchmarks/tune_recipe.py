@@ -3,8 +3,11 @@
 
 Baselines: the controller's default gains (``quadjax.constants.DEFAULT_GAINS``: Kp 10, Kd 8.5,
 Ki 1.5, Kr 3.5, Kw 0.5) and the tutorial's gains (``quadjax.tune.TUTORIAL_GAINS``: Ki 0.5,
-Kr 2.0). Held out: the ellipse and the mirrored relay (never trained on), samples from
-``--eval-seed`` (a different PRNG key from the training and validation samples).
+Kr 2.0), each flown with the tutorial's law (``default``, ``tutorial``: the controller as it comes)
+and, when ``--feedforward-floor`` is not 0, also with the tuned gains' law (``default_floor``,
+``tutorial_floor``); the targets hold against every baseline. Held out: the ellipse and the
+mirrored relay (never trained on), samples from ``--eval-seed`` (a different PRNG key from the
+training and validation samples).
 
     python benchmarks/tune_recipe.py --out benchmarks/results/tune_recipe_cpu.json      # the recipe
     python benchmarks/tune_recipe.py --saturation 0                                      # without the margin term
@@ -14,7 +17,8 @@ Kr 2.0). Held out: the ellipse and the mirrored relay (never trained on), sample
 
 Defaults: the documented recipe (docs/tuning.md): 16 samples, 60 iterations,
 ``LossWeights(tail=1.0, saturation=10.0)``, 64 validation samples reduced by their worst
-(``max``). ``--saturation W`` (``--saturation-threshold``, ``--saturation-sharpness``) sets the
+(``max``), the controller's ``feedforward_floor=0.5`` (``--feedforward-floor``; 0: the tutorial's
+law, the recipe before the option). ``--saturation W`` (``--saturation-threshold``, ``--saturation-sharpness``) sets the
 saturation-margin term (``LossWeights.saturation``; 0: off, the recipe before it). Besides the
 held-out check (``--eval-samples`` 32 of the ellipse and the mirrored relay), the targets are
 checked on ``--wide-samples`` (256) fresh samples (``--wide-seed`` 7) of ``--wide-trajectories``
@@ -61,6 +65,8 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--wide-trajectories", nargs="+", default=list(WIDE), help="trajectories of the wide check")
     p.add_argument("--wide-iterates", type=int, nargs="*", default=[],
                    help="also fly these iterates' gains (indices into the loss history) on the wide check")
+    p.add_argument("--feedforward-floor", type=float, default=0.5,
+                   help="the controller's feedforward_floor, for tuning and the tuned gains (0: the tutorial's law)")
     p.add_argument("--out", default=None, help="write the figures as JSON here")
     return p
 
@@ -81,13 +87,13 @@ def _compare(problem, names, cands, label: str) -> tuple[dict, bool]:
 
     from quadjax import tune as qt
 
-    ev = {k: qt.evaluate(g, problem=problem) for k, g in cands.items()}
+    ev = {k: qt.evaluate(g, problem=problem, feedforward_floor=floor) for k, (g, floor) in cands.items()}
     rows, ok = {}, True
     for i, name in enumerate(names):
         r = {k: _stats(ev[k].position[i], ev[k].diverged[i], ev[k].max_demand[i]) for k in cands}
         r["tuned"]["max_demand_p50_p95_max"] = [float(v) for v in
                                                 np.percentile(ev["tuned"].max_demand[i], [50, 95, 100])]
-        for b in ("default", "tutorial"):
+        for b in (k for k in cands if k != "tuned"):
             r[f"mean_change_vs_{b}"] = r["tuned"]["mean"] / r[b]["mean"] - 1
             good = (r[f"mean_change_vs_{b}"] <= -0.40 and r["tuned"]["p95"] <= r[b]["p95"]
                     and r["tuned"]["max"] <= r[b]["max"] and r["tuned"]["diverged"] == 0)
@@ -99,7 +105,7 @@ def _compare(problem, names, cands, label: str) -> tuple[dict, bool]:
             f"{r[k]['saturated']} saturated)" for k in cands)
             + f"; mean vs default {100 * r['mean_change_vs_default']:.1f} %, vs tutorial "
               f"{100 * r['mean_change_vs_tutorial']:.1f} %; "
-              f"targets {r['targets_vs_default'] and r['targets_vs_tutorial']}",
+              f"targets {all(r[f'targets_vs_{b}'] for b in cands if b != 'tuned')}",
             flush=True)
     return rows, ok
 
@@ -131,7 +137,8 @@ def run(args: argparse.Namespace) -> dict:
     t0 = time.perf_counter()
     result = qt.tune(list(args.trajectories), key=jax.random.PRNGKey(args.seed), samples=args.samples,
                      iterations=args.iterations, validation=args.validation,
-                     validation_statistic=args.validation_statistic, progress=False, **extra)
+                     validation_statistic=args.validation_statistic, progress=False,
+                     feedforward_floor=args.feedforward_floor, **extra)
     tune_s = time.perf_counter() - t0
     vh = result.validation_history
     print(f"weights: {weights}")
@@ -141,8 +148,12 @@ def run(args: argparse.Namespace) -> dict:
     print("training:  ", " ".join(f"{v:.4f}" for v in result.loss_history))
     print("grad_norm: ", " ".join(f"{e['grad_norm']:.3g}" for e in result.info))
     print("gains:", qt.gains_string(result.gains, 4), flush=True)
-    cands = {"default": qt.as_gains(DEFAULT_GAINS), "tutorial": qt.as_gains(qt.TUTORIAL_GAINS),
-             "tuned": result.gains}
+    floor = args.feedforward_floor
+    cands = {"default": (qt.as_gains(DEFAULT_GAINS), 0.0), "tutorial": (qt.as_gains(qt.TUTORIAL_GAINS), 0.0)}
+    if floor:
+        cands.update(default_floor=(qt.as_gains(DEFAULT_GAINS), floor),
+                     tutorial_floor=(qt.as_gains(qt.TUTORIAL_GAINS), floor))
+    cands["tuned"] = (result.gains, floor)
     problem = qt.make_problem(list(HELD_OUT), jax.random.PRNGKey(args.eval_seed), args.eval_samples)
     rows, ok = _compare(problem, HELD_OUT, cands, f"held out ({args.eval_samples}, key {args.eval_seed})")
     doc = dict(args=vars(args), weights=dataclasses.asdict(weights), tune_s=tune_s,
@@ -159,7 +170,7 @@ def run(args: argparse.Namespace) -> dict:
         for i in args.wide_iterates:  # what other iterates of the same run would have given
             if i >= len(result.info):
                 continue
-            ev = qt.evaluate(qt.Gains.create(**result.info[i]["gains"]), problem=wide)
+            ev = qt.evaluate(qt.Gains.create(**result.info[i]["gains"]), problem=wide, feedforward_floor=floor)
             doc["wide_iterates"][str(i)] = per = {
                 name: _stats(ev.position[j], ev.diverged[j], ev.max_demand[j])
                 for j, name in enumerate(args.wide_trajectories)}

@@ -13,7 +13,8 @@ table of every run in the file is printed::
     python benchmarks/tune_saturation.py --list                                              # the runs
 
 Targets (issue 13, item 8): on every check, >= 40 % lower mean RMS position error than both the
-default and the tutorial gains, 95th percentile and worst sample no worse than either's.
+default and the tutorial gains, 95th percentile and worst sample no worse than either's; with a
+``feedforward_floor`` the baselines are flown both with the tutorial's law and with the floor.
 """
 
 from __future__ import annotations
@@ -62,6 +63,15 @@ RUNS = {
     "sat10_t08_k4": ["--saturation-threshold", "0.8", "--seed", "4"],
     "sat10_v256_k4": ["--validation", "256", "--seed", "4"],
 }
+# every run above was measured before the controller's feedforward_floor existed: the tutorial's law
+RUNS = {name: extra + ["--feedforward-floor", "0"] for name, extra in RUNS.items()}
+# the recipe since: the jerk feed-forward fades below half the hover thrust (0.5), and that floor
+# without the margin term, and other floors
+for _k, _seed in enumerate([[], K1, ["--seed", "2"], ["--seed", "3"], ["--seed", "4"]]):
+    RUNS[f"ff05_k{_k}"] = list(_seed)
+    RUNS[f"ff05_nomargin_k{_k}"] = ["--saturation", "0", *_seed]
+    for _floor in ("0.1", "0.25", "1"):
+        RUNS[f"ff{_floor.replace('.', '')}_k{_k}"] = ["--feedforward-floor", _floor, *_seed]
 
 
 def _cell(s: dict) -> str:
@@ -86,7 +96,7 @@ def table(doc: dict) -> str:
             n = key["eval_samples"] if check == "held out" else key["wide_samples"]
             seed = key["eval_seed"] if check == "held out" else key["wide_seed"]
             for traj, r in rows.items():
-                ok = r["targets_vs_default"] and r["targets_vs_tutorial"]
+                ok = all(v for k, v in r.items() if k.startswith("targets_vs_"))  # floored baselines too
                 lines.append(
                     f"| {label} | {check} {n}, key {seed} | {traj} | {_cell(r['tuned'])} | "
                     f"{_cell(r['default'])} | {_cell(r['tutorial'])} | {100 * r['mean_change_vs_default']:.1f} % | "

@@ -39,6 +39,12 @@ REJECTED = [
     (["fly", "--gains-file", "{x_json}"], "argument --gains-file: {x_json}: gain Kp is 'x'; expected a number"),
     (["fly", "--gains-file", "{not_json}"], "argument --gains-file: {not_json}: not a JSON file"),
     (["fly", "--gains-file", "{tmp}/missing.json"], "argument --gains-file: gains file not found: {tmp}/missing.json"),
+    (["fly", "--gains-file", "{floor_json}"], "argument --gains-file: {floor_json}: controller option "
+                                              "feedforward_floor = -1; expected a finite number >= 0"),
+    (["fly", "--gains-file", "{option_json}"], "argument --gains-file: {option_json}: unknown controller option(s) "
+                                               "['bogus']; known: feedforward_floor"),
+    (["fly", "--feedforward-floor", "-1"], "argument --feedforward-floor: expected a finite number >= 0 (a fraction "
+                                           "of the hover thrust); got '-1'"),
     (["fly", "--start", "0", "0", "-5"], "--start 0 0 -5 is below the ground: the vehicle stands with its origin "
                                          "at z = 0.07 m, so z must be >= 0.07"),
     (["fly", "--start", "0", "nan", "1"], "argument --start: expected three finite numbers X Y Z (ENU, m); got 'nan'"),
@@ -82,6 +88,8 @@ def bad_inputs(tmp_path_factory):
     tmp = tmp_path_factory.mktemp("cli")
     (tmp / "x.json").write_text('{"Kp": "x"}')
     (tmp / "not.json").write_text("Kp = 10\n")
+    (tmp / "floor.json").write_text('{"gains": {"Kp": 10}, "controller": {"feedforward_floor": -1}}')
+    (tmp / "option.json").write_text('{"gains": {"Kp": 10}, "controller": {"bogus": 1}}')
     (tmp / "bad.csv").write_text("0,1,2\n")
     (tmp / "old.npz").write_bytes(b"old")
     (tmp / "old.png").write_bytes(b"old")
@@ -89,6 +97,7 @@ def bad_inputs(tmp_path_factory):
     rows[:, 1:4] = [0.0, 0.0, -1.0]
     np.savetxt(tmp / "underground.csv", rows, delimiter=",")
     names = {"tmp": str(tmp), "x_json": str(tmp / "x.json"), "not_json": str(tmp / "not.json"),
+             "floor_json": str(tmp / "floor.json"), "option_json": str(tmp / "option.json"),
              "underground": str(tmp / "underground.csv")}
     argvs = [[a.format(**names) for a in argv] for argv, _ in REJECTED]
     proc = subprocess.run([sys.executable, "-c", CHILD, json.dumps(argvs)], capture_output=True, text=True,
@@ -269,3 +278,19 @@ def test_builtin_trajectories_are_package_data():
     assert {Path(data.trajectory_path(n)) for n in data.trajectory_names()} <= shipped
     assert "py.typed" in config["quadjax"] and (PROJECT_DIR / "quadjax" / "py.typed").is_file()
     assert not list((PROJECT_DIR / "trajectories").glob("*.csv"))  # one copy of each CSV
+
+
+def test_gains_file_carries_the_controller_options(tmp_path):
+    """A tuned gains file's controller options reach ``fly``; ``--feedforward-floor`` wins."""
+    import argparse
+
+    path = tmp_path / "g.json"
+    path.write_text(json.dumps({"gains": {"Kp": [12, 12, 15]}, "controller": {"feedforward_floor": 0.5}}))
+    assert gain_io.read_controller_options(path) == {"feedforward_floor": 0.5}
+    (tmp_path / "plain.json").write_text('{"Kp": 12}')
+    assert gain_io.read_controller_options(tmp_path / "plain.json") == {}
+    parser = argparse.ArgumentParser()
+    given = argparse.Namespace(gains_file=str(path), feedforward_floor=None)
+    assert cli._controller_options(parser, given) == {"feedforward_floor": 0.5}
+    given.feedforward_floor = 0.25
+    assert cli._controller_options(parser, given) == {"feedforward_floor": 0.25}

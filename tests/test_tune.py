@@ -411,11 +411,24 @@ def test_validation_decides_early_stopping(pieces, problem):
         qt.tune(pieces, validation=2, validation_statistic="p200")
 
 
+def test_feedforward_floor_reaches_the_tuned_controller(problem):
+    """``evaluate`` / ``tune`` fly the law they are given: 0 is the default law bit for bit, a
+    floor above every thrust of the flight (5 m g: the feed-forward always faded) changes it."""
+    gains = qt.as_gains(None)
+    base = qt.evaluate(gains, problem=problem)
+    np.testing.assert_array_equal(qt.evaluate(gains, problem=problem, feedforward_floor=0.0).position, base.position)
+    faded = qt.evaluate(gains, problem=problem, feedforward_floor=5.0)
+    assert np.all(np.isfinite(faded.position)) and np.max(np.abs(faded.position - base.position)) > 1e-4
+    with pytest.raises(ValueError, match="feedforward_floor must be a finite number >= 0"):
+        qt.tune(["ellipse"], feedforward_floor=-0.5)
+
+
 # ------------------------------------------------------------------------------------- JSON
 def test_save_load_roundtrip(tmp_path, tuned):
     path = tuned.save(tmp_path / "gains.json", note="test")
     doc = json.loads((tmp_path / "gains.json").read_text())
     assert doc["format"] == qt.FORMAT and doc["note"] == "test" and len(doc["loss_history"]) == 9
+    assert doc["controller"] == {"feedforward_floor": 0.0}  # the law the gains were tuned for
     g = qj.Gains.create(**doc["gains"])  # what the JSON is for
     back = qt.load_gains(path)
     fly = qj.Gains.create(**cli.parse_gains(doc["fly_gains"]))
@@ -433,7 +446,7 @@ def test_save_load_roundtrip(tmp_path, tuned):
 def test_cli_tune(tmp_path, csvs, capsys):
     out = tmp_path / "gains.json"
     args = ["tune", "--samples", "2", "--iterations", "2", "--settle", "0", "--out", str(out), "--no-progress",
-            "--json", "--gains", "Kp=10"]
+            "--json", "--gains", "Kp=10", "--feedforward-floor", "0.5"]
     for path in csvs:
         args += ["--trajectory", str(path)]
     assert cli.main(args) == 0
@@ -442,6 +455,7 @@ def test_cli_tune(tmp_path, csvs, capsys):
     assert summary["iterations"] == 2 and summary["tuned_loss"] <= summary["initial_loss"]
     assert doc["trajectories"] == [str(p) for p in csvs] and doc["samples"] == 2 and len(doc["info"]) == 3
     assert doc["weights"]["saturation"] == 0.0 and "saturation" not in doc["info"][0]  # off unless asked
+    assert doc["controller"] == {"feedforward_floor": 0.5}  # what `fly --gains-file` applies
     qj.Gains.create(**doc["gains"])
     assert all(v > 0 for vs in doc["gains"].values() for v in vs)
     # `quadjax fly --gains-file` accepts the file
