@@ -11,7 +11,11 @@ Iris model. Loss: mean over worlds of RMS position error + 0.1 RMS attitude erro
 normalised rotor effort, plus (``--tail`` 1.0) each trajectory's worst quarter of samples
 and (``--saturation`` 10) the saturation-margin term (docs/tuning.md); Adam (learning rate 0.05, gradients clipped to norm 0.1, backtracking) on
 log-gains, x = y and roll = pitch shared, early stopping (patience 10, median-smoothed), rigid
-engine: the documented recipe with a third training trajectory.
+engine, and the controller's ``feedforward_floor`` 0.5 (``--feedforward-floor``: the jerk
+feed-forward fades where the thrust is below half the hover thrust): the documented recipe with a
+third training trajectory. Every candidate (seed, default and tuned gains) is flown with that
+same law, so the comparison is of gains alone (``benchmarks/tune_recipe.py`` also compares with
+the baselines flown with the tutorial's law).
 
 Evaluation, same machinery, forward only, on *held-out samples* (key ``--eval-seed``, 1;
 ``--eval-samples`` (32) per trajectory): the held-out ellipse (and the mirrored relay, a reflection of a training trajectory),
@@ -57,6 +61,8 @@ def main() -> int:
                         help="weight of the loss's tail term (mean of each trajectory's worst quarter of samples)")
     parser.add_argument("--saturation", type=float, default=10.0,
                         help="weight of the loss's saturation-margin term (docs/tuning.md; 0: off)")
+    parser.add_argument("--feedforward-floor", type=float, default=0.5,
+                        help="the controller's feedforward_floor (a fraction of hover thrust; 0: the tutorial's law)")
     parser.add_argument("--iterations", type=int, default=80, help="maximum optimiser iterations")
     parser.add_argument("--learning-rate", type=float, default=0.05, help="in log-gain units")
     parser.add_argument("--patience", type=int, default=10, help="early stopping patience, iterations")
@@ -86,7 +92,8 @@ def main() -> int:
     result = qt.tune(train, gains=seed_gains, key=jax.random.PRNGKey(args.seed), samples=args.samples,
                      iterations=args.iterations, learning_rate=args.learning_rate, patience=args.patience,
                      weights=qt.LossWeights(tail=args.tail, saturation=args.saturation),
-                     validation=args.validation_samples or None, validation_statistic=args.validation_statistic)
+                     validation=args.validation_samples or None, validation_statistic=args.validation_statistic,
+                     feedforward_floor=args.feedforward_floor)
     tune_s = time.perf_counter() - t0
     gains_path = result.save(out / "tuned_gains.json", overwrite=args.overwrite, trajectories=[str(p) for p in train], samples=args.samples,
                              engine="rigid", seed_gains=qt.gains_dict(seed_gains))
@@ -105,7 +112,7 @@ def main() -> int:
         parser.error("--eval-seed must differ from --seed: the evaluation uses held-out samples")
     problem = qt.make_problem(held_out + train, jax.random.PRNGKey(args.eval_seed), args.eval_samples)
     default_gains = qt.as_gains(qj.constants.DEFAULT_GAINS)  # the controller's defaults: a second baseline
-    ev = {label: qt.evaluate(g, problem=problem)
+    ev = {label: qt.evaluate(g, problem=problem, feedforward_floor=args.feedforward_floor)
           for label, g in (("seed", seed_gains), ("default", default_gains), ("tuned", result.gains))}
     eval_s = time.perf_counter() - t1
     rows = {}
@@ -137,7 +144,7 @@ def main() -> int:
         t2 = time.perf_counter()
         mjx_problem = qt.make_problem([held_out[0]], jax.random.PRNGKey(args.eval_seed), args.mjx_samples)
         for label, g in (("seed", seed_gains), ("tuned", result.gains)):
-            e = qt.evaluate(g, problem=mjx_problem, engine="mjx")
+            e = qt.evaluate(g, problem=mjx_problem, engine="mjx", feedforward_floor=args.feedforward_floor)
             mjx_rows[label] = {"mean": float(e.per_trajectory("position", "mean")[0]),
                                "p95": float(e.per_trajectory("position", "p95")[0]),
                                "diverged": int(e.diverged.sum())}
@@ -173,7 +180,8 @@ def main() -> int:
         "loss_history": [float(x) for x in result.loss_history], "best_iteration": result.best_iteration,
         "validation_history": None if result.validation_history is None else [
             float(x) for x in result.validation_history], "validation_samples": args.validation_samples,
-        "validation_statistic": args.validation_statistic, "tail": args.tail, "saturation": args.saturation, "learning_rate": args.learning_rate, "iterations": args.iterations, "patience": args.patience,
+        "validation_statistic": args.validation_statistic, "tail": args.tail, "saturation": args.saturation,
+        "feedforward_floor": args.feedforward_floor, "learning_rate": args.learning_rate, "iterations": args.iterations, "patience": args.patience,
         "stopped_early": result.stopped_early, "rigid": rows, "mjx_ellipse": mjx_rows,
         "claims": claims, "wall_time_s": {"tune": tune_s, "evaluate": eval_s, "total": total_s},
         "jax": jax.__version__, "device": str(jax.devices()[0]),
