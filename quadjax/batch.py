@@ -188,12 +188,15 @@ MAX_STEPS = 2**31 - 2
 #: as one Pallas kernel (:mod:`quadjax.kernels`: every step of a block of worlds in one launch).
 KERNEL_MIN_WORLDS = 4096
 
+#: The options of ``rollout(fused="kernel")``: :func:`quadjax.kernels.loop`'s tuning.
+KERNEL_OPTIONS = ("block", "num_warps", "interpret", "backward", "checkpoint_every")
+
 
 def _kernel_rollout(engine: Engine, backends: tuple, num_steps: int, options: dict, mesh: Mesh | None):
     """The batched rollout through :func:`quadjax.kernels.rollout_worlds` (state in registers)."""
     from quadjax import kernels
 
-    tuning = {k: options.pop(k) for k in ("block", "num_warps", "interpret") if k in options}
+    tuning = {k: options.pop(k) for k in KERNEL_OPTIONS if k in options}
     options.pop("checkpoint", None)  # the kernel's backward pass is checkpointed per step anyway
     options.pop("unroll", None)
     if options.get("record_states") or options.get("record_statistics") or options.get("record_every", 1) != 1:
@@ -422,7 +425,8 @@ def rollout(
     wherever the engine steps components (the rigid engine), from :data:`FUSED_MIN_WORLDS` worlds
     per call, and as the Pallas kernel of :mod:`quadjax.kernels` on a GPU from
     :data:`KERNEL_MIN_WORLDS` worlds per device where the kernel applies (nothing recorded). ``fused="kernel"`` asks for the kernel (on a CPU it runs in Pallas' interpreter:
-    slow, for tests), with its options ``block``, ``num_warps`` and ``interpret``. The returned
+    slow, for tests), with its options ``block``, ``num_warps``, ``interpret`` and, for its gradient,
+    ``backward`` and ``checkpoint_every`` (:func:`quadjax.kernels.loop`). The returned
     final state leaves out the backends' tabulated trajectories (inputs, never copied per world
     into results). Returns host (numpy) arrays when ``host``, ``chunk_size`` is given or the batch
     is sharded over several processes, device arrays otherwise.
@@ -481,7 +485,7 @@ def rollout(
     elif fused == "auto" and chunk < FUSED_MIN_WORLDS:
         fused = False  # the generic loop is as fast or faster for small batches
     elif fused != "kernel":
-        for k in ("block", "num_warps", "interpret"):
+        for k in KERNEL_OPTIONS:
             if k in rollout_kwargs:
                 raise ValueError(f"{k}= is an option of fused='kernel' only")
     rollout_kwargs["fused"] = fused

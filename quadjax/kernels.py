@@ -20,9 +20,13 @@ included (their noise is counter-based elementwise arithmetic, :mod:`quadjax.win
 :func:`supports` says why not. Values are those of the
 fused loop to rounding (the same step; tests/test_kernels.py compares them in Pallas' interpreter).
 
-Gradients: a Pallas kernel has no derivative, so :func:`loop` is a ``jax.custom_vjp`` whose
-forward pass is the kernel and whose backward pass differentiates the same body written as a
-``lax.scan`` over the batch (:func:`reference`, checkpointed per step).
+Gradients: a Pallas kernel has no derivative, so :func:`loop` is a ``jax.custom_vjp``. Its
+forward pass is the kernel, which then also stores the carry before every step (or every
+``checkpoint_every``-th) in GPU memory; its backward pass is a second kernel that goes back over
+the steps with ``jax.vjp`` of the same body, traced inside the kernel, the cotangents in
+registers. Where the trajectory table itself is differentiated (or with ``backward="xla"``) the
+backward pass is instead ``jax.vjp`` of the body written as a ``lax.scan`` over the batch
+(:func:`reference`, checkpointed per step), in XLA.
 
 On the CPU the kernel runs only in Pallas' interpreter (``interpret=True``, chosen automatically
 there): correct but slow, for tests.
@@ -116,48 +120,220 @@ class TableTrajectory:
                          yaw=(c[12], c[13]), yaw_rate=c[14])
 
 
-def _kernel(kf_ref, ki_ref, cf_ref, ci_ref, tab_ref, of_ref, oi_ref, *, body, kspec, cspec, num_steps,
-            shared, block):
+def _rows(ref, count, *index):
+    """Rows ``0 .. count-1`` of ``ref`` (at the leading ``index``, if any): a tuple of ``(block,)``."""
+    return tuple(ref[index + (k,)] for k in range(count))
+
+
+def _leaf_rows(spec: _Spec, tree: Any, dtype: Any) -> tuple[tuple, tuple]:
+    """``tree``'s leaves as the float rows (in ``dtype``) and int rows of :func:`_pack`'s layout
+    (a zero row where :func:`_pack` put a placeholder)."""
+    leaves = jax.tree_util.tree_leaves(tree)
+    floats = tuple(x.astype(dtype) for (kind, _), x in zip(spec.slots, leaves) if kind == "f")
+    ints = tuple(x.astype(jnp.int32) for (kind, _), x in zip(spec.slots, leaves) if kind == "i")
+    zero = jnp.zeros(jnp.shape(leaves[0]), dtype)
+    return floats or (zero,), ints or (zero.astype(jnp.int32),)
+
+
+def _write(f_ref, i_ref, rows: tuple[tuple, tuple], *index) -> None:
+    """Store float and int rows (:func:`_leaf_rows`) into ``f_ref`` / ``i_ref`` (at the leading
+    ``index``, if any)."""
+    floats, ints = rows
+    for k, x in enumerate(floats):
+        f_ref[index + (k,)] = x
+    for k, x in enumerate(ints):
+        i_ref[index + (k,)] = x
+
+
+def _block_world(shared: bool, block: int) -> Array:
+    """The trajectory table's row of each world of this program's block."""
     from jax.experimental import pallas as pl
 
-    consts = _unpack(kspec, lambda k: kf_ref[k], lambda k: ki_ref[k])
-    carry = _unpack(cspec, lambda k: cf_ref[k], lambda k: ci_ref[k])
     lanes = jax.lax.broadcasted_iota(jnp.int32, (block,), 0)
-    world = jnp.zeros_like(lanes) if shared else pl.program_id(0) * block + lanes
-    model, length = consts
-    trajectory = TableTrajectory(tab_ref, world, length)
-    carry = jax.lax.fori_loop(0, num_steps, lambda _, c: body(c, model, trajectory), carry)
-    for (kind, k), x in zip(cspec.slots, jax.tree_util.tree_leaves(carry)):
-        if kind == "f":
-            of_ref[k] = x.astype(of_ref.dtype)
+    return jnp.zeros_like(lanes) if shared else pl.program_id(0) * block + lanes
+
+
+def _kernel(kf_ref, ki_ref, cf_ref, ci_ref, tab_ref, of_ref, oi_ref, *stored, body, kspec, cspec, num_steps,
+            shared, block, every=None):
+    """The forward kernel: ``num_steps`` steps of ``body`` for one block of worlds. With ``every``,
+    it also stores the carry before steps ``0, every, 2 * every, ...`` into ``stored`` (a float and
+    an int ref, ``(ceil(num_steps / every), rows, block)``) for the backward kernel."""
+    from jax.experimental import pallas as pl
+
+    model, length = _unpack(kspec, lambda k: kf_ref[k], lambda k: ki_ref[k])
+    carry = _unpack(cspec, lambda k: cf_ref[k], lambda k: ci_ref[k])
+    trajectory = TableTrajectory(tab_ref, _block_world(shared, block), length)
+
+    def step(t, c):
+        if every == 1:
+            _write(*stored, _leaf_rows(cspec, c, of_ref.dtype), t)
+        elif every is not None:
+            pl.when(jax.lax.rem(t, every) == 0)(
+                lambda: _write(*stored, _leaf_rows(cspec, c, of_ref.dtype), jax.lax.div(t, every)))
+        return body(c, model, trajectory)
+
+    carry = jax.lax.fori_loop(0, num_steps, step, carry)
+    _write(of_ref, oi_ref, _leaf_rows(cspec, carry, of_ref.dtype))
+
+
+def _backward_kernel(kf_ref, ki_ref, tab_ref, sf_ref, si_ref, gf_ref, gcf_ref, gkf_ref, *scratch, body, kspec,
+                     cspec, num_steps, shared, block, every, wrt_model):
+    """The backward kernel: one block of worlds' cotangents of the initial carry and the model.
+
+    ``sf_ref`` / ``si_ref`` hold the carry before every ``every``-th step (:func:`_kernel`);
+    ``gf_ref`` the final carry's float cotangent. Going back over the steps, each step's VJP is
+    that of ``body`` itself (``jax.vjp`` traced here) with respect to the float rows of the carry
+    and, if ``wrt_model``, of the model; the int rows (indices, counters, keys) and the trajectory
+    table are closed over as primal constants. With ``every > 1`` each stretch of ``every`` steps
+    is flown again from its stored carry into ``scratch`` (a float and an int ref,
+    ``(every, rows, block)``) before going back over it; steps past ``num_steps`` in the last
+    stretch pass the cotangent through unchanged.
+    """
+    dtype = gcf_ref.dtype
+    nf, ni = sf_ref.shape[1], si_ref.shape[1]
+    count = -(-num_steps // every)  # stored carries
+    kf, ki = _rows(kf_ref, kf_ref.shape[0]), _rows(ki_ref, ki_ref.shape[0])
+    length = _unpack(kspec, kf.__getitem__, ki.__getitem__)[1]
+    trajectory = TableTrajectory(tab_ref, _block_world(shared, block), length)
+
+    def forward(cf, ci, k):
+        """One step from float rows ``cf`` and int rows ``ci`` of the carry, ``k`` of the model."""
+        model = _unpack(kspec, k.__getitem__, ki.__getitem__)[0]
+        return body(_unpack(cspec, cf.__getitem__, ci.__getitem__), model, trajectory)
+
+    def back(t, cf, ci, state):
+        """The cotangents ``(carry's, model's)`` before step ``t`` from those after it, the carry
+        before it given (``cf``, ``ci``); the model's is ``()`` unless ``wrt_model``."""
+        g, gk = state
+        if wrt_model:
+            _, vjp = jax.vjp(lambda c, k: _leaf_rows(cspec, forward(c, ci, k), dtype)[0], cf, kf)
+            g_new, dk = vjp(g)
+            gk_new = tuple(a + b for a, b in zip(gk, dk))
         else:
-            oi_ref[k] = x.astype(jnp.int32)
+            _, vjp = jax.vjp(lambda c: _leaf_rows(cspec, forward(c, ci, kf), dtype)[0], cf)
+            (g_new,), gk_new = vjp(g), gk
+        if num_steps % every:  # the last stretch runs past the flight
+            g_new, gk_new = ([jnp.where(t < num_steps, a, b) for a, b in zip(new, old)]
+                             for new, old in ((g_new, g), (gk_new, gk)))
+        return tuple(g_new), tuple(gk_new)
+
+    def stretch(j, state):
+        """Back over the steps ``s * every .. (s + 1) * every - 1``, ``s`` the ``j``-th from the end."""
+        s = count - 1 - j
+        cf, ci = _rows(sf_ref, nf, s), _rows(si_ref, ni, s)
+        if every == 1:
+            return back(s, cf, ci, state)
+        f_ref, i_ref = scratch
+
+        def again(i, c):  # store the carry before step s * every + i, then fly that step
+            _write(f_ref, i_ref, c, i)
+            return _leaf_rows(cspec, forward(*c, kf), dtype)
+
+        _write(f_ref, i_ref, jax.lax.fori_loop(0, every - 1, again, (cf, ci)), every - 1)
+
+        def inner(i, state):
+            i = every - 1 - i
+            return back(s * every + i, _rows(f_ref, nf, i), _rows(i_ref, ni, i), state)
+
+        return jax.lax.fori_loop(0, every, inner, state)
+
+    gk = tuple(jnp.zeros_like(x) for x in kf) if wrt_model else ()
+    g, gk = jax.lax.fori_loop(0, count, stretch, (_rows(gf_ref, nf), gk))
+    for k, x in enumerate(g):
+        gcf_ref[k] = x
+    for k, x in enumerate(gk if wrt_model else tuple(jnp.zeros_like(r) for r in kf)):
+        gkf_ref[k] = x
 
 
-def _pallas(kf, ki, cf, ci, tab, *, body, kspec, cspec, num_steps, shared, block, num_warps, interpret):
+def _by_world(shape: tuple, block: int):
+    """The BlockSpec of an array whose last axis is the world: every leading index, one block."""
+    from jax.experimental import pallas as pl
+
+    lead = len(shape) - 1
+    return pl.BlockSpec(tuple(shape[:-1]) + (block,), lambda b: (0,) * lead + (b,))
+
+
+def _whole(shape: tuple):
+    from jax.experimental import pallas as pl
+
+    return pl.BlockSpec(tuple(shape), lambda b: (0,) * len(shape))
+
+
+def _call(kernel, inputs: tuple, outputs: tuple, *, shared_inputs: tuple, block, num_warps, interpret, name):
+    """``pallas_call`` over blocks of worlds: every array blocked along its last (world) axis but
+    those at the positions ``shared_inputs`` of ``inputs`` (given whole to every program)."""
     from jax.experimental import pallas as pl
     from jax.experimental.pallas import triton as plt
 
-    size = kf.shape[1]
-    out_f = jax.ShapeDtypeStruct(cf.shape, cf.dtype)
-    out_i = jax.ShapeDtypeStruct(ci.shape, ci.dtype)
-
-    def by_world(rows):
-        return pl.BlockSpec((rows, block), lambda b: (0, b))
-
-    kernel = functools.partial(_kernel, body=body, kspec=kspec, cspec=cspec, num_steps=num_steps,
-                               shared=shared, block=block)
+    size = inputs[0].shape[-1]
+    in_specs = [_whole(x.shape) if k in shared_inputs else _by_world(x.shape, block) for k, x in enumerate(inputs)]
     return pl.pallas_call(
         kernel,
-        out_shape=(out_f, out_i),
+        out_shape=outputs,
         grid=(size // block,),
-        in_specs=[by_world(kf.shape[0]), by_world(ki.shape[0]), by_world(cf.shape[0]),
-                  by_world(ci.shape[0]), pl.BlockSpec(tab.shape, lambda b: (0, 0))],
-        out_specs=(by_world(cf.shape[0]), by_world(ci.shape[0])),
+        in_specs=in_specs,
+        out_specs=tuple(_by_world(x.shape, block) for x in outputs),
         interpret=interpret,
         compiler_params=None if interpret else plt.CompilerParams(num_warps=num_warps, num_stages=1),
-        name="quadjax_closed_loop",
-    )(kf, ki, cf, ci, tab)
+        name=name,
+    )(*inputs)
+
+
+def _pallas(kf, ki, cf, ci, tab, *, body, kspec, cspec, num_steps, shared, block, num_warps, interpret,
+            every=None):
+    """The forward kernel over the batch: ``(f, i)`` final carry rows, and with ``every`` also the
+    stored carries ``(sf, si)``, ``(ceil(num_steps / every), rows, B)`` (:func:`_kernel`)."""
+    outputs = (jax.ShapeDtypeStruct(cf.shape, cf.dtype), jax.ShapeDtypeStruct(ci.shape, ci.dtype))
+    if every is not None:
+        count = -(-num_steps // every)
+        outputs += (jax.ShapeDtypeStruct((count,) + cf.shape, cf.dtype),
+                    jax.ShapeDtypeStruct((count,) + ci.shape, ci.dtype))
+    kernel = functools.partial(_kernel, body=body, kspec=kspec, cspec=cspec, num_steps=num_steps,
+                               shared=shared, block=block, every=every)
+    return _call(kernel, (kf, ki, cf, ci, tab), outputs, shared_inputs=(4,), block=block, num_warps=num_warps,
+                 interpret=interpret, name="quadjax_closed_loop")
+
+
+def _pallas_backward(kf, ki, tab, sf, si, gf, *, body, kspec, cspec, num_steps, shared, block, num_warps,
+                     interpret, every, wrt_model):
+    """The backward kernel over the batch: the cotangents ``(of the initial carry's float rows,
+    of the model's float rows)`` from the final carry's ``gf`` (:func:`_backward_kernel`)."""
+    outputs = (jax.ShapeDtypeStruct(gf.shape, gf.dtype), jax.ShapeDtypeStruct(kf.shape, kf.dtype))
+    if every > 1:  # the scratch of one stretch's carries, flown again
+        outputs += (jax.ShapeDtypeStruct((every,) + sf.shape[1:], sf.dtype),
+                    jax.ShapeDtypeStruct((every,) + si.shape[1:], si.dtype))
+    kernel = functools.partial(_backward_kernel, body=body, kspec=kspec, cspec=cspec, num_steps=num_steps,
+                               shared=shared, block=block, every=every, wrt_model=wrt_model)
+    out = _call(kernel, (kf, ki, tab, sf, si, gf), outputs, shared_inputs=(2,), block=block, num_warps=num_warps,
+                interpret=interpret, name="quadjax_closed_loop_vjp")
+    return out[0], out[1]
+
+
+#: The most device memory (bytes, per device) the backward kernel's stored carries may take when
+#: ``loop(checkpoint_every=None)`` chooses how often to store them (:func:`stored_bytes`).
+BACKWARD_MEMORY = 8 << 30
+
+
+def stored_bytes(num_steps: int, float_rows: int, int_rows: int, worlds: int, itemsize: int, every: int) -> int:
+    """Device memory the backward kernel keeps: the carry (``float_rows`` floats of ``itemsize``
+    bytes and ``int_rows`` int32) of every world before every ``every``-th step, plus one stretch
+    of ``every`` carries flown again when ``every > 1``."""
+    count = -(-num_steps // every) + (every if every > 1 else 0)
+    return count * (float_rows * itemsize + int_rows * 4) * worlds
+
+
+def _interval(num_steps: int, float_rows: int, int_rows: int, worlds: int, itemsize: int) -> int:
+    """The smallest storage interval whose :func:`stored_bytes` fits :data:`BACKWARD_MEMORY`."""
+    sizes = {k: stored_bytes(num_steps, float_rows, int_rows, worlds, itemsize, k) for k in range(1, num_steps + 1)}
+    fits = [k for k, n in sizes.items() if n <= BACKWARD_MEMORY]
+    if not fits:
+        least = min(sizes.values())
+        raise ValueError(
+            f"the backward kernel needs at least {least / 2**30:.1f} GiB per device to store the carry of "
+            f"{worlds} worlds over {num_steps} steps (kernels.BACKWARD_MEMORY is {BACKWARD_MEMORY / 2**30:.1f} "
+            "GiB): fly fewer worlds per call (chunk_size), pass checkpoint_every explicitly, or "
+            "backward='xla'")
+    return fits[0]
 
 
 def reference(kf, ki, cf, ci, tab, *, body, kspec, cspec, num_steps, shared, checkpoint=True, **_):
@@ -196,43 +372,70 @@ def _zeros_like_int(x):
     return np.zeros(x.shape, dtype=jax.dtypes.float0)
 
 
-def _differentiable(body, kspec, cspec, num_steps, shared, block, num_warps, interpret):
+def _differentiable(body, kspec, cspec, num_steps, shared, block, num_warps, interpret, backward, every):
+    """The kernel as a ``jax.custom_vjp`` of the packed inputs ``(kf, ki, cf, ci, tab)``.
+
+    Its backward pass (``backward="kernel"``) is :func:`_backward_kernel`, fed by the forward
+    kernel's stored carries (one every ``every`` steps; ``None``: :func:`_interval`). It gives the
+    cotangents of the model's and the initial carry's float rows; when the trajectory table is
+    perturbed, or with ``backward="xla"``, the backward pass is instead ``jax.vjp`` of
+    :func:`reference` (XLA, checkpointed per step), which also differentiates the table.
+    """
     static = dict(body=body, kspec=kspec, cspec=cspec, num_steps=num_steps, shared=shared)
+    tuning = dict(block=block, num_warps=num_warps, interpret=interpret)
 
     @jax.custom_vjp
     def run(kf, ki, cf, ci, tab):
-        return _pallas(kf, ki, cf, ci, tab, block=block, num_warps=num_warps, interpret=interpret,
-                       **static)
+        return _pallas(kf, ki, cf, ci, tab, **tuning, **static)
 
     def fwd(kf, ki, cf, ci, tab):
         # symbolic zeros: the backward pass differentiates only what the caller perturbs (an
         # unperturbed trajectory table would cost a scatter-add per column per step)
         values = tuple(x.value for x in (kf, ki, cf, ci, tab))
-        wanted = _Static(tuple(bool(x.perturbed) for x in (kf, cf, tab)))
-        return run(*values), (values, wanted)
+        wanted = tuple(bool(x.perturbed) for x in (kf, cf, tab))
+        if backward == "xla" or wanted[2] or not any(wanted):
+            return run(*values), (values, _Static(wanted), None)
+        k = every or _interval(num_steps, values[2].shape[0], values[3].shape[0], values[2].shape[1],
+                               values[2].dtype.itemsize)
+        f, i, sf, si = _pallas(*values, **tuning, **static, every=k)
+        return (f, i), (values, _Static(wanted), (sf, si, _Static(k)))
 
     def bwd(res, cotangent):
-        (kf, ki, cf, ci, tab), wanted = res
+        (kf, ki, cf, ci, tab), wanted, stored = res
         g_f, _ = cotangent
-        inputs = (kf, cf, tab)
-        picked = [k for k, w in enumerate(wanted.value) if w]
-
-        def forward(*xs):
-            full = list(inputs)
-            for k, x in zip(picked, xs):
-                full[k] = x
-            return reference(full[0], ki, full[1], ci, full[2], **static)[0]
-
-        grads = [None, None, None]
-        if picked and not isinstance(g_f, jax.custom_derivatives.SymbolicZero):
-            _, vjp = jax.vjp(forward, *(inputs[k] for k in picked))
-            for k, g in zip(picked, vjp(g_f)):
-                grads[k] = g
-        grads = [jnp.zeros_like(x) if g is None else g for x, g in zip(inputs, grads)]
+        if isinstance(g_f, jax.custom_derivatives.SymbolicZero):
+            grads = [None, None, None]
+        elif stored is None:
+            grads = _reference_vjp(kf, ki, cf, ci, tab, g_f, wanted.value, static)
+        else:
+            sf, si, k = stored
+            g_c, g_k = _pallas_backward(kf, ki, tab, sf, si, g_f, **tuning, **static, every=k.value,
+                                        wrt_model=wanted.value[0])
+            grads = [g_k, g_c, None]
+        grads = [jnp.zeros_like(x) if g is None else g for x, g in zip((kf, cf, tab), grads)]
         return grads[0], _zeros_like_int(ki), grads[1], _zeros_like_int(ci), grads[2]
 
     run.defvjp(fwd, bwd, symbolic_zeros=True)
     return run
+
+
+def _reference_vjp(kf, ki, cf, ci, tab, g_f, wanted, static) -> list:
+    """Cotangents of ``(kf, cf, tab)`` (None where not ``wanted``) by ``jax.vjp`` of :func:`reference`."""
+    inputs = (kf, cf, tab)
+    picked = [k for k, w in enumerate(wanted) if w]
+
+    def forward(*xs):
+        full = list(inputs)
+        for k, x in zip(picked, xs):
+            full[k] = x
+        return reference(full[0], ki, full[1], ci, full[2], **static)[0]
+
+    grads = [None, None, None]
+    if picked:
+        _, vjp = jax.vjp(forward, *(inputs[k] for k in picked))
+        for k, g in zip(picked, vjp(g_f)):
+            grads[k] = g
+    return grads
 
 
 def _pad(x: Array, size: int) -> Array:
@@ -245,7 +448,8 @@ def _pad(x: Array, size: int) -> Array:
 
 def loop(body: Any, model: Any, length: Array, rows: Array, carry: Any, num_steps: int, *,
          block: int = DEFAULT_BLOCK, num_warps: int = DEFAULT_WARPS,
-         interpret: bool | None = None, use_kernel: bool = True) -> Any:
+         interpret: bool | None = None, use_kernel: bool = True, backward: str = "kernel",
+         checkpoint_every: int | None = None) -> Any:
     """Fly ``num_steps`` steps of ``body`` for a batch; the final carry (leaves ``(B,)``).
 
     ``body(carry, model, trajectory) -> carry`` is one step (:meth:`quadjax.sim.Loop.body`);
@@ -254,11 +458,27 @@ def loop(body: Any, model: Any, length: Array, rows: Array, carry: Any, num_step
     world or ``(B, T, 16)`` one per world. ``interpret``: run the kernel in Pallas' interpreter
     (default: on the CPU). ``use_kernel=False`` runs :func:`reference` instead (the same numbers
     through XLA; for comparison).
+
+    Reverse mode (``jax.grad``): ``backward="kernel"`` (default) differentiates with a second
+    Pallas kernel that goes back over the steps with ``body``'s own VJP, from the carries the
+    forward kernel stores every ``checkpoint_every`` steps (the steps between two stored carries
+    are flown again). Its memory is :func:`stored_bytes`, about ``ceil(num_steps /
+    checkpoint_every) * rows * B * itemsize`` (each carry row a float or an int32; about 400 bytes
+    per world and step for the rigid engine's loop); ``checkpoint_every=None`` stores every step
+    where that fits :data:`BACKWARD_MEMORY` per device, else the smallest interval that fits, and
+    raises where none does. It gives the gradients of the model and the initial carry; when the
+    trajectory ``rows`` are differentiated too, the backward pass is ``jax.vjp`` of
+    :func:`reference` instead (XLA, checkpointed per step), as it always is with
+    ``backward="xla"``.
     """
     if num_steps < 1:
         raise ValueError(f"num_steps must be at least 1; got {num_steps}")
     if block < 1 or block & (block - 1):
         raise ValueError(f"block must be a power of two; got {block}")
+    if backward not in ("kernel", "xla"):
+        raise ValueError(f"backward must be 'kernel' or 'xla'; got {backward!r}")
+    if checkpoint_every is not None and not 1 <= int(checkpoint_every) <= num_steps:
+        raise ValueError(f"checkpoint_every must be between 1 and num_steps ({num_steps}); got {checkpoint_every}")
     leaves = jax.tree_util.tree_leaves(carry)
     size = int(jnp.shape(leaves[0])[0])
     dtype = jnp.result_type(*[x for x in leaves if jnp.issubdtype(jnp.result_type(x), jnp.floating)])
@@ -282,7 +502,7 @@ def loop(body: Any, model: Any, length: Array, rows: Array, carry: Any, num_step
         kf_, ki_, cf_, ci_ = (_pad(x, padded) for x in (kf, ki, cf, ci))
         tab_ = tab if shared else jnp.concatenate([tab, jnp.repeat(tab[-1:], padded - size, 0)], 0)
         run = _differentiable(body, kspec, cspec, int(num_steps), shared, int(block), int(num_warps),
-                              bool(interpret))
+                              bool(interpret), backward, None if checkpoint_every is None else int(checkpoint_every))
         f, i = run(kf_, ki_, cf_, ci_, tab_)
         f, i = f[:, :size], i[:, :size]
     return _unpack(cspec, lambda k: f[k], lambda k: i[k])
