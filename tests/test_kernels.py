@@ -162,6 +162,79 @@ def test_kernel_gradient_is_the_slope():
         np.testing.assert_allclose(g[i], float(fd), rtol=2e-2, err_msg=f"parameter {i}")
 
 
+def _windy_gradient_setup(num_steps=20, worlds_n=8):
+    """A loss of per-world gains, vehicle masses and initial positions flown through the kernel
+    (kernels.rollout_worlds, as batch.rollout flies it) with wind, gusts and the Monte Carlo
+    tracking-loss metric; ``loss(params, **tuning)``."""
+    from quadjax import metrics
+
+    engine, model, backends, worlds = _setup(True, worlds=worlds_n)
+    keys = jax.random.split(jax.random.PRNGKey(5), worlds_n)
+    wind = jax.vmap(lambda k, s: qj.wind.Wind.create(mean=(2.0 * s, -1.0, 0.0), gust_std=0.8, key=k))(
+        keys, jnp.linspace(0.0, 1.0, worlds_n))
+    worlds = worlds.replace(wind=wind)
+    hover = tuple(float(x) * 0.5 for x in np.asarray(qj.IRIS.max_rotor_speed))
+    loop = sim.Loop(engine, tuple(backends), (("loss", metrics.tracking_losses(num_steps, hover)),))
+
+    def loss(params, **tuning):
+        kp, mass, dp = params
+        w = worlds.replace(gains=worlds.gains.replace(Kp=worlds.gains.Kp * kp[:, None]),
+                           vehicle=worlds.vehicle.replace(mass=worlds.vehicle.mass * mass),
+                           state=worlds.state.replace(position=worlds.state.position + dp))
+        _, out = kernels.rollout_worlds(loop, engine, model, tuple(backends), w, batch.init_world, num_steps,
+                                        block=8, **tuning)
+        terms = out.metrics["loss"]
+        return jnp.mean(out.outcome.rms_position_error**2 + terms["attitude"] ** 2 + terms["effort"] ** 2)
+
+    params = (jnp.ones(worlds_n), jnp.ones(worlds_n), jnp.zeros((worlds_n, 3)))
+    return loss, params
+
+
+def _assert_same_gradients(got, want):
+    for name, g, r in zip(("gains", "mass", "initial position"), got, want):
+        np.testing.assert_allclose(np.asarray(g), np.asarray(r), rtol=1e-6, atol=1e-6 * np.abs(r).max(),
+                                   err_msg=name)
+        assert np.abs(np.asarray(g)).max() > 0, name  # every gradient is there
+
+
+def test_backward_kernel_is_the_xla_backward_in_the_wind():
+    """The backward kernel (body's own VJP, stepped back over the carries the forward kernel
+    stored) gives the XLA backward's gradients (jax.vjp of the lax.scan twin) with respect to
+    per-world gains, vehicle masses and initial positions, through wind, gusts and metrics."""
+    loss, params = _windy_gradient_setup()
+    g_kernel = jax.jit(jax.grad(lambda p: loss(p, backward="kernel")))(params)
+    g_xla = jax.jit(jax.grad(lambda p: loss(p, backward="xla")))(params)
+    _assert_same_gradients(g_kernel, g_xla)
+
+
+@pytest.mark.slow  # the interpreter compiles two more backward kernels
+def test_backward_kernel_flies_stretches_again_and_skips_the_model():
+    """Carries stored every 6 of 20 steps (the last stretch runs past the flight) give the same
+    gradients as the XLA backward; so does the kernel that differentiates the initial positions
+    only (no model cotangent)."""
+    loss, params = _windy_gradient_setup()
+    g_xla = jax.jit(jax.grad(lambda p: loss(p, backward="xla")))(params)
+    g_every = jax.jit(jax.grad(lambda p: loss(p, checkpoint_every=6)))(params)
+    _assert_same_gradients(g_every, g_xla)
+    g_position = jax.jit(jax.grad(lambda dp: loss(params[:2] + (dp,))))(params[2])
+    np.testing.assert_allclose(np.asarray(g_position), np.asarray(g_xla[2]), rtol=1e-6,
+                               atol=1e-6 * np.abs(np.asarray(g_xla[2])).max())
+
+
+def test_backward_memory_is_bounded(monkeypatch):
+    # 1000 steps of 99 rows for 16,384 worlds in float32: 6.5 GB stored at every step
+    assert kernels.stored_bytes(1000, 86, 13, 16384, 4, 1) == 1000 * 396 * 16384
+    assert kernels._interval(1000, 86, 13, 16384, 4) == 1
+    # a stretch of carries flown again costs its own scratch
+    assert kernels.stored_bytes(1000, 86, 13, 16384, 4, 10) == (100 + 10) * 396 * 16384
+    monkeypatch.setattr(kernels, "BACKWARD_MEMORY", 2 << 30)
+    every = kernels._interval(1000, 86, 13, 16384, 4)
+    assert every > 1 and kernels.stored_bytes(1000, 86, 13, 16384, 4, every) <= 2 << 30
+    assert kernels.stored_bytes(1000, 86, 13, 16384, 4, every - 1) > 2 << 30
+    with pytest.raises(ValueError, match="backward='xla'"):
+        kernels._interval(1000, 86, 13, 1 << 22, 4)
+
+
 def test_bad_input_is_named():
     body, lm, length, rows, carry = _loop_inputs()
     with pytest.raises(ValueError, match="power of two"):
@@ -170,6 +243,10 @@ def test_bad_input_is_named():
         kernels.loop(body, lm, length, rows, carry, 0)
     with pytest.raises(ValueError, match="columns"):
         kernels.loop(body, lm, length, rows[:, :3], carry, 10)
+    with pytest.raises(ValueError, match="backward must be"):
+        kernels.loop(body, lm, length, rows, carry, 10, backward="triton")
+    with pytest.raises(ValueError, match="checkpoint_every"):
+        kernels.loop(body, lm, length, rows, carry, 10, checkpoint_every=11)
     engine, model, backends, worlds = _setup(True, worlds=4)
     with pytest.raises(ValueError, match="fused must be"):
         batch.rollout(engine, model, backends, worlds, 10, fused="gpu", **KW)
