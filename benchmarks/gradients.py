@@ -4,6 +4,14 @@ Cases (``--engines``), all flying the built-in ``relay_90deg`` trajectory from i
 (x, y offset by N(0, 0.1 m) per world) with 20 ms rotor lag:
 
 * ``rigid-fused``: ``RigidEngine`` with its ground, through the fused loop (:mod:`quadjax.fused`);
+* ``rigid-kernel``: the same flight as one Pallas kernel (:mod:`quadjax.kernels`, what
+  ``batch.rollout(fused="kernel")`` flies, through ``kernels.rollout_worlds``), differentiated
+  by the backward kernel (``backward="kernel"``; ``--checkpoint-every``, ``--block`` and
+  ``--num-warps`` tune it); the controller is initialised with each world's vehicle there (as
+  ``batch.rollout`` does), the same values here since every world flies the nominal one. On the
+  CPU it runs in Pallas' interpreter: a smoke test at tiny sizes only (``--batch 8 --steps 10``);
+* ``rigid-kernel-xla``: the same kernel differentiated by the XLA backward (``backward="xla"``:
+  ``jax.vjp`` of its ``lax.scan`` twin);
 * ``rigid``: the same flight through the generic loop (``sim.rollout(fused=False)``);
 * ``mjx-free``: ``MjxEngine`` without a ground plane (no contacts: free flight);
 * ``mjx``: ``MjxEngine`` with the ground (take-off through MJX's contact solver).
@@ -22,12 +30,16 @@ memory (``ru_maxrss``) is read after the forward's first run and again after the
 (compilation included: the process's high-water mark); XLA's own accounting of each compiled call
 (``memory_analysis``: temporaries, arguments, outputs) is reported too, with the number of kernels
 (thunks) and of elementwise operations, duplicates included, in the compiled loop bodies. Prints a
-table and writes ``benchmarks/results/gradients.json``.
+table and writes ``benchmarks/results/gradients.json``. Closed-loop steps per second (worlds x
+steps over the best time) are reported for both. ``--checkpoint`` does not apply to the kernel cases
+(one run each).
 
-    python benchmarks/gradients.py                          # 1024 worlds x 2500 steps, all cases
+    python benchmarks/gradients.py                          # 1024 worlds x 2500 steps, all but the kernel cases
     python benchmarks/gradients.py --batch 64 --steps 500 --engines rigid-fused rigid
     python benchmarks/gradients.py --checkpoint pinned --engines mjx-free   # pinned on MJX too
     python benchmarks/gradients.py --profile --batch 1024 --steps 20    # per-kernel time breakdown
+    python benchmarks/gradients.py --engines rigid-kernel rigid-fused --batch 16384 --steps 1000   # GPU
+    python benchmarks/gradients.py --engines rigid-kernel --batch 8 --steps 10    # CPU smoke test
 
 ``--engines`` also takes the old names: ``rigid`` (generic loop) and ``mjx`` (with ground).
 """
@@ -50,7 +62,9 @@ import time
 RESULTS = os.path.join(os.path.dirname(os.path.abspath(__file__)), "results", "gradients.json")
 TRAJECTORY = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "quadjax", "data",
                           "trajectories", "relay_90deg.csv")
-CASES = ("rigid-fused", "rigid", "mjx-free", "mjx")
+CASES = ("rigid-fused", "rigid-kernel", "rigid-kernel-xla", "rigid", "mjx-free", "mjx")
+#: The kernel cases' tuning (``--block``, ``--num-warps``, ``--checkpoint-every``), set by ``main``.
+KERNEL_TUNING: dict = {}
 
 
 def _mode(text: str):
@@ -60,6 +74,8 @@ def _mode(text: str):
 def _resolved(case: str, mode, backend: str = "cpu"):
     """What ``checkpoint=mode`` means for ``case`` (``"auto"``: pinned for the rigid engine on
     the CPU, ``jax.checkpoint`` otherwise; ``quadjax.sim.rollout``)."""
+    if case.startswith("rigid-kernel"):
+        return "n/a"  # the kernel cases have their own backward pass: checkpoint modes do not apply
     if mode != "auto":
         return mode
     return "pinned" if case.startswith("rigid") and backend == "cpu" else True
@@ -142,7 +158,7 @@ def _problem(case: str, batch: int, steps: int, checkpoint):
     vehicle = qj.IRIS.replace(rotor_time_constant=jnp.float32(0.02))
     model = engine.build(vehicle, 1.0 / 250.0)
     backends = (qj.NonlinearController(trajectory=TRAJECTORY),)
-    run = gradients.rollout_fn(engine, model, backends, steps, checkpoint=checkpoint,
+    run = None if case.startswith("rigid-kernel") else gradients.rollout_fn(engine, model, backends, steps, checkpoint=checkpoint,
                                fused=(case == "rigid-fused"), record_states=False, record_statistics=False)
     rng = np.random.default_rng(0)
     x0, y0, _ = np.asarray(qj.load_csv(TRAJECTORY).p[0], float)
@@ -156,8 +172,20 @@ def _problem(case: str, batch: int, steps: int, checkpoint):
         vehicle=qj.batch.broadcast(qj.astype(model.vehicle, jnp.float32), batch),
     )
 
-    def loss(p):
-        return jnp.mean(jax.vmap(lambda q: gradients.tracking_loss(run(q)[1]))(p))
+    if run is not None:
+        def loss(p):
+            return jnp.mean(jax.vmap(lambda q: gradients.tracking_loss(run(q)[1]))(p))
+    else:  # the kernel cases: all worlds in one kernel
+        from quadjax import kernels, sim
+
+        loop = sim.Loop(engine, backends)
+        tuning = dict(KERNEL_TUNING, backward="xla" if case == "rigid-kernel-xla" else "kernel")
+
+        def loss(p):
+            worlds = qj.batch.Worlds(state=p.state, vehicle=p.vehicle, gains=p.gains)
+            _, out = kernels.rollout_worlds(loop, engine, model, backends, worlds, qj.batch.init_world, steps,
+                                            **tuning)
+            return jnp.mean(gradients.tracking_loss(out))
 
     return loss, params
 
@@ -210,6 +238,9 @@ def one(case: str, batch: int, steps: int, repeats: int, checkpoint) -> dict:
         out[f"{kind}_cpu_s"] = min(cpu[kind])
         out[f"{kind}_all_s"] = wall[kind]
     out["ratio"] = out["gradient_s"] / out["forward_s"]
+    out["forward_steps_per_s"] = batch * steps / out["forward_s"]
+    out["gradient_steps_per_s"] = batch * steps / out["gradient_s"]
+    out["kernel_tuning"] = dict(KERNEL_TUNING) if case.startswith("rigid-kernel") else None
     out["ratio_cpu"] = out["gradient_cpu_s"] / out["forward_cpu_s"]
     out["load_end"] = os.getloadavg()
     return out
@@ -266,6 +297,10 @@ def _child(args, case: str, mode, profile_run: bool) -> dict:
            "--steps", str(args.steps), "--repeats", str(args.repeats)]
     if profile_run:
         cmd.append("--profile")
+    for flag, value in (("--block", args.block), ("--num-warps", args.num_warps),
+                        ("--checkpoint-every", args.checkpoint_every)):
+        if value is not None:
+            cmd += [flag, str(value)]
     proc = subprocess.run(cmd, capture_output=True, text=True)
     if proc.returncode != 0:
         print(proc.stderr[-3000:], file=sys.stderr)
@@ -281,7 +316,8 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--batch", type=int, default=1024)
     ap.add_argument("--steps", type=int, default=2500)
-    ap.add_argument("--engines", nargs="+", default=list(CASES), choices=list(CASES))
+    ap.add_argument("--engines", nargs="+", default=[c for c in CASES if "kernel" not in c], choices=list(CASES),
+                    help="cases (default: all but the kernel ones, which on the CPU run in Pallas' interpreter)")
     ap.add_argument("--checkpoint", nargs="+", default=["True", "auto"],
                     help="rollout_fn checkpoint modes to compare (default: True auto, i.e. jax.checkpoint "
                          "and the library's default; auto is pinned for the rigid engine on the CPU, True "
@@ -289,10 +325,16 @@ def main(argv=None) -> int:
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--no-checkpoint", action="store_true", help="same as --checkpoint False")
     ap.add_argument("--profile", action="store_true", help="per-kernel time breakdown instead of timings")
+    ap.add_argument("--block", type=int, default=None, help="kernel cases: worlds per Pallas program")
+    ap.add_argument("--num-warps", type=int, default=None, help="kernel cases: Triton warps per program")
+    ap.add_argument("--checkpoint-every", type=int, default=None,
+                    help="rigid-kernel: store the carry every this many steps (default: kernels.loop's choice)")
     ap.add_argument("--output", default=None, help=f"JSON path (default {RESULTS}; profile_{{...}}.json for --profile)")
     ap.add_argument("--one", nargs=2, metavar=("ENGINE", "CHECKPOINT"), help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
     modes = [False] if args.no_checkpoint else [_mode(m) for m in args.checkpoint]
+    KERNEL_TUNING.update({k: v for k, v in (("block", args.block), ("num_warps", args.num_warps),
+                                            ("checkpoint_every", args.checkpoint_every)) if v is not None})
     if args.one:
         # --one ENGINE CHECKPOINT; the older --one ENGINE forward|gradient runs both kinds
         case, mode = args.one[0], (modes[0] if args.one[1] in ("forward", "gradient") else _mode(args.one[1]))
@@ -334,15 +376,17 @@ def main(argv=None) -> int:
                     print(f"  {case:12s} checkpoint={str(mode):6s} {kind:8s} {p['ms_per_step']:8.3f} ms/step, "
                           f"{p['kernels_per_step']:5.0f} kernels/step: {cats}", flush=True)
             else:
-                print(f"  {case:12s} checkpoint={str(r['resolved_checkpoint']):6s} forward {r['forward_s']:8.3f} s  gradient "
+                print(f"  {case:16s} checkpoint={str(r['resolved_checkpoint']):6s} forward {r['forward_s']:8.3f} s  gradient "
                       f"{r['gradient_s']:8.3f} s  ratio {r['ratio']:5.2f} (CPU time {r['ratio_cpu']:5.2f})  "
+                      f"steps/s {r['forward_steps_per_s']:.2e}/{r['gradient_steps_per_s']:.2e}  "
                       f"compile {r['forward_compile_s']:.0f}/{r['gradient_compile_s']:.0f} s", flush=True)
     header = (f"batch {args.batch} x {args.steps} steps, {platform.processor() or platform.machine()}, "
               f"{os.cpu_count()} CPUs, jax {jax.__version__}, device {rows[0].get('device') if rows else '?'}")
     print()
     print(header)
     if not args.profile:
-        print(f"{'engine':12s} {'checkpoint':>10s} {'forward s':>10s} {'gradient s':>11s} {'ratio':>6s} {'CPU ratio':>9s} "
+        print(f"{'engine':16s} {'checkpoint':>10s} {'forward s':>10s} {'gradient s':>11s} {'ratio':>6s} {'CPU ratio':>9s} "
+              f"{'fwd steps/s':>11s} {'grad steps/s':>12s} "
               f"{'fwd RSS MiB':>12s} {'grad RSS MiB':>13s} {'XLA temp MiB':>13s} {'kernels f/b':>12s} "
               f"{'ops f/b':>12s} {'finite':>7s}")
         for r in rows:
@@ -351,8 +395,9 @@ def main(argv=None) -> int:
             fl, gl = r["forward_loops"], r["gradient_loops"]
             kern = f"{fl[0]['kernels'] if fl else 0}/{gl[0]['kernels'] if gl else 0}"
             ops = f"{fl[0]['ops'] if fl else 0}/{gl[0]['ops'] if gl else 0}"
-            print(f"{r['engine']:12s} {str(r['resolved_checkpoint']):>10s} {r['forward_s']:10.3f} {r['gradient_s']:11.3f} "
-                  f"{r['ratio']:6.2f} {r['ratio_cpu']:9.2f} {r['forward_peak_rss_mib']:12.0f} "
+            print(f"{r['engine']:16s} {str(r['resolved_checkpoint']):>10s} {r['forward_s']:10.3f} {r['gradient_s']:11.3f} "
+                  f"{r['ratio']:6.2f} {r['ratio_cpu']:9.2f} {r['forward_steps_per_s']:11.2e} "
+                  f"{r['gradient_steps_per_s']:12.2e} {r['forward_peak_rss_mib']:12.0f} "
                   f"{r['gradient_peak_rss_mib']:13.0f} {_fmt(r['gradient_xla_temp_mib'], '13.0f')} {kern:>12s} "
                   f"{ops:>12s} {str(r['gradient_finite']):>7s}")
     save()
