@@ -35,6 +35,7 @@ there): correct but slow, for tests.
 from __future__ import annotations
 
 import functools
+import math
 from typing import Any, NamedTuple
 
 import jax
@@ -324,7 +325,9 @@ def stored_bytes(num_steps: int, float_rows: int, int_rows: int, worlds: int, it
 
 def _interval(num_steps: int, float_rows: int, int_rows: int, worlds: int, itemsize: int) -> int:
     """The smallest storage interval whose :func:`stored_bytes` fits :data:`BACKWARD_MEMORY`."""
-    sizes = {k: stored_bytes(num_steps, float_rows, int_rows, worlds, itemsize, k) for k in range(1, num_steps + 1)}
+    # the fewest bytes are near every = sqrt(num_steps); past 2 sqrt + 2 every interval costs more
+    most = min(num_steps, 2 * math.isqrt(num_steps) + 2)
+    sizes = {k: stored_bytes(num_steps, float_rows, int_rows, worlds, itemsize, k) for k in range(1, most + 1)}
     fits = [k for k, n in sizes.items() if n <= BACKWARD_MEMORY]
     if not fits:
         least = min(sizes.values())
