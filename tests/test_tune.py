@@ -529,27 +529,31 @@ def test_tune_on_the_ekf_estimate_with_sensor_noise():
 
 @pytest.mark.slow
 def test_documented_recipe_meets_its_targets():
-    """The README's / docs/tuning.md's recipe (training key 0), held-out trajectories and held-out
-    samples (key 1, iid, 32 per trajectory), and 256 fresh samples (key 7) of the relay and the
-    mirrored relay: >= 40 % lower mean RMS position error than both the controller's default
-    gains and the tutorial's, 95th percentile and worst sample no worse than either's (measured
-    on the 2-core CPU: -48.0 / -58.0 % on the ellipse, -63.9 / -56.4 % on the mirrored relay;
-    worst of 256 relay / mirrored-relay samples 0.147 / 0.172 m against the tutorial's 0.299 /
-    0.320; 40-80 s). benchmarks/tune_saturation.py measures the other training keys."""
+    """The README's / docs/tuning.md's recipe (training key 0, the controller's feedforward_floor
+    0.5), held-out trajectories and held-out samples (key 1, iid, 32 per trajectory), and 256
+    fresh samples (key 7) of the relay and the mirrored relay: >= 40 % lower mean RMS position
+    error than the controller's default gains and the tutorial's, each flown with the tutorial's
+    law and with the floor, 95th percentile and worst sample no worse than any's (measured on the
+    2-core CPU: -58.7 / -66.7 % on the ellipse, -72.0 / -66.3 % on the mirrored relay against the
+    tutorial's law; worst of 256 relay / mirrored-relay samples 0.096 / 0.100 m against the
+    tutorial's 0.299 / 0.320; 50-90 s). benchmarks/tune_saturation.py measures the other keys."""
     from quadjax.constants import DEFAULT_GAINS
 
+    floor = 0.5
     result = qt.tune(["relay_90deg", "back_and_forth_fast"], samples=16, iterations=60,
                      weights=qt.LossWeights(tail=1.0, saturation=10.0), validation=64, validation_statistic="max",
-                     progress=False)
+                     feedforward_floor=floor, progress=False)
+    assert result.feedforward_floor == floor
     assert all(e["diverged"] == 0 for e in result.info[:result.best_iteration + 1])
     checks = [(["ellipse", "relay_90deg_mirrored"], 1, 32),  # iid, another key than training
               (["relay_90deg", "relay_90deg_mirrored"], 7, 256)]  # where the rare failures show
     for names, key, samples in checks:
         problem = qt.make_problem(names, jax.random.PRNGKey(key), samples)
-        tuned = qt.evaluate(result.gains, problem=problem)
+        tuned = qt.evaluate(result.gains, problem=problem, feedforward_floor=floor)
         assert not tuned.diverged.any()
-        for label, gains in (("default", DEFAULT_GAINS), ("tutorial", qt.TUTORIAL_GAINS)):
-            base = qt.evaluate(gains, problem=problem)
+        for label, gains, law in (("default", DEFAULT_GAINS, 0.0), ("tutorial", qt.TUTORIAL_GAINS, 0.0),
+                                  ("default, floor", DEFAULT_GAINS, floor), ("tutorial, floor", qt.TUTORIAL_GAINS, floor)):
+            base = qt.evaluate(gains, problem=problem, feedforward_floor=law)
             for i, name in enumerate(names):
                 t, b = tuned.position[i], base.position[i]
                 assert t.mean() <= 0.6 * b.mean(), (name, key, label, t.mean(), b.mean())
