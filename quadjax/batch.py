@@ -301,7 +301,8 @@ def _nbytes(tree: Any) -> int:
     return sum(int(np.prod(x.shape)) * np.dtype(x.dtype).itemsize for x in jax.tree_util.tree_leaves(tree))
 
 
-def _compile(pieces: tuple, args: tuple, chunks: int, segments: int, streamed: bool, bar: Any) -> tuple:
+def _compile(pieces: tuple, args: tuple, chunks: int, segments: int, streamed: bool, bar: Any,
+             mesh: Mesh | None = None) -> tuple:
     """The compiled rollout pieces for these arguments, ahead of time: each piece is traced once,
     its results' size is checked against host memory (a rollout whose results, recorded rows
     included, cannot fit is refused with the estimate before anything is compiled or flown), then
@@ -316,6 +317,9 @@ def _compile(pieces: tuple, args: tuple, chunks: int, segments: int, streamed: b
         begin, segment, finish = pieces
         lb = begin.lower(*args)
         carry = lb.out_info
+        if mesh is not None:  # the carry between segments is split over the batch axis (_by_batch)
+            by_batch = NamedSharding(mesh, PartitionSpec("batch"))
+            carry = jax.tree_util.tree_map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=by_batch), carry)
         lowered = (lb, segment.lower(*args, carry), finish.lower(*args, carry))
         rows = 0 if streamed else _nbytes(lowered[1].out_info[1]) * segments
         total = (_nbytes(lowered[2].out_info) + rows) * chunks
@@ -380,6 +384,15 @@ def _place(tree: Any, mesh: Mesh) -> Any:
         return jax.make_array_from_callback(x.shape, sharding, lambda idx: x[idx])
 
     return jax.tree_util.tree_map(put, tree)
+
+
+def _by_batch(carry: Any, mesh: Mesh | None) -> Any:
+    """The loop's carry (device arrays, a leading world axis) split over ``mesh``'s batch axis, as
+    the compiled segment expects it: XLA may return a leaf that is the same in every world (a
+    constant gain, rotors at rest) replicated instead, which the next call would refuse."""
+    if mesh is None:
+        return carry
+    return jax.device_put(carry, NamedSharding(mesh, PartitionSpec("batch")))
 
 
 def _replicate(tree: Any, mesh: Mesh) -> Any:
@@ -517,7 +530,8 @@ def rollout(
         if mesh is not None:
             part = _place(part, mesh)
         if compiled is None:  # compiling is its own phase, timed apart from the flight
-            compiled = _compile(pieces, (model, part, reference), len(starts), segments, rows_sink is not None, bar)
+            compiled = _compile(pieces, (model, part, reference), len(starts), segments, rows_sink is not None, bar,
+                                mesh)
         keep = min(chunk, n - start)
         to_host = host or chunk_size is not None or jax.process_count() > 1
         if steps_per_call is None:
@@ -526,10 +540,11 @@ def rollout(
                 bar.update(num_steps)
         else:
             begin, segment, finish = compiled
-            carry = begin(model, part, reference)
+            carry = _by_batch(begin(model, part, reference), mesh)
             rows = []
             for k in range(segments):
                 carry, seg_rows = segment(model, part, reference, carry)
+                carry = _by_batch(carry, mesh)
                 if seg_rows is not None:
                     seg_rows = jax.tree_util.tree_map(lambda x: np.asarray(_to_host(x[:keep])), seg_rows)
                     if rows_sink is not None:

@@ -209,6 +209,41 @@ def test_use_cpu_cores_makes_devices_that_batches_shard_over(tmp_path):
     assert proc.stdout.split()[-2:] == ["3", "3"]
 
 
+SEGMENTS_SCRIPT = textwrap.dedent("""
+    import json, sys
+    import quadjax as qj
+    qj.use_cpu_cores(2)
+    TRAJECTORY = sys.argv[1]
+""") + SEVEN_WORLDS + textwrap.dedent("""
+    # mc.run with a progress bar flies in segments (steps_per_call): the carry between the calls must
+    # stay split over the devices, also where XLA hands back a leaf that is the same in every world
+    kw = dict(record_states=False, record_statistics=False, fused=True)
+    _, whole = batch.rollout(engine, model, backends, worlds, 200, **kw)
+    _, parts = batch.rollout(engine, model, backends, worlds, 200, steps_per_call=50, **kw)
+    result = mc.run(engine, model, backends, worlds, 200, progress=True)
+    print(json.dumps({"devices": len(jax.devices()),
+                      "whole": np.asarray(whole.outcome.rms_position_error).tolist(),
+                      "parts": np.asarray(parts.outcome.rms_position_error).tolist(),
+                      "mc": np.asarray(result.outcome["rms_position_error"]).tolist()}))
+""")
+
+
+def test_segmented_flight_over_two_devices(tmp_path):
+    """Flights in segments (``steps_per_call``; ``mc.run``'s progress bar) over two CPU devices give
+    the one-call results (a regression: the second segment refused the first's carry)."""
+    script = tmp_path / "segments.py"
+    script.write_text(SEGMENTS_SCRIPT)
+    env = {k: v for k, v in os.environ.items() if k != "XLA_FLAGS"}
+    env["JAX_PLATFORMS"] = "cpu"
+    args = [sys.executable, str(script), str(PROJECT_DIR / "quadjax" / "data" / "trajectories" / "ellipse.csv")]
+    proc = subprocess.run(args, capture_output=True, text=True, env=env, timeout=600)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    r = json.loads(proc.stdout.strip().splitlines()[-1])
+    assert r["devices"] == 2
+    np.testing.assert_array_equal(r["parts"], r["whole"])
+    np.testing.assert_allclose(r["mc"], r["whole"], rtol=1e-6)
+
+
 HOSTS_SCRIPT = textwrap.dedent("""
     import json, sys
     import jax
