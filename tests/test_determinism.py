@@ -140,7 +140,7 @@ DEVICES_SCRIPT = SETUP + textwrap.dedent("""
 
 
 @pytest.mark.slow  # ~10 s (a fresh interpreter and its compiles); the default suite shards over two devices
-# in tests/test_batch.py::test_use_cpu_cores_makes_devices_that_batches_shard_over
+# in tests/test_batch.py::test_segmented_flight_over_two_devices
 def test_other_process_and_two_devices(sweep, tmp_path):
     """In a fresh process (its own compile) the unsharded sweep gives the same bits; sharded over
     two forced host devices (32 worlds each) the same results to float tolerance."""
