@@ -187,16 +187,22 @@ CORES_SCRIPT = textwrap.dedent("""
 """)
 
 
-@pytest.mark.slow  # CI's 10-minute budget (opt in with -m slow)
-def test_use_cpu_cores_makes_devices_that_batches_shard_over(tmp_path):
-    script = tmp_path / "cores.py"
-    script.write_text(CORES_SCRIPT)
+def _cpu_cores_child(tmp_path, name: str, source: str) -> tuple[dict, dict]:
+    """Run ``source`` (a script that calls ``qj.use_cpu_cores``) in a fresh CPU-only interpreter
+    on the ellipse, without the parent's XLA_FLAGS; its last stdout line as JSON, and the env."""
+    script = tmp_path / name
+    script.write_text(source)
     env = {k: v for k, v in os.environ.items() if k != "XLA_FLAGS"}
     env["JAX_PLATFORMS"] = "cpu"
     args = [sys.executable, str(script), str(PROJECT_DIR / "quadjax" / "data" / "trajectories" / "ellipse.csv")]
     proc = subprocess.run(args, capture_output=True, text=True, env=env, timeout=600)
     assert proc.returncode == 0, proc.stderr[-3000:]
-    r = json.loads(proc.stdout.strip().splitlines()[-1])
+    return json.loads(proc.stdout.strip().splitlines()[-1]), env
+
+
+@pytest.mark.slow  # CI's 10-minute budget (opt in with -m slow)
+def test_use_cpu_cores_makes_devices_that_batches_shard_over(tmp_path):
+    r, env = _cpu_cores_child(tmp_path, "cores.py", CORES_SCRIPT)
     assert r["count"] == r["devices"] == r["again"] == r["placed"] == 2
     np.testing.assert_allclose(r["sharded"], r["single"], rtol=1e-5)  # 7 worlds: one padded
     assert r["errors"]["3"].startswith("RuntimeError") and "before the first JAX computation" in r["errors"]["3"]
@@ -231,14 +237,7 @@ SEGMENTS_SCRIPT = textwrap.dedent("""
 def test_segmented_flight_over_two_devices(tmp_path):
     """Flights in segments (``steps_per_call``; ``mc.run``'s progress bar) over two CPU devices give
     the one-call results (a regression: the second segment refused the first's carry)."""
-    script = tmp_path / "segments.py"
-    script.write_text(SEGMENTS_SCRIPT)
-    env = {k: v for k, v in os.environ.items() if k != "XLA_FLAGS"}
-    env["JAX_PLATFORMS"] = "cpu"
-    args = [sys.executable, str(script), str(PROJECT_DIR / "quadjax" / "data" / "trajectories" / "ellipse.csv")]
-    proc = subprocess.run(args, capture_output=True, text=True, env=env, timeout=600)
-    assert proc.returncode == 0, proc.stderr[-3000:]
-    r = json.loads(proc.stdout.strip().splitlines()[-1])
+    r, _ = _cpu_cores_child(tmp_path, "segments.py", SEGMENTS_SCRIPT)
     assert r["devices"] == 2
     np.testing.assert_array_equal(r["parts"], r["whole"])
     np.testing.assert_allclose(r["mc"], r["whole"], rtol=1e-6)
