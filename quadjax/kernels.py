@@ -451,7 +451,7 @@ def _pad(x: Array, size: int) -> Array:
 
 def loop(body: Any, model: Any, length: Array, rows: Array, carry: Any, num_steps: int, *,
          block: int = DEFAULT_BLOCK, num_warps: int = DEFAULT_WARPS,
-         interpret: bool | None = None, use_kernel: bool = True, backward: str = "kernel",
+         interpret: bool | None = None, use_kernel: bool = True, backward: str = "xla",
          checkpoint_every: int | None = None) -> Any:
     """Fly ``num_steps`` steps of ``body`` for a batch; the final carry (leaves ``(B,)``).
 
@@ -462,17 +462,18 @@ def loop(body: Any, model: Any, length: Array, rows: Array, carry: Any, num_step
     (default: on the CPU). ``use_kernel=False`` runs :func:`reference` instead (the same numbers
     through XLA; for comparison).
 
-    Reverse mode (``jax.grad``): ``backward="kernel"`` (default) differentiates with a second
-    Pallas kernel that goes back over the steps with ``body``'s own VJP, from the carries the
+    Reverse mode (``jax.grad``): ``backward="xla"`` (the default) is ``jax.vjp`` of
+    :func:`reference` (XLA, checkpointed per step). ``backward="kernel"`` differentiates with a
+    second Pallas kernel that goes back over the steps with ``body``'s own VJP, from the carries the
     forward kernel stores every ``checkpoint_every`` steps (the steps between two stored carries
     are flown again). Its memory is :func:`stored_bytes`, about ``ceil(num_steps /
     checkpoint_every) * rows * B * itemsize`` (each carry row a float or an int32; about 400 bytes
     per world and step for the rigid engine's loop); ``checkpoint_every=None`` stores every step
     where that fits :data:`BACKWARD_MEMORY` per device, else the smallest interval that fits, and
     raises where none does. It gives the gradients of the model and the initial carry; when the
-    trajectory ``rows`` are differentiated too, the backward pass is ``jax.vjp`` of
-    :func:`reference` instead (XLA, checkpointed per step), as it always is with
-    ``backward="xla"``.
+    trajectory ``rows`` are differentiated too, the XLA backward is used instead. The backward
+    kernel is checked against the XLA backward in Pallas' interpreter; it is opt-in until Triton
+    has compiled and timed it on a GPU (``docs/kernels.md``).
     """
     if num_steps < 1:
         raise ValueError(f"num_steps must be at least 1; got {num_steps}")

@@ -214,9 +214,9 @@ def test_backward_kernel_flies_stretches_again_and_skips_the_model():
     only (no model cotangent)."""
     loss, params = _windy_gradient_setup()
     g_xla = jax.jit(jax.grad(lambda p: loss(p, backward="xla")))(params)
-    g_every = jax.jit(jax.grad(lambda p: loss(p, checkpoint_every=6)))(params)
+    g_every = jax.jit(jax.grad(lambda p: loss(p, backward="kernel", checkpoint_every=6)))(params)
     _assert_same_gradients(g_every, g_xla)
-    g_position = jax.jit(jax.grad(lambda dp: loss(params[:2] + (dp,))))(params[2])
+    g_position = jax.jit(jax.grad(lambda dp: loss(params[:2] + (dp,), backward="kernel")))(params[2])
     np.testing.assert_allclose(np.asarray(g_position), np.asarray(g_xla[2]), rtol=1e-6,
                                atol=1e-6 * np.abs(np.asarray(g_xla[2])).max())
 
