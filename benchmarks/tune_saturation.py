@@ -66,11 +66,11 @@ RUNS = {
 # every run above was measured before the controller's feedforward_floor existed: the tutorial's law
 RUNS = {name: extra + ["--feedforward-floor", "0"] for name, extra in RUNS.items()}
 # the recipe since: the jerk feed-forward fades below half the hover thrust (0.5), and that floor
-# without the margin term, and other floors
+# without the margin term, and floors 0.25 and 1
 for _k, _seed in enumerate([[], K1, ["--seed", "2"], ["--seed", "3"], ["--seed", "4"]]):
     RUNS[f"ff05_k{_k}"] = list(_seed)
     RUNS[f"ff05_nomargin_k{_k}"] = ["--saturation", "0", *_seed]
-    for _floor in ("0.1", "0.25", "1"):
+    for _floor in ("0.25", "1"):
         RUNS[f"ff{_floor.replace('.', '')}_k{_k}"] = ["--feedforward-floor", _floor, *_seed]
 
 

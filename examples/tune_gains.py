@@ -79,7 +79,6 @@ def main() -> int:
         parser.error(str(e))
 
     import jax
-    import numpy as np
 
     import quadjax as qj
     from quadjax import tune as qt

@@ -99,19 +99,33 @@ class ControllerModel:
         return cls(
             mass=m, gravity=to_jax(gravity, dtype),
             allocation=Allocation.from_vehicle(vehicle, saturation, sharpness, fault_tolerant=fault_tolerant),
-            feedforward_floor=to_jax(check_feedforward_floor(feedforward_floor), dtype),
+            feedforward_floor=_float_leaf(check_feedforward_floor(feedforward_floor), dtype),
         )
 
 
+def _float_leaf(value: Any, dtype: Any) -> Array:
+    """A scalar as a ``dtype`` leaf (an integer too: the leaf stays a float, differentiable)."""
+    if isinstance(value, jax.core.Tracer):
+        return jnp.asarray(value, dtype)
+    return to_jax(np.float64(value), dtype)
+
+
+#: The smallest positive ``feedforward_floor``: below it ``f m g`` nears the float32 denormals.
+MIN_FEEDFORWARD_FLOOR = 1e-3
+
+
 def check_feedforward_floor(value: Any) -> Any:
-    """``value`` if it is a valid ``feedforward_floor`` (a finite number >= 0, a fraction of the
-    hover thrust; traced values are the caller's), else a ValueError that names it."""
+    """``value`` if it is a valid ``feedforward_floor`` — one finite number, 0 or at least
+    :data:`MIN_FEEDFORWARD_FLOOR` (a fraction of the hover thrust) — else a ValueError that names
+    it; traced values are the caller's."""
     if isinstance(value, jax.core.Tracer):
         return value
-    ok = isinstance(value, (int, float, np.floating, np.integer, np.ndarray, jax.Array)) and not isinstance(value, bool)
-    if not ok or not np.all(np.isfinite(value) & (np.asarray(value) >= 0)):
+    number = isinstance(value, (int, float, np.floating, np.integer, np.ndarray, jax.Array)) and not isinstance(value, bool)
+    if (not number or np.ndim(value) != 0 or not np.isfinite(value)
+            or not (value == 0 or value >= MIN_FEEDFORWARD_FLOOR)):
         raise ValueError(f"feedforward_floor must be a finite number >= 0 (a fraction of the hover thrust m g, "
-                         f"e.g. 0.5; 0: the tutorial's law); got {value!r}")
+                         f"e.g. 0.5; 0: the tutorial's law; a positive one at least {MIN_FEEDFORWARD_FLOOR:g}); "
+                         f"got {value!r}")
     return value
 
 

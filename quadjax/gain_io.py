@@ -108,7 +108,8 @@ def read_gains_file(path: str | os.PathLike, *, positive: bool = False) -> dict:
     gains = doc.get("gains", doc)
     if not isinstance(gains, dict):
         raise ValueError(f"{path}: 'gains' must be an object like {{\"Kp\": [10, 10, 10], ...}}")
-    gains = {k: v for k, v in gains.items() if k in DEFAULT_GAINS or "gains" not in doc}
+    # a plain object's controller options are read_controller_options' business, not a gain
+    gains = {k: v for k, v in gains.items() if k in DEFAULT_GAINS or ("gains" not in doc and k != "controller")}
     if not gains:
         raise ValueError(f"{path}: no gains found (expected keys {', '.join(GAIN_NAMES)})")
     return {k: check_gain(k, v, positive=positive, where=path) for k, v in gains.items()}

@@ -20,13 +20,14 @@ included (their noise is counter-based elementwise arithmetic, :mod:`quadjax.win
 :func:`supports` says why not. Values are those of the
 fused loop to rounding (the same step; tests/test_kernels.py compares them in Pallas' interpreter).
 
-Gradients: a Pallas kernel has no derivative, so :func:`loop` is a ``jax.custom_vjp``. Its
-forward pass is the kernel, which then also stores the carry before every step (or every
-``checkpoint_every``-th) in GPU memory; its backward pass is a second kernel that goes back over
-the steps with ``jax.vjp`` of the same body, traced inside the kernel, the cotangents in
-registers. Where the trajectory table itself is differentiated (or with ``backward="xla"``) the
-backward pass is instead ``jax.vjp`` of the body written as a ``lax.scan`` over the batch
-(:func:`reference`, checkpointed per step), in XLA.
+Gradients: a Pallas kernel has no derivative, so :func:`loop` is a ``jax.custom_vjp`` whose
+forward pass is the kernel. Its backward pass is, by default (``backward="xla"``), ``jax.vjp``
+of the same body written as a ``lax.scan`` over the batch (:func:`reference`, checkpointed per
+step), in XLA. With ``backward="kernel"`` (opt-in) the forward kernel also stores the carry
+before every step (or every ``checkpoint_every``-th) in GPU memory, and the backward pass is a
+second kernel that goes back over the steps with ``jax.vjp`` of the same body, traced inside the
+kernel, the cotangents in registers; a differentiated trajectory table always takes the XLA
+backward.
 
 On the CPU the kernel runs only in Pallas' interpreter (``interpret=True``, chosen automatically
 there): correct but slow, for tests.

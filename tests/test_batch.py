@@ -194,6 +194,8 @@ def _cpu_cores_child(tmp_path, name: str, source: str) -> tuple[dict, dict]:
     script.write_text(source)
     env = {k: v for k, v in os.environ.items() if k != "XLA_FLAGS"}
     env["JAX_PLATFORMS"] = "cpu"
+    # this checkout's quadjax, not whatever the interpreter has installed
+    env["PYTHONPATH"] = os.pathsep.join([str(PROJECT_DIR)] + [p for p in [env.get("PYTHONPATH")] if p])
     args = [sys.executable, str(script), str(PROJECT_DIR / "quadjax" / "data" / "trajectories" / "ellipse.csv")]
     proc = subprocess.run(args, capture_output=True, text=True, env=env, timeout=600)
     assert proc.returncode == 0, proc.stderr[-3000:]

@@ -294,3 +294,22 @@ def test_gains_file_carries_the_controller_options(tmp_path):
     assert cli._controller_options(parser, given) == {"feedforward_floor": 0.5}
     given.feedforward_floor = 0.25
     assert cli._controller_options(parser, given) == {"feedforward_floor": 0.25}
+
+
+def test_fly_builds_the_controller_with_the_floor(tmp_path, monkeypatch):
+    """``quadjax fly`` hands the gains file's floor (or ``--feedforward-floor``) to the controller
+    it flies (stopped there: no flight)."""
+    import quadjax as qj
+
+    path = tmp_path / "g.json"
+    path.write_text(json.dumps({"gains": {"Kp": 12}, "controller": {"feedforward_floor": 0.5}}))
+    seen = []
+
+    def spy(**kwargs):
+        seen.append(kwargs)
+        raise ValueError("stop before the flight")
+
+    monkeypatch.setattr(qj, "NonlinearController", spy)
+    base = ["fly", "--trajectory", "ellipse", "--gains-file", str(path), "--xla-defaults"]
+    assert cli.main(base) == 2 and cli.main(base + ["--feedforward-floor", "0.25"]) == 2
+    assert [s["feedforward_floor"] for s in seen] == [0.5, 0.25] and seen[0]["Kp"] == 12.0

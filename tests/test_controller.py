@@ -220,7 +220,17 @@ def test_feedforward_floor_bounds_the_rate_demand_near_zero_thrust():
     np.testing.assert_array_equal(w_des(0.0, climb), w_des(f, climb))  # above the floor: bit for bit
 
 
-@pytest.mark.parametrize("bad", [-0.1, float("nan"), float("inf"), "0.5", True])
+@pytest.mark.parametrize("bad", [-0.1, float("nan"), float("inf"), "0.5", True, np.array([0.5, 1.0]), 1e-6])
 def test_feedforward_floor_refused(bad):
     with pytest.raises(ValueError, match="feedforward_floor must be a finite number >= 0"):
         qj.NonlinearController(feedforward_floor=bad)
+
+
+def test_feedforward_floor_is_a_float_leaf():
+    """An integer floor is the same float leaf as the float one (so it packs, batches and
+    differentiates alike), in the vehicle's float width."""
+    one, one_f = (qj.ControllerModel.from_vehicle(qj.IRIS, feedforward_floor=v).feedforward_floor for v in (1, 1.0))
+    assert one.dtype == one_f.dtype == jnp.float32 and one.shape == () and float(one) == 1.0
+    with jax.enable_x64(True):
+        m = qj.ControllerModel.from_vehicle(qj.astype(qj.IRIS, jnp.float64), feedforward_floor=1)
+        assert m.feedforward_floor.dtype == jnp.float64

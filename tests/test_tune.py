@@ -412,11 +412,11 @@ def test_validation_decides_early_stopping(pieces, problem):
 
 
 def test_feedforward_floor_reaches_the_tuned_controller(problem):
-    """``evaluate`` / ``tune`` fly the law they are given: 0 is the default law bit for bit, a
-    floor above every thrust of the flight (5 m g: the feed-forward always faded) changes it."""
+    """``evaluate`` / ``tune`` fly the law they are given: a floor above every thrust of the
+    flight (5 m g: the feed-forward always faded) changes it (that 0 is the tutorial's law bit for
+    bit is tests/test_controller.py's)."""
     gains = qt.as_gains(None)
     base = qt.evaluate(gains, problem=problem)
-    np.testing.assert_array_equal(qt.evaluate(gains, problem=problem, feedforward_floor=0.0).position, base.position)
     faded = qt.evaluate(gains, problem=problem, feedforward_floor=5.0)
     assert np.all(np.isfinite(faded.position)) and np.max(np.abs(faded.position - base.position)) > 1e-4
     with pytest.raises(ValueError, match="feedforward_floor must be a finite number >= 0"):
