@@ -386,6 +386,12 @@ def _place(tree: Any, mesh: Mesh) -> Any:
     return jax.tree_util.tree_map(put, tree)
 
 
+def _first(x: Any, keep: int) -> Any:
+    """The first ``keep`` worlds of ``x``: ``x`` itself when it has no padding (a slice of a
+    device array compiles a program of its own per shape)."""
+    return x if np.shape(x)[0] == keep else x[:keep]
+
+
 def _by_batch(carry: Any, mesh: Mesh | None) -> Any:
     """The loop's carry (device arrays, a leading world axis) split over ``mesh``'s batch axis, as
     the compiled segment expects it: XLA may return a leaf that is the same in every world (a
@@ -526,7 +532,8 @@ def rollout(
     outs = []
     for start in starts:
         idx = np.minimum(np.arange(start, start + chunk), n - 1)  # pad with copies of the last world
-        part = jax.tree_util.tree_map(lambda x: jnp.asarray(x)[idx], worlds)
+        # one chunk of every world: the worlds as they are (no gather to compile per leaf)
+        part = worlds if (start == 0 and chunk == n) else jax.tree_util.tree_map(lambda x: jnp.asarray(x)[idx], worlds)
         if mesh is not None:
             part = _place(part, mesh)
         if compiled is None:  # compiling is its own phase, timed apart from the flight
@@ -546,7 +553,7 @@ def rollout(
                 carry, seg_rows = segment(model, part, reference, carry)
                 carry = _by_batch(carry, mesh)
                 if seg_rows is not None:
-                    seg_rows = jax.tree_util.tree_map(lambda x: np.asarray(_to_host(x[:keep])), seg_rows)
+                    seg_rows = jax.tree_util.tree_map(lambda x: np.asarray(_to_host(_first(x, keep))), seg_rows)
                     if rows_sink is not None:
                         rows_sink(start, k * (steps_per_call // record_every), seg_rows)
                     else:
@@ -558,10 +565,10 @@ def rollout(
                 rows = jax.tree_util.tree_map(lambda *xs: np.concatenate(xs, axis=1), *rows)
             o = _rows_into(o, rows or None, bool(rollout_kwargs.get("record_states")),
                            bool(rollout_kwargs.get("record_statistics")))
-            out = jax.tree_util.tree_map(lambda x: x[:keep], (final, o))
+            out = jax.tree_util.tree_map(lambda x: _first(x, keep), (final, o))
             outs.append(_to_host(out) if to_host else out)
             continue
-        out = jax.tree_util.tree_map(lambda x: x[:keep], out)
+        out = jax.tree_util.tree_map(lambda x: _first(x, keep), out)
         outs.append(_to_host(out) if to_host else out)
     if bar is not None:
         bar.close()

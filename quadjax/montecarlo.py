@@ -877,7 +877,8 @@ def _first_statistics_of(engine: Engine, model: Any, backends: tuple, worlds: Wo
     """Whether the first world's backends record StepStatistics (a reference for the errors)."""
     from quadjax import sim
 
-    first = jax.tree_util.tree_map(lambda x: jnp.asarray(x)[0], worlds)
+    # shapes only: slicing the first world of every leaf eagerly would compile a program per leaf
+    first = jax.tree_util.tree_map(lambda x: jax.ShapeDtypeStruct(np.shape(x)[1:], jnp.result_type(x)), worlds)
     _, s0 = jax.eval_shape(lambda w: batch.init_world(engine, model, backends, w), first)
     return sim._first_statistics(s0.ctrl) is not None
 

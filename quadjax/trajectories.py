@@ -71,8 +71,11 @@ class Trajectory:
 
     @property
     def duration(self) -> Array:
-        """Time of the last valid row."""
-        return self.t[self.length - 1]
+        """Time of the last valid row (read on the host when nothing is traced: no program to
+        compile for it)."""
+        if isinstance(self.t, jax.core.Tracer) or isinstance(self.length, jax.core.Tracer) or np.ndim(self.length):
+            return self.t[self.length - 1]
+        return np.asarray(self.t)[int(self.length) - 1]
 
     @property
     def num_rows(self) -> int:

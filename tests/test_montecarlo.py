@@ -327,3 +327,31 @@ def test_example_runs_end_to_end(tmp_path):
     assert res.summary["worlds"] == 24 and res.positions.shape[0] == 10
     assert res.info["engine_name"] == "rigid"
     assert os.path.getsize(png) > 10_000
+
+
+def test_run_compiles_only_its_flight():
+    """``mc.run`` compiles the flight's own programs and nothing else: no eager per-leaf slice or
+    gather of the worlds (each a program of its own, 30-odd of them, half a second before the
+    flight). 37 worlds: shapes no other test has, so a cached eager op cannot hide one."""
+    import io
+    import logging
+    import re
+
+    traj = qj.load_csv("ellipse")
+    engine = qj.RigidEngine(qj.Scene())
+    model = engine.build(qj.IRIS)
+    backends = (qj.NonlinearController(trajectory=traj, model=qj.IRIS),)
+    worlds = mc.sample(jax.random.PRNGKey(3), 37, qj.IRIS, qj.State.create(np.asarray(traj.p[0])),
+                       mc.Sweep(mass=mc.Uniform(0.9, 1.1), wind_speed=mc.Uniform(0.0, 2.0)))
+    jax.block_until_ready(worlds)
+    log = io.StringIO()
+    handler = logging.StreamHandler(log)
+    logger = logging.getLogger("jax")
+    logger.addHandler(handler)
+    try:
+        with jax.log_compiles(True):
+            mc.run(engine, model, backends, worlds, 50, progress=False)
+    finally:
+        logger.removeHandler(handler)
+    compiled = re.findall(r"Finished XLA compilation of (\S+)", log.getvalue())
+    assert compiled and all(name in ("jit(one)", "jit(start)", "jit(segment)", "jit(finish)") for name in compiled), compiled
