@@ -27,6 +27,7 @@ from quadjax.backends import Backend
 from quadjax.state import State
 from quadjax.trajectories import Reference, Trajectory
 from quadjax.constants import DEFAULT_GAINS, GRAVITY  # DEFAULT_GAINS: the seed's gains
+from quadjax.gain_io import FEEDFORWARD_FLOOR_RULE, valid_feedforward_floor
 from quadjax.vehicle import ROTOR_OUT_EFFICIENCY, Allocation, Vehicle, allocate_components
 
 Array = jax.Array
@@ -110,22 +111,15 @@ def _float_leaf(value: Any, dtype: Any) -> Array:
     return to_jax(np.float64(value), dtype)
 
 
-#: The smallest positive ``feedforward_floor``: below it ``f m g`` nears the float32 denormals.
-MIN_FEEDFORWARD_FLOOR = 1e-3
-
-
 def check_feedforward_floor(value: Any) -> Any:
     """``value`` if it is a valid ``feedforward_floor`` — one finite number, 0 or at least
-    :data:`MIN_FEEDFORWARD_FLOOR` (a fraction of the hover thrust) — else a ValueError that names
-    it; traced values are the caller's."""
+    :data:`quadjax.gain_io.MIN_FEEDFORWARD_FLOOR` (a fraction of the hover thrust) — else a
+    ValueError that names it; traced values are the caller's."""
     if isinstance(value, jax.core.Tracer):
         return value
-    number = isinstance(value, (int, float, np.floating, np.integer, np.ndarray, jax.Array)) and not isinstance(value, bool)
-    if (not number or np.ndim(value) != 0 or not np.isfinite(value)
-            or not (value == 0 or value >= MIN_FEEDFORWARD_FLOOR)):
-        raise ValueError(f"feedforward_floor must be a finite number >= 0 (a fraction of the hover thrust m g, "
-                         f"e.g. 0.5; 0: the tutorial's law; a positive one at least {MIN_FEEDFORWARD_FLOOR:g}); "
-                         f"got {value!r}")
+    number = isinstance(value, (np.floating, np.integer, np.ndarray, jax.Array)) and np.ndim(value) == 0
+    if not valid_feedforward_floor(value.item() if number else value):
+        raise ValueError(f"feedforward_floor must be {FEEDFORWARD_FLOOR_RULE}; got {value!r}")
     return value
 
 

@@ -21,7 +21,8 @@ from typing import Any
 
 from quadjax.constants import DEFAULT_GAINS
 
-__all__ = ["CONTROLLER_OPTIONS", "GAIN_NAMES", "check_gain", "parse_gains", "read_controller_options", "read_gains_file"]
+__all__ = ["CONTROLLER_OPTIONS", "FEEDFORWARD_FLOOR_RULE", "GAIN_NAMES", "MIN_FEEDFORWARD_FLOOR", "check_gain", "parse_gains",
+           "read_controller_options", "read_gains_file", "valid_feedforward_floor"]
 
 #: The gains, in order: position, velocity, integral, attitude, angular rate.
 GAIN_NAMES = tuple(DEFAULT_GAINS)
@@ -115,9 +116,24 @@ def read_gains_file(path: str | os.PathLike, *, positive: bool = False) -> dict:
     return {k: check_gain(k, v, positive=positive, where=path) for k, v in gains.items()}
 
 
+#: The smallest positive ``feedforward_floor``: below it ``f m g`` nears the float32 denormals.
+MIN_FEEDFORWARD_FLOOR = 1e-3
+#: What a ``feedforward_floor`` must be (:func:`quadjax.NonlinearController`), for error messages.
+FEEDFORWARD_FLOOR_RULE = (f"a finite number >= 0 (a fraction of the hover thrust m g, e.g. 0.5; 0: the tutorial's "
+                          f"law; a positive one at least {MIN_FEEDFORWARD_FLOOR:g})")
+
+
+def valid_feedforward_floor(value: Any) -> bool:
+    """Whether ``value`` is one number that :data:`FEEDFORWARD_FLOOR_RULE` allows (no JAX)."""
+    return (isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value)
+            and (value == 0 or value >= MIN_FEEDFORWARD_FLOOR))
+
+
 #: The controller options a gains file may carry (``"controller": {...}``, as
-#: :meth:`quadjax.tune.TuneResult.save` writes the ones the gains were tuned with).
-CONTROLLER_OPTIONS = ("feedforward_floor",)
+#: :meth:`quadjax.tune.TuneResult.save` writes the ones the gains were tuned with), and the rule
+#: each value follows.
+_OPTION_RULES = {"feedforward_floor": (valid_feedforward_floor, FEEDFORWARD_FLOOR_RULE)}
+CONTROLLER_OPTIONS = tuple(_OPTION_RULES)
 
 
 def read_controller_options(path: str | os.PathLike) -> dict:
@@ -127,8 +143,8 @@ def read_controller_options(path: str | os.PathLike) -> dict:
     Raises
     ------
     ValueError
-        ``controller`` is not an object, names an unknown option, or a value is not a finite
-        number >= 0 (named with the file).
+        ``controller`` is not an object, names an unknown option, or a value breaks its option's
+        rule (named with the file).
     """
     path, doc = _read_document(path)
     options = doc.get("controller", {})
@@ -138,7 +154,7 @@ def read_controller_options(path: str | os.PathLike) -> dict:
     if unknown:
         raise ValueError(f"{path}: unknown controller option(s) {unknown}; known: {', '.join(CONTROLLER_OPTIONS)}")
     for name, value in options.items():
-        if not (isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value)
-                and value >= 0):
-            raise ValueError(f"{path}: controller option {name} = {value!r}; expected a finite number >= 0")
+        valid, rule = _OPTION_RULES[name]
+        if not valid(value):
+            raise ValueError(f"{path}: controller option {name} = {value!r}; expected {rule}")
     return {k: float(v) for k, v in options.items()}
