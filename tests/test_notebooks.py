@@ -23,9 +23,11 @@ nbclient = pytest.importorskip("nbclient")
 NOTEBOOK_DIR = PROJECT_DIR / "notebooks"
 NOTEBOOKS = sorted(p.name for p in NOTEBOOK_DIR.glob("*.ipynb"))
 # notebooks too long for the default suite's 10-minute budget (opt in with -m slow); what they
-# show is covered in kind by tests/test_tune.py (03), tests/test_ekf.py and tests/test_sensors.py
-# (04) and by tests/test_faults.py and tests/test_dryden.py (05)
-SLOW: set[str] = {"03_gain_tuning.ipynb", "04_sensors_estimation.ipynb", "05_faults_and_wind.ipynb"}
+# show is covered in kind by tests/test_montecarlo.py (02), tests/test_tune.py (03),
+# tests/test_ekf.py and tests/test_sensors.py (04) and by tests/test_faults.py and
+# tests/test_dryden.py (05)
+SLOW: set[str] = {"02_monte_carlo.ipynb", "03_gain_tuning.ipynb", "04_sensors_estimation.ipynb",
+                  "05_faults_and_wind.ipynb"}
 CHECK = "import quadjax\nprint('quadjax from', quadjax.__file__)"
 
 
