@@ -31,6 +31,7 @@ import jax.numpy as jnp
 
 from quadjax import linalg
 from quadjax._pytree import pytree_dataclass
+from quadjax.vehicle import equal_share_hover_speed
 
 Array = jax.Array
 
@@ -189,12 +190,16 @@ def outcome() -> Metric:
 
 
 # ------------------------------------------------------------------------------ tuning
-def tracking_losses(steps: Array, hover_speed: Any, margin: tuple[float, float] | None = None) -> Metric:
+def tracking_losses(steps: Array, hover_speed: Any = None, margin: tuple[float, float] | None = None) -> Metric:
     """The tuning loss's terms over the first ``steps`` steps (a per-world horizon).
 
     ``position``: RMS ``|e_p|`` (m); ``attitude``: RMS ``|e_R|`` of the first backend's
     statistics; ``effort``: RMS over steps and rotors of ``(omega_cmd - hover_speed) /
-    max_rotor_speed``; ``max_position``: the largest ``|e_p|`` (m). ``hover_speed``: per rotor.
+    max_rotor_speed``; ``max_position``: the largest ``|e_p|`` (m). ``hover_speed``: per rotor,
+    or None (the default) for the flown vehicle's own equal-share hover speed
+    (:func:`quadjax.vehicle.equal_share_hover_speed` of the model's vehicle, computed once in
+    ``init`` and kept in the accumulator, so that every world of a batch, inside the Pallas kernel
+    too, measures its effort against its own vehicle).
 
     ``margin = (threshold, sharpness)`` adds the saturation-margin terms, read from the
     statistics' ``demand`` ``d_t`` (the largest ``omega_i**2 / max_i**2`` the allocation was asked
@@ -210,6 +215,8 @@ def tracking_losses(steps: Array, hover_speed: Any, margin: tuple[float, float] 
     def init(view):
         z = jnp.zeros((), _dtype(view))
         acc = dict(k=jnp.asarray(0, jnp.int32), ep=z, er=z, u=z, max=z)
+        if hover_speed is None:  # one scalar: every rotor's equal share is the same speed
+            acc["hover"] = linalg.split(equal_share_hover_speed(view.model.vehicle))[0]
         if margin is not None:
             acc.update(sat=z, dmax=z)
         return acc
@@ -226,10 +233,10 @@ def tracking_losses(steps: Array, hover_speed: Any, margin: tuple[float, float] 
         er2 = _worst(linalg.vdot(er, er), view)
         c = linalg.split(view.command)
         limit = linalg.split(view.model.vehicle.max_rotor_speed)
-        hover = linalg.split(hover_speed)
+        hover = (acc["hover"],) * len(c) if hover_speed is None else linalg.split(hover_speed)
         u2 = linalg.vsum(tuple(((c[i] - hover[i]) / limit[i]) ** 2 for i in range(len(c)))) / len(c)
         z = jnp.zeros_like(err2)
-        new = dict(k=acc["k"] + 1, ep=acc["ep"] + jnp.where(inside, err2, z),
+        new = dict(acc, k=acc["k"] + 1, ep=acc["ep"] + jnp.where(inside, err2, z),
                    er=acc["er"] + jnp.where(inside, er2, z), u=acc["u"] + jnp.where(inside, u2, z),
                    max=jnp.maximum(acc["max"], jnp.where(inside, err2, z)))
         if margin is not None:

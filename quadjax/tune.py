@@ -86,7 +86,7 @@ from quadjax.engines import WORLD_AXIS, get_engine
 from quadjax.scene import Scene
 from quadjax.trajectories import Trajectory
 from quadjax.constants import DT
-from quadjax.vehicle import IRIS, Vehicle, equal_share_hover_speed
+from quadjax.vehicle import IRIS, Vehicle
 
 Array = jax.Array
 
@@ -276,6 +276,9 @@ class Problem:
     trajectory_index: (B,) int, which trajectory each world flies.
     num_trajectories, samples: static sizes.
     num_steps: static, steps every world is flown (the longest horizon; shorter ones are masked).
+    horizons: static, each trajectory's horizon in steps (``steps`` of its worlds), as
+        :func:`make_problem` sets it; the Pallas kernel's path (:func:`tune`'s ``fused``) needs
+        it (a horizon is a constant of the kernel's metric), the generic path reads ``steps``.
     """
 
     worlds: Worlds
@@ -284,6 +287,7 @@ class Problem:
     num_trajectories: int = static_field(default=1)
     samples: int = static_field(default=1)
     num_steps: int = static_field(default=1)
+    horizons: tuple = static_field(default=())
 
     @property
     def size(self) -> int:
@@ -361,7 +365,7 @@ def make_problem(
     worlds = worlds.replace(trajectory=jax.tree_util.tree_map(lambda x: x[idx], stacked))
     return Problem(worlds=worlds, steps=jnp.asarray(np.repeat(steps, samples), jnp.int32),
                    trajectory_index=jnp.asarray(idx, jnp.int32), num_trajectories=len(trajs), samples=samples,
-                   num_steps=max(steps))
+                   num_steps=max(steps), horizons=tuple(steps))
 
 
 # ---------------------------------------------------------------------------------- loss
@@ -378,14 +382,52 @@ def world_metrics(engine: Any, model: Any, backends: tuple, gains: Gains, world:
     max_i**2``), :func:`quadjax.metrics.tracking_losses`.
     """
     m, s0 = batch.init_world(engine, model, backends, world.replace(gains=gains))
-    hover = equal_share_hover_speed(m.vehicle)
     _, out = sim.rollout(engine, m, backends, s0, num_steps, record_states=False, record_statistics=False,
                          checkpoint=checkpoint, fused="auto",
-                         metrics={"tracking": metrics_mod.tracking_losses(steps, hover, margin)})
+                         metrics={"tracking": metrics_mod.tracking_losses(steps, None, margin)})
+    return _flagged(out)
+
+
+def _flagged(out: Any) -> dict[str, Array]:
+    """A rollout's tracking losses, with ``diverged`` (the rollout's flag, or a non-finite loss)."""
     metrics = dict(out.metrics["tracking"])
-    finite = jnp.all(jnp.stack([jnp.isfinite(v) for v in metrics.values()]))
+    finite = jnp.all(jnp.stack([jnp.isfinite(v) for v in metrics.values()]), axis=0)
     metrics["diverged"] = out.diverged | ~finite
     return metrics
+
+
+def kernel_metrics(engine: Any, model: Any, backends: tuple, gains: Gains, problem: Problem,
+                   margin: tuple[float, float] | None = None, **tuning: Any) -> dict[str, Array]:
+    """:func:`world_metrics` of every world of ``problem`` at once, flown by the Pallas kernel.
+
+    ``gains``: one set per world (leading axis ``problem.size``), so that ``jax.grad`` with
+    respect to them gives every world's own gradient. The worlds of each distinct horizon
+    (``problem.horizons``) are one kernel call of :func:`quadjax.kernels.rollout_worlds` with the
+    same metric as the generic path (:func:`quadjax.metrics.tracking_losses`), flown for
+    ``problem.num_steps`` steps like every world there; ``tuning``: the kernel's options
+    (:data:`quadjax.batch.KERNEL_OPTIONS`: ``backward``, ``block``, ``interpret``, ...).
+    """
+    from quadjax import kernels
+
+    if len(problem.horizons) != problem.num_trajectories:
+        raise ValueError("the kernel's path needs Problem.horizons (one per trajectory, as make_problem sets "
+                         f"them); this problem has {len(problem.horizons)} for {problem.num_trajectories} "
+                         "trajectories")
+    per_world = np.repeat(np.asarray(problem.horizons, np.int64), problem.samples)
+    parts, order = [], []
+    for h in sorted(set(problem.horizons)):
+        idx = np.flatnonzero(per_world == h)
+        pick = (lambda x: x) if len(idx) == problem.size else (lambda x, i=idx: x[i])
+        worlds = jax.tree_util.tree_map(pick, problem.worlds).replace(gains=jax.tree_util.tree_map(pick, gains))
+        loop = sim.Loop(engine, backends, (("tracking", metrics_mod.tracking_losses(int(h), None, margin)),))
+        _, out = kernels.rollout_worlds(loop, engine, model, backends, worlds, batch.init_world, problem.num_steps,
+                                        **tuning)
+        parts.append(_flagged(out))
+        order.append(idx)
+    if len(parts) == 1:
+        return parts[0]
+    back = np.argsort(np.concatenate(order))  # the problem's own (trajectory-major) order
+    return {k: jnp.concatenate([p[k] for p in parts])[back] for k in parts[0]}
 
 
 def _combine(metrics: dict[str, Array], weights: LossWeights) -> Array:
@@ -445,21 +487,48 @@ def _world_weights(value: Array, problem: Problem, weights: LossWeights) -> Arra
     return w + tail
 
 
-def _value_and_grad_impl(engine, model, backends, weights, checkpoint):
+def _value_and_grad_impl(engine, model, backends, weights, checkpoint, kernel=None):
+    if kernel is not None:
+        return _kernel_value_and_grad(engine, model, backends, weights, dict(kernel))
     per_world = make_loss(engine, model, backends, weights, checkpoint=checkpoint).per_world
 
     def value_and_grad(log_gains, problem):
         vg = jax.value_and_grad(functools.partial(per_world, num_steps=problem.num_steps), has_aux=True)
         (value, m), g = jax.vmap(vg, in_axes=(None, 0, 0), axis_name=WORLD_AXIS)(
             log_gains, problem.worlds, problem.steps)
-        g_ok = jnp.all(jnp.stack([jnp.all(jnp.isfinite(x), axis=-1) for x in jax.tree_util.tree_leaves(g)]), axis=0)
-        bad = m["diverged"] | ~jnp.isfinite(value) | ~g_ok
-        value = jnp.where(bad, jnp.asarray(weights.diverged, value.dtype), value)
-        w = _world_weights(value, problem, weights)
-        grad = jax.tree_util.tree_map(lambda x: jnp.sum(jnp.where(bad[:, None], 0.0, w[:, None] * x), axis=0), g)
-        return (jnp.sum(w * value), {**m, "loss": value, "diverged": bad}), grad
+        return _masked(value, m, g, problem, weights)
 
     return value_and_grad
+
+
+def _kernel_value_and_grad(engine, model, backends, weights, tuning):
+    """:func:`_value_and_grad_impl` through the Pallas kernel: every world flies its own copy of
+    the log-gains, so the gradient of the summed world losses with respect to the copies is every
+    world's own gradient (one reverse pass of the kernel: ``tuning["backward"]``)."""
+
+    def value_and_grad(log_gains, problem):
+        copies = jax.tree_util.tree_map(lambda x: jnp.broadcast_to(x, (problem.size,) + jnp.shape(x)), log_gains)
+
+        def total(copies):
+            m = kernel_metrics(engine, model, backends, from_log(copies), problem, weights.margin, **tuning)
+            value = _combine(m, weights)
+            return jnp.sum(value), (value, m)
+
+        (_, (value, m)), g = jax.value_and_grad(total, has_aux=True)(copies)
+        return _masked(value, m, g, problem, weights)
+
+    return value_and_grad
+
+
+def _masked(value, m, g, problem, weights):
+    """``((loss, metrics), grad)`` from per-world values, metrics and gradients: a world whose
+    flight, loss or gradient is not finite is charged ``weights.diverged`` and gives no gradient."""
+    g_ok = jnp.all(jnp.stack([jnp.all(jnp.isfinite(x), axis=-1) for x in jax.tree_util.tree_leaves(g)]), axis=0)
+    bad = m["diverged"] | ~jnp.isfinite(value) | ~g_ok
+    value = jnp.where(bad, jnp.asarray(weights.diverged, value.dtype), value)
+    w = _world_weights(value, problem, weights)
+    grad = jax.tree_util.tree_map(lambda x: jnp.sum(jnp.where(bad[:, None], 0.0, w[:, None] * x), axis=0), g)
+    return (jnp.sum(w * value), {**m, "loss": value, "diverged": bad}), grad
 
 
 def make_value_and_grad(
@@ -519,12 +588,22 @@ def _controller(vehicle: Vehicle, sampling: str, sensors: Any = None, feedforwar
 
 @functools.lru_cache(maxsize=16)
 def _compiled(kind: str, engine: Any, vehicle: _ByValue, weights: LossWeights, checkpoint: bool | str,
-              sampling: str, sensors: _ByValue | None = None, feedforward_floor: float = 0.0):
-    """Jitted ``f(log_gains or gains, problem, model)``, cached so repeated calls compile once."""
+              sampling: str, sensors: _ByValue | None = None, feedforward_floor: float = 0.0,
+              kernel: tuple | None = None):
+    """Jitted ``f(log_gains or gains, problem, model)``, cached so repeated calls compile once.
+    ``kernel``: None (the generic path) or the Pallas kernel's options as sorted ``(name, value)``
+    pairs (:func:`_kernel_options`)."""
     backends = _controller(vehicle.value, sampling, None if sensors is None else sensors.value, feedforward_floor)
     if kind == "value_and_grad":
         return jax.jit(lambda lg, problem, model: _value_and_grad_impl(
-            engine, model, backends, weights, checkpoint)(lg, problem))
+            engine, model, backends, weights, checkpoint, kernel)(lg, problem))
+
+    if kernel is not None:
+        def through_kernel(gains, problem, model):
+            per_world = jax.tree_util.tree_map(lambda x: jnp.broadcast_to(x, (problem.size,) + jnp.shape(x)), gains)
+            return kernel_metrics(engine, model, backends, per_world, problem, weights.margin, **dict(kernel))
+
+        return jax.jit(through_kernel)
 
     def metrics(gains, problem, model):
         return jax.vmap(lambda w, s: world_metrics(engine, model, backends, gains, w, s, problem.num_steps,
@@ -652,6 +731,44 @@ def _checkpoint(engine: Any, checkpoint: bool | str) -> bool | str:
     return remat.resolve(checkpoint, engine, otherwise=False)
 
 
+def _kernel_options(kernel: bool | str, backward: str, engine: Any, model: Any, backends: tuple,
+                    problems: Sequence[Problem | None]) -> tuple | None:
+    """:func:`tune`'s and :func:`evaluate`'s ``kernel`` and ``backward`` resolved: None (the
+    generic path) or the kernel's options for :func:`_compiled`. ``"auto"`` takes the kernel on a
+    GPU when every horizon of every problem has :data:`quadjax.batch.KERNEL_MIN_WORLDS` worlds or
+    more and the kernel covers the configuration (:func:`quadjax.kernels.supports`)."""
+    if kernel not in (True, False, "auto") or isinstance(kernel, (int, float)) and not isinstance(kernel, bool):
+        raise ValueError(f"kernel must be True, False or 'auto'; got {kernel!r}")
+    if backward not in ("xla", "kernel"):
+        raise ValueError(f"backward must be 'xla' (jax.vjp of the XLA loop) or 'kernel' (the backward Pallas kernel); "
+                         f"got {backward!r}")
+    if kernel is False:
+        return None
+    problems = [p for p in problems if p is not None]
+    if kernel == "auto":
+        if jax.devices()[0].platform != "gpu":
+            return None
+        for p in problems:
+            if len(p.horizons) != p.num_trajectories:
+                return None
+            sizes = np.unique(np.repeat(np.asarray(p.horizons), p.samples), return_counts=True)[1]
+            if sizes.min() < batch.KERNEL_MIN_WORLDS:
+                return None
+    from quadjax import kernels
+
+    for p in problems:
+        first = jax.tree_util.tree_map(lambda x: x[0], p.worlds)
+        m, s0 = batch.init_world(engine, model, backends, first)
+        reason = kernels.supports(engine, m, backends, s0)
+        if reason is not None:
+            if kernel == "auto":
+                return None
+            raise ValueError(f"kernel=True, but the Pallas kernel does not cover this: {reason}")
+        if len(p.horizons) != p.num_trajectories:
+            raise ValueError("kernel=True needs Problem.horizons (one per trajectory, as make_problem sets them)")
+    return (("backward", backward),)
+
+
 def _setup(engine, scene, vehicle, dt):
     if scene is not None and not isinstance(engine, str):
         raise ValueError("scene is used with an engine name only; an engine object brings its own scene")
@@ -709,6 +826,8 @@ def tune(
     sensors: Any = None,
     stratified: bool = True,
     feedforward_floor: float = 0.0,
+    kernel: bool | str = "auto",
+    backward: str = "xla",
 ) -> TuneResult:
     """Tune the geometric controller's gains by gradient descent on :func:`make_loss`.
 
@@ -773,6 +892,15 @@ def tune(
         the default, is the tutorial's law). The gains are tuned for that law and should be flown
         with it: :meth:`TuneResult.save` records it and ``quadjax fly --gains-file`` applies it.
         ``docs/tuning.md``'s recipe uses 0.5.
+    kernel: fly the worlds in the Pallas kernel (:mod:`quadjax.kernels`): ``"auto"`` (default) on a
+        GPU when each horizon's worlds (the samples of the trajectories of one duration) number
+        :data:`quadjax.batch.KERNEL_MIN_WORLDS` or more and the kernel covers the configuration
+        (:func:`quadjax.kernels.supports`: the rigid engine), ``True`` always (on a CPU it runs in Pallas' interpreter, slowly:
+        for tests), ``False`` never. Same losses and gradients as the generic path
+        (``docs/tuning.md``); ``checkpoint`` is then not used.
+    backward: the kernel's reverse pass (:func:`quadjax.kernels.loop`): ``"xla"`` (default:
+        ``jax.vjp`` of the XLA loop it compiles from) or ``"kernel"`` (the backward Pallas kernel,
+        forward recomputed from stored carries).
     """
     t_start = time.perf_counter()
     check_feedforward_floor(feedforward_floor)
@@ -811,10 +939,12 @@ def tune(
     engine, model = _setup(engine, scene, vehicle, dt)
     suite = None if sensors is None else _ByValue(sensors)
     floor = float(feedforward_floor)
+    fast = _kernel_options(kernel, backward, engine, model, _controller(vehicle, sampling, sensors, floor),
+                           (problem, validation))
     compiled = _compiled("value_and_grad", engine, _ByValue(vehicle), weights, _checkpoint(engine, checkpoint),
-                         sampling, suite, floor)
+                         sampling, suite, floor, fast)
     forward = _compiled("metrics", engine, _ByValue(vehicle), _forward_weights(weights), False, sampling, suite,
-                        floor)
+                        floor, fast)
 
     percentile = _percentile(validation_statistic)
 
@@ -963,12 +1093,13 @@ def evaluate(
     sampling: str = "row",
     weights: LossWeights = LossWeights(),
     feedforward_floor: float = 0.0,
+    kernel: bool | str = "auto",
 ) -> Evaluation:
     """Fly ``gains`` on every (trajectory, sample) world with the tuning's own machinery
     (:func:`world_metrics`, forward only). Give ``trajectories`` (and ``key``, ``samples``,
     ``sweep``) or a ready ``problem``; use another ``key`` than the tuning's for held-out samples.
     ``feedforward_floor``: the controller's (:func:`tune`); evaluate tuned gains with the value
-    they were tuned with."""
+    they were tuned with. ``kernel``: fly the worlds in the Pallas kernel (:func:`tune`)."""
     check_feedforward_floor(feedforward_floor)
     dtype = dtype_of(vehicle.mass)
     gains = as_gains(gains, dtype)
@@ -978,8 +1109,10 @@ def evaluate(
         key = jax.random.PRNGKey(0) if key is None else key
         problem = make_problem(trajectories, key, samples, sweep=sweep, vehicle=vehicle, dt=dt, settle=settle)
     engine, model = _setup(engine, scene, vehicle, dt)
+    floor = float(feedforward_floor)
+    fast = _kernel_options(kernel, "xla", engine, model, _controller(vehicle, sampling, None, floor), (problem,))
     run = _compiled("metrics", engine, _ByValue(vehicle), _forward_weights(weights, margin=True), False, sampling,
-                    None, float(feedforward_floor))
+                    None, floor, fast)
     m = jax.device_get(run(gains, problem, model))
     loss = np.asarray(_combine(m, weights))
     bad = np.asarray(m["diverged"]) | ~np.isfinite(loss)

@@ -699,9 +699,16 @@ def force_and_torques_to_velocities(vehicle: Vehicle, force: Array, torque: Arra
 def equal_share_hover_speed(vehicle: Vehicle, gravity: float = GRAVITY) -> Array:
     """The speed at which every rotor carries an equal share of the weight, one per rotor:
     ``sqrt(m g / sum_i k_T,i)`` (the reference of the tuning loss's effort term). Unlike
-    :func:`hover_rotor_speeds` it ignores the torque balance (which differs per rotor)."""
-    speed = jnp.sqrt(vehicle.mass * gravity / linalg.total(vehicle.thrust_coefficient))
-    return speed * jnp.ones_like(jnp.asarray(vehicle.thrust_coefficient))
+    :func:`hover_rotor_speeds` it ignores the torque balance (which differs per rotor).
+
+    A vehicle whose ``thrust_coefficient`` is a tuple of per-rotor scalars (the component form the
+    fused loops and the Pallas kernel run on, :mod:`quadjax.linalg`) gives a tuple of speeds."""
+    kt = vehicle.thrust_coefficient
+    if isinstance(kt, tuple):
+        speed = jnp.sqrt(vehicle.mass * gravity / linalg.vsum(kt))
+        return tuple(speed for _ in kt)
+    speed = jnp.sqrt(vehicle.mass * gravity / linalg.total(kt))
+    return speed * jnp.ones_like(jnp.asarray(kt))
 
 
 def hover_rotor_speeds(vehicle: Vehicle, gravity: float = GRAVITY) -> Array:

@@ -423,6 +423,80 @@ def test_feedforward_floor_reaches_the_tuned_controller(problem):
         qt.tune(["ellipse"], feedforward_floor=-0.5)
 
 
+def _kernel_and_generic(problem, weights, floor=0.0, backward="xla", lg=None):
+    """``((loss, metrics), grad)`` of the same problem by the generic path and through the
+    Pallas kernel (Pallas' interpreter on the CPU)."""
+    engine = qj.RigidEngine(qj.Scene(ground=True))
+    model = engine.build(qj.IRIS, 1 / 250)
+    lg = qt.to_log(qt.as_gains({"Kp": [10.0, 11.0, 12.0]})) if lg is None else lg
+    out = []
+    for kernel in (None, (("backward", backward),)):
+        vg = qt._compiled("value_and_grad", engine, qt._ByValue(qj.IRIS), weights, False, "row", None, floor, kernel)
+        out.append(vg(lg, problem, model))
+    return out
+
+
+def _assert_same_tuning(got, want, rtol):
+    (l_g, m_g), g_g = got
+    (l_w, m_w), g_w = want
+    np.testing.assert_allclose(float(l_g), float(l_w), rtol=rtol)
+    assert set(m_g) == set(m_w)
+    for k in m_w:
+        np.testing.assert_allclose(np.asarray(m_g[k]), np.asarray(m_w[k]), rtol=rtol, atol=1e-12, err_msg=k)
+    for name, a, b in zip(qt.GAIN_NAMES, jax.tree_util.tree_leaves(g_g), jax.tree_util.tree_leaves(g_w)):
+        b = np.asarray(b)
+        assert np.abs(b).max() > 0, name  # a real gradient is compared
+        np.testing.assert_allclose(np.asarray(a), b, rtol=rtol, atol=rtol * np.abs(b).max(), err_msg=name)
+
+
+def test_tuning_through_the_kernel_is_the_generic_path(pieces):
+    """tune(kernel=True) flies every world in the Pallas kernel (here in its interpreter): the
+    loss, every world's metrics (the saturation margin included) and the gradient equal the
+    generic path's (vmap of each world's own value_and_grad), and a world that diverged (a NaN
+    start) is flagged and gives no gradient on both paths, whatever the other worlds do."""
+    piece = _piece("back_and_forth_fast.csv", 0.2)
+    problem = qt.make_problem([piece], jax.random.PRNGKey(3), samples=4, settle=0.0)
+    p = problem.worlds.state.position
+    problem = problem.replace(worlds=problem.worlds.replace(state=problem.worlds.state.replace(
+        position=p.at[2, 0].set(jnp.nan))))
+    generic, kernel = _kernel_and_generic(problem, qt.LossWeights(saturation=1.0), floor=0.5)
+    _assert_same_tuning(kernel, generic, rtol=2e-5)
+    assert list(np.asarray(kernel[0][1]["diverged"])) == [False, False, True, False]
+
+
+@pytest.mark.slow  # two horizons and the backward kernel: three more kernels in the interpreter
+def test_tuning_through_the_backward_kernel_over_two_horizons():
+    """Trajectories of two durations are two kernel calls whose worlds come back in the problem's
+    order; the backward Pallas kernel gives the generic path's gradient too."""
+    pieces = [_piece("ellipse.csv", 0.2), _piece("back_and_forth_fast.csv", 0.3)]
+    problem = qt.make_problem(pieces, jax.random.PRNGKey(0), samples=2, settle=0.0)
+    assert problem.horizons == (50, 75)
+    generic, kernel = _kernel_and_generic(problem, qt.LossWeights(saturation=1.0), backward="kernel")
+    _assert_same_tuning(kernel, generic, rtol=2e-5)
+
+
+def test_kernel_choice():
+    """kernel='auto' keeps the generic path on a CPU, and refuses nothing there; kernel=True is
+    refused where the kernel does not fly the configuration, and a bad value is named."""
+    engine = qj.RigidEngine(qj.Scene(ground=True))
+    model = engine.build(qj.IRIS, 1 / 250)
+    piece = _piece("ellipse.csv", 0.2)
+    problem = qt.make_problem([piece], jax.random.PRNGKey(0), samples=2, settle=0.0)
+    backends = qt._controller(qj.IRIS, "row")
+    assert qt._kernel_options("auto", "xla", engine, model, backends, (problem,)) is None  # the CPU
+    assert qt._kernel_options(False, "kernel", engine, model, backends, (problem,)) is None
+    assert qt._kernel_options(True, "kernel", engine, model, backends, (problem, None)) == (("backward", "kernel"),)
+    with pytest.raises(ValueError, match="kernel must be True, False or 'auto'; got 'yes'"):
+        qt._kernel_options("yes", "xla", engine, model, backends, (problem,))
+    with pytest.raises(ValueError, match="backward must be 'xla'"):
+        qt._kernel_options(True, "pallas", engine, model, backends, (problem,))
+    with pytest.raises(ValueError, match="Problem.horizons"):
+        qt._kernel_options(True, "xla", engine, model, backends, (problem.replace(horizons=()),))
+    mjx, mjx_model = qt._setup("mjx", None, qj.IRIS, 1 / 250)
+    with pytest.raises(ValueError, match="kernel=True, but the Pallas kernel does not cover this"):
+        qt._kernel_options(True, "xla", mjx, mjx_model, backends, (problem,))
+
+
 # ------------------------------------------------------------------------------------- JSON
 def test_save_load_roundtrip(tmp_path, tuned):
     path = tuned.save(tmp_path / "gains.json", note="test")
