@@ -731,22 +731,27 @@ def _checkpoint(engine: Any, checkpoint: bool | str) -> bool | str:
     return remat.resolve(checkpoint, engine, otherwise=False)
 
 
-def _kernel_options(kernel: bool | str, backward: str, engine: Any, model: Any, backends: tuple,
+def _kernel_options(kernel: bool | str, backward: str | None, engine: Any, model: Any, backends: tuple,
                     problems: Sequence[Problem | None]) -> tuple | None:
     """:func:`tune`'s and :func:`evaluate`'s ``kernel`` and ``backward`` resolved: None (the
-    generic path) or the kernel's options for :func:`_compiled`. ``"auto"`` takes the kernel on a
-    GPU when every horizon of every problem has :data:`quadjax.batch.KERNEL_MIN_WORLDS` worlds or
-    more and the kernel covers the configuration (:func:`quadjax.kernels.supports`)."""
+    generic path) or the kernel's options for :func:`_compiled`; ``backward=None`` for a forward
+    pass. ``"auto"`` takes the kernel on a GPU when every horizon of every problem has
+    :data:`quadjax.batch.KERNEL_MIN_WORLDS` worlds or more and the kernel covers the
+    configuration (:func:`quadjax.kernels.supports`); for a gradient only with
+    ``backward="kernel"``: the XLA backward of the kernel is slower than the fused loop's
+    gradient (``docs/kernels.md``), so tuning by default stays on the fused loop."""
     if kernel not in (True, False, "auto") or isinstance(kernel, (int, float)) and not isinstance(kernel, bool):
         raise ValueError(f"kernel must be True, False or 'auto'; got {kernel!r}")
-    if backward not in ("xla", "kernel"):
+    if backward not in ("xla", "kernel", None):
         raise ValueError(f"backward must be 'xla' (jax.vjp of the XLA loop) or 'kernel' (the backward Pallas kernel); "
                          f"got {backward!r}")
     if kernel is False:
         return None
     problems = [p for p in problems if p is not None]
+    if not problems:  # nothing to fly (no validation set)
+        return None
     if kernel == "auto":
-        if jax.devices()[0].platform != "gpu":
+        if jax.devices()[0].platform != "gpu" or backward == "xla":
             return None
         for p in problems:
             if len(p.horizons) != p.num_trajectories:
@@ -766,7 +771,7 @@ def _kernel_options(kernel: bool | str, backward: str, engine: Any, model: Any, 
             raise ValueError(f"kernel=True, but the Pallas kernel does not cover this: {reason}")
         if len(p.horizons) != p.num_trajectories:
             raise ValueError("kernel=True needs Problem.horizons (one per trajectory, as make_problem sets them)")
-    return (("backward", backward),)
+    return (("backward", backward or "xla"),)
 
 
 def _setup(engine, scene, vehicle, dt):
@@ -895,12 +900,15 @@ def tune(
     kernel: fly the worlds in the Pallas kernel (:mod:`quadjax.kernels`): ``"auto"`` (default) on a
         GPU when each horizon's worlds (the samples of the trajectories of one duration) number
         :data:`quadjax.batch.KERNEL_MIN_WORLDS` or more and the kernel covers the configuration
-        (:func:`quadjax.kernels.supports`: the rigid engine), ``True`` always (on a CPU it runs in Pallas' interpreter, slowly:
-        for tests), ``False`` never. Same losses and gradients as the generic path
-        (``docs/tuning.md``); ``checkpoint`` is then not used.
+        (:func:`quadjax.kernels.supports`: the rigid engine) — the validation pass always, the
+        gradient with ``backward="kernel"`` only —, ``True`` always (on a CPU it runs in Pallas'
+        interpreter, slowly: for tests), ``False`` never. Same losses and gradients as the generic
+        path; ``checkpoint`` is then not used.
     backward: the kernel's reverse pass (:func:`quadjax.kernels.loop`): ``"xla"`` (default:
-        ``jax.vjp`` of the XLA loop it compiles from) or ``"kernel"`` (the backward Pallas kernel,
-        forward recomputed from stored carries).
+        ``jax.vjp`` of the XLA loop the kernel compiles from, slower on a GPU than the fused
+        loop's own gradient, so ``kernel="auto"`` keeps the gradient there) or ``"kernel"`` (the
+        backward Pallas kernel, which recomputes the forward from stored carries;
+        ``docs/tuning.md``, "Tuning through the kernel").
     """
     t_start = time.perf_counter()
     check_feedforward_floor(feedforward_floor)
@@ -939,12 +947,11 @@ def tune(
     engine, model = _setup(engine, scene, vehicle, dt)
     suite = None if sensors is None else _ByValue(sensors)
     floor = float(feedforward_floor)
-    fast = _kernel_options(kernel, backward, engine, model, _controller(vehicle, sampling, sensors, floor),
-                           (problem, validation))
+    controller = _controller(vehicle, sampling, sensors, floor)
     compiled = _compiled("value_and_grad", engine, _ByValue(vehicle), weights, _checkpoint(engine, checkpoint),
-                         sampling, suite, floor, fast)
+                         sampling, suite, floor, _kernel_options(kernel, backward, engine, model, controller, (problem,)))
     forward = _compiled("metrics", engine, _ByValue(vehicle), _forward_weights(weights), False, sampling, suite,
-                        floor, fast)
+                        floor, _kernel_options(kernel, None, engine, model, controller, (validation,)))
 
     percentile = _percentile(validation_statistic)
 
@@ -1110,7 +1117,7 @@ def evaluate(
         problem = make_problem(trajectories, key, samples, sweep=sweep, vehicle=vehicle, dt=dt, settle=settle)
     engine, model = _setup(engine, scene, vehicle, dt)
     floor = float(feedforward_floor)
-    fast = _kernel_options(kernel, "xla", engine, model, _controller(vehicle, sampling, None, floor), (problem,))
+    fast = _kernel_options(kernel, None, engine, model, _controller(vehicle, sampling, None, floor), (problem,))
     run = _compiled("metrics", engine, _ByValue(vehicle), _forward_weights(weights, margin=True), False, sampling,
                     None, floor, fast)
     m = jax.device_get(run(gains, problem, model))

@@ -475,17 +475,35 @@ def test_tuning_through_the_backward_kernel_over_two_horizons():
     _assert_same_tuning(kernel, generic, rtol=2e-5)
 
 
+@pytest.mark.slow  # four kernels in the interpreter
+def test_tune_and_evaluate_through_the_kernel():
+    """tune(kernel=True) and evaluate(kernel=True), as users call them, give the generic path's
+    histories (training and validation loss) and evaluation."""
+    piece = _piece("back_and_forth_fast.csv", 0.2)
+    kw = dict(samples=2, iterations=2, settle=0.0, validation=2, progress=False, feedforward_floor=0.5)
+    fast = qt.tune([piece], kernel=True, backward="kernel", **kw)
+    slow = qt.tune([piece], kernel=False, **kw)
+    np.testing.assert_allclose(fast.loss_history, slow.loss_history, rtol=2e-5)
+    np.testing.assert_allclose(fast.validation_history, slow.validation_history, rtol=2e-5)
+    a = qt.evaluate(fast.gains, [piece], samples=2, settle=0.0, kernel=True)
+    b = qt.evaluate(fast.gains, [piece], samples=2, settle=0.0, kernel=False)
+    for name in ("position", "attitude", "effort", "max_position", "loss", "saturation", "max_demand"):
+        np.testing.assert_allclose(getattr(a, name), getattr(b, name), rtol=2e-5, err_msg=name)
+
+
 def test_kernel_choice():
-    """kernel='auto' keeps the generic path on a CPU, and refuses nothing there; kernel=True is
+    """kernel='auto' keeps the generic path on a CPU; kernel=True is
     refused where the kernel does not fly the configuration, and a bad value is named."""
     engine = qj.RigidEngine(qj.Scene(ground=True))
     model = engine.build(qj.IRIS, 1 / 250)
     piece = _piece("ellipse.csv", 0.2)
     problem = qt.make_problem([piece], jax.random.PRNGKey(0), samples=2, settle=0.0)
     backends = qt._controller(qj.IRIS, "row")
-    assert qt._kernel_options("auto", "xla", engine, model, backends, (problem,)) is None  # the CPU
+    assert qt._kernel_options("auto", "kernel", engine, model, backends, (problem,)) is None  # the CPU
     assert qt._kernel_options(False, "kernel", engine, model, backends, (problem,)) is None
     assert qt._kernel_options(True, "kernel", engine, model, backends, (problem, None)) == (("backward", "kernel"),)
+    assert qt._kernel_options(True, None, engine, model, backends, (problem,)) == (("backward", "xla"),)  # forward
+    assert qt._kernel_options(True, None, engine, model, backends, (None,)) is None  # no validation set
     with pytest.raises(ValueError, match="kernel must be True, False or 'auto'; got 'yes'"):
         qt._kernel_options("yes", "xla", engine, model, backends, (problem,))
     with pytest.raises(ValueError, match="backward must be 'xla'"):
