@@ -80,10 +80,10 @@ def main(argv=None) -> int:
     out.parent.mkdir(parents=True, exist_ok=True)
     reference = None
     print(f"{'path':12s} {'compile s':>10s} {'iteration s':>12s} {'steps/s':>10s} {'loss diff':>10s} {'grad diff':>10s}")
-    for name in args.paths:
+    for name in sorted(args.paths, key=lambda n: n != "generic"):  # the reference first
         kernel = PATHS[name]
-        vg = qt._compiled("value_and_grad", engine, qt._ByValue(qj.IRIS), weights, checkpoint, "row", None, 0.5,
-                          kernel)
+        vg = qt._compiled("value_and_grad", engine, qt._ByValue(qj.IRIS), weights, checkpoint, "row", sensors=None,
+                          feedforward_floor=0.5, kernel=kernel)  # what tune() compiles
         case = dict(path=name)
         try:
             t0 = time.perf_counter()

@@ -361,15 +361,27 @@ def default_chunk(worlds: Worlds, num_steps: int, rows_per_world: int = 0) -> in
     return min(n, 1 << (fit.bit_length() - 1))
 
 
-def _kernel_applies(engine: Engine, model: Any, backends: tuple, worlds: Worlds, options: dict) -> bool:
+def on_gpu() -> bool:
+    """Whether JAX's default device is a GPU (where ``fused="auto"`` may pick the kernel)."""
+    return jax.devices()[0].platform == "gpu"
+
+
+def kernel_refusal(engine: Engine, model: Any, backends: tuple, worlds: Worlds, **options: Any) -> str | None:
+    """None if the Pallas kernel can fly these worlds (judged on the first), else the reason
+    (:func:`quadjax.kernels.supports`; ``options``: the rollout's ``record_*`` and ``metrics``)."""
     from quadjax import kernels
 
-    if jax.devices()[0].platform != "gpu":
-        return False
+    reason = sim.fusable(engine, model)  # before building a world: an MJX world is not cheap
+    if reason is not None:
+        return reason
     first = jax.tree_util.tree_map(lambda x: jnp.asarray(x)[0], worlds)
     m, s0 = init_world(engine, model, backends, first)
     keep = ("record_states", "record_statistics", "record_every", "metrics")
-    return kernels.supports(engine, m, backends, s0, **{k: v for k, v in options.items() if k in keep}) is None
+    return kernels.supports(engine, m, backends, s0, **{k: v for k, v in options.items() if k in keep})
+
+
+def _kernel_applies(engine: Engine, model: Any, backends: tuple, worlds: Worlds, options: dict) -> bool:
+    return on_gpu() and kernel_refusal(engine, model, backends, worlds, **options) is None
 
 
 def _mesh() -> Mesh:

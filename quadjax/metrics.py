@@ -212,7 +212,11 @@ def tracking_losses(steps: Array, hover_speed: Any = None, margin: tuple[float, 
     if margin is not None:
         threshold, sharpness = (float(x) for x in margin)
 
+    single = "tracking_losses measures one vehicle per world (the tuning loss); this world has several"
+
     def init(view):
+        if not _single(view):
+            raise ValueError(single)
         z = jnp.zeros((), _dtype(view))
         acc = dict(k=jnp.asarray(0, jnp.int32), ep=z, er=z, u=z, max=z)
         if hover_speed is None:  # one scalar: every rotor's equal share is the same speed
@@ -226,7 +230,7 @@ def tracking_losses(steps: Array, hover_speed: Any = None, margin: tuple[float, 
             raise ValueError("tracking_losses needs a backend that records StepStatistics (its e_p and e_R), "
                              "e.g. NonlinearController")
         if not _single(view):
-            raise ValueError("tracking_losses measures one vehicle per world (the tuning loss); this world has several")
+            raise ValueError(single)
         inside = acc["k"] < steps
         err2 = _position_error_sq(view)
         er = vec(view.statistics.er)

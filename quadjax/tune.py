@@ -59,6 +59,13 @@ it is not rematerialised (``checkpoint=False``); the measured costs of each mode
 ``docs/tuning.md``. Each world's loss terms are a metric of the one rollout
 (:func:`quadjax.metrics.tracking_losses`), so nothing is recorded per step and the rigid engine
 flies the fused loop (``fused="auto"``).
+
+**Through the Pallas kernel** (``tune(kernel=...)``, :func:`kernel_metrics`): every world flies
+its own copy of the log-gains in :mod:`quadjax.kernels`, so one reverse pass of the kernel gives
+every world's gradient, masked as above; the worlds of each horizon (``Problem.horizons``) are
+one kernel call. ``kernel="auto"`` takes it on a GPU from
+:data:`quadjax.batch.KERNEL_MIN_WORLDS` worlds per horizon, for the gradient only with
+``backward="kernel"`` (``docs/tuning.md``, "Tuning through the kernel").
 """
 
 from __future__ import annotations
@@ -277,7 +284,7 @@ class Problem:
     num_trajectories, samples: static sizes.
     num_steps: static, steps every world is flown (the longest horizon; shorter ones are masked).
     horizons: static, each trajectory's horizon in steps (``steps`` of its worlds), as
-        :func:`make_problem` sets it; the Pallas kernel's path (:func:`tune`'s ``fused``) needs
+        :func:`make_problem` sets it; the Pallas kernel's path (:func:`tune`'s ``kernel``) needs
         it (a horizon is a constant of the kernel's metric), the generic path reads ``steps``.
     """
 
@@ -388,6 +395,29 @@ def world_metrics(engine: Any, model: Any, backends: tuple, gains: Gains, world:
     return _flagged(out)
 
 
+def per_world(tree: Any, n: int) -> Any:
+    """``tree`` (e.g. one set of gains) repeated along a new leading axis of ``n`` worlds."""
+    return jax.tree_util.tree_map(lambda x: jnp.broadcast_to(x, (n,) + jnp.shape(x)), tree)
+
+
+def _horizons_refusal(problem: Problem, check_steps: bool = True) -> str | None:
+    """None if ``problem.horizons`` gives each trajectory's horizon (and, with ``check_steps``
+    and concrete ``steps``, agrees with every world's ``steps``), else what is missing."""
+    if len(problem.horizons) != problem.num_trajectories:
+        return (f"Problem.horizons (one per trajectory, as make_problem sets them); this problem has "
+                f"{len(problem.horizons)} for {problem.num_trajectories} trajectories")
+    if check_steps:
+        try:
+            steps = np.asarray(problem.steps)
+        except jax.errors.TracerArrayConversionError:  # inside a trace: nothing to compare
+            return None
+        want = np.repeat(np.asarray(problem.horizons, np.int64), problem.samples)
+        if not np.array_equal(steps, want):
+            return ("Problem.horizons that agree with Problem.steps (each trajectory's worlds count its horizon); "
+                    "a problem whose steps were changed needs its horizons changed too")
+    return None
+
+
 def _flagged(out: Any) -> dict[str, Array]:
     """A rollout's tracking losses, with ``diverged`` (the rollout's flag, or a non-finite loss)."""
     metrics = dict(out.metrics["tracking"])
@@ -409,10 +439,14 @@ def kernel_metrics(engine: Any, model: Any, backends: tuple, gains: Gains, probl
     """
     from quadjax import kernels
 
-    if len(problem.horizons) != problem.num_trajectories:
-        raise ValueError("the kernel's path needs Problem.horizons (one per trajectory, as make_problem sets "
-                         f"them); this problem has {len(problem.horizons)} for {problem.num_trajectories} "
-                         "trajectories")
+    reason = _horizons_refusal(problem, check_steps=False)
+    if reason is not None:
+        raise ValueError(f"the kernel's path needs {reason}")
+    for path, x in jax.tree_util.tree_flatten_with_path(gains)[0]:
+        if jnp.ndim(x) != 2 or jnp.shape(x)[0] != problem.size:
+            raise ValueError(f"kernel_metrics takes one set of gains per world: gains{jax.tree_util.keystr(path)} "
+                             f"must be ({problem.size}, 3); got shape {jnp.shape(x)} (per_world(gains, n) repeats "
+                             "one set)")
     per_world = np.repeat(np.asarray(problem.horizons, np.int64), problem.samples)
     parts, order = [], []
     for h in sorted(set(problem.horizons)):
@@ -507,7 +541,7 @@ def _kernel_value_and_grad(engine, model, backends, weights, tuning):
     world's own gradient (one reverse pass of the kernel: ``tuning["backward"]``)."""
 
     def value_and_grad(log_gains, problem):
-        copies = jax.tree_util.tree_map(lambda x: jnp.broadcast_to(x, (problem.size,) + jnp.shape(x)), log_gains)
+        copies = per_world(log_gains, problem.size)
 
         def total(copies):
             m = kernel_metrics(engine, model, backends, from_log(copies), problem, weights.margin, **tuning)
@@ -600,8 +634,8 @@ def _compiled(kind: str, engine: Any, vehicle: _ByValue, weights: LossWeights, c
 
     if kernel is not None:
         def through_kernel(gains, problem, model):
-            per_world = jax.tree_util.tree_map(lambda x: jnp.broadcast_to(x, (problem.size,) + jnp.shape(x)), gains)
-            return kernel_metrics(engine, model, backends, per_world, problem, weights.margin, **dict(kernel))
+            return kernel_metrics(engine, model, backends, per_world(gains, problem.size), problem, weights.margin,
+                                  **dict(kernel))
 
         return jax.jit(through_kernel)
 
@@ -731,46 +765,47 @@ def _checkpoint(engine: Any, checkpoint: bool | str) -> bool | str:
     return remat.resolve(checkpoint, engine, otherwise=False)
 
 
+def _check_kernel(kernel: Any, backward: Any) -> bool | str:
+    """:func:`tune`'s and :func:`evaluate`'s ``kernel`` (returned as ``True``, ``False`` or
+    ``"auto"``) and ``backward``, refused with the field named."""
+    if isinstance(kernel, np.bool_):
+        kernel = bool(kernel)
+    if not (isinstance(kernel, bool) or (isinstance(kernel, str) and kernel == "auto")):
+        raise ValueError(f"kernel must be True, False or 'auto'; got {kernel!r}")
+    if backward not in ("xla", "kernel"):
+        raise ValueError(f"backward must be 'xla' (jax.vjp of the XLA loop) or 'kernel' (the backward Pallas kernel); "
+                         f"got {backward!r}")
+    return kernel
+
+
 def _kernel_options(kernel: bool | str, backward: str | None, engine: Any, model: Any, backends: tuple,
                     problems: Sequence[Problem | None]) -> tuple | None:
     """:func:`tune`'s and :func:`evaluate`'s ``kernel`` and ``backward`` resolved: None (the
     generic path) or the kernel's options for :func:`_compiled`; ``backward=None`` for a forward
     pass. ``"auto"`` takes the kernel on a GPU when every horizon of every problem has
     :data:`quadjax.batch.KERNEL_MIN_WORLDS` worlds or more and the kernel covers the
-    configuration (:func:`quadjax.kernels.supports`); for a gradient only with
+    configuration (:func:`quadjax.batch.kernel_refusal`); for a gradient only with
     ``backward="kernel"``: the XLA backward of the kernel is slower than the fused loop's
     gradient (``docs/kernels.md``), so tuning by default stays on the fused loop."""
-    if kernel not in (True, False, "auto") or isinstance(kernel, (int, float)) and not isinstance(kernel, bool):
-        raise ValueError(f"kernel must be True, False or 'auto'; got {kernel!r}")
-    if backward not in ("xla", "kernel", None):
-        raise ValueError(f"backward must be 'xla' (jax.vjp of the XLA loop) or 'kernel' (the backward Pallas kernel); "
-                         f"got {backward!r}")
-    if kernel is False:
-        return None
+    kernel = _check_kernel(kernel, backward or "xla")
     problems = [p for p in problems if p is not None]
-    if not problems:  # nothing to fly (no validation set)
+    if kernel is False or not problems:  # nothing to fly through it (e.g. no validation set)
         return None
     if kernel == "auto":
-        if jax.devices()[0].platform != "gpu" or backward == "xla":
+        if not batch.on_gpu() or backward == "xla":
             return None
         for p in problems:
-            if len(p.horizons) != p.num_trajectories:
+            if _horizons_refusal(p) is not None:
                 return None
             sizes = np.unique(np.repeat(np.asarray(p.horizons), p.samples), return_counts=True)[1]
             if sizes.min() < batch.KERNEL_MIN_WORLDS:
                 return None
-    from quadjax import kernels
-
     for p in problems:
-        first = jax.tree_util.tree_map(lambda x: x[0], p.worlds)
-        m, s0 = batch.init_world(engine, model, backends, first)
-        reason = kernels.supports(engine, m, backends, s0)
+        reason = _horizons_refusal(p) or batch.kernel_refusal(engine, model, backends, p.worlds)
         if reason is not None:
             if kernel == "auto":
                 return None
             raise ValueError(f"kernel=True, but the Pallas kernel does not cover this: {reason}")
-        if len(p.horizons) != p.num_trajectories:
-            raise ValueError("kernel=True needs Problem.horizons (one per trajectory, as make_problem sets them)")
     return (("backward", backward or "xla"),)
 
 
@@ -903,7 +938,10 @@ def tune(
         (:func:`quadjax.kernels.supports`: the rigid engine) — the validation pass always, the
         gradient with ``backward="kernel"`` only —, ``True`` always (on a CPU it runs in Pallas'
         interpreter, slowly: for tests), ``False`` never. Same losses and gradients as the generic
-        path; ``checkpoint`` is then not used.
+        path to float32 rounding (with ``sensors``, the EKF's GPS updates amplify rounding to
+        about 3e-4 relative); ``checkpoint`` is then not used. (``batch.rollout`` says
+        ``fused="kernel"`` for the same choice; here the generic path already flies the fused
+        loop, so the choice is only whether to take the kernel.)
     backward: the kernel's reverse pass (:func:`quadjax.kernels.loop`): ``"xla"`` (default:
         ``jax.vjp`` of the XLA loop the kernel compiles from, slower on a GPU than the fused
         loop's own gradient, so ``kernel="auto"`` keeps the gradient there) or ``"kernel"`` (the
@@ -912,6 +950,7 @@ def tune(
     """
     t_start = time.perf_counter()
     check_feedforward_floor(feedforward_floor)
+    kernel = _check_kernel(kernel, backward)
     if int(iterations) < 0:
         raise ValueError(f"iterations must be >= 0; got {iterations}")
     if int(patience) < 1:
@@ -1103,11 +1142,12 @@ def evaluate(
     kernel: bool | str = "auto",
 ) -> Evaluation:
     """Fly ``gains`` on every (trajectory, sample) world with the tuning's own machinery
-    (:func:`world_metrics`, forward only). Give ``trajectories`` (and ``key``, ``samples``,
+    (:func:`world_metrics`, or :func:`kernel_metrics` through the kernel; forward only). Give ``trajectories`` (and ``key``, ``samples``,
     ``sweep``) or a ready ``problem``; use another ``key`` than the tuning's for held-out samples.
     ``feedforward_floor``: the controller's (:func:`tune`); evaluate tuned gains with the value
     they were tuned with. ``kernel``: fly the worlds in the Pallas kernel (:func:`tune`)."""
     check_feedforward_floor(feedforward_floor)
+    kernel = _check_kernel(kernel, "xla")
     dtype = dtype_of(vehicle.mass)
     gains = as_gains(gains, dtype)
     if problem is None:

@@ -7,6 +7,7 @@ examples/tune_gains.py (and the slow test at the end).
 
 from __future__ import annotations
 
+import functools
 import json
 from pathlib import Path
 
@@ -449,11 +450,12 @@ def _assert_same_tuning(got, want, rtol):
         np.testing.assert_allclose(np.asarray(a), b, rtol=rtol, atol=rtol * np.abs(b).max(), err_msg=name)
 
 
-def test_tuning_through_the_kernel_is_the_generic_path(pieces):
-    """tune(kernel=True) flies every world in the Pallas kernel (here in its interpreter): the
-    loss, every world's metrics (the saturation margin included) and the gradient equal the
-    generic path's (vmap of each world's own value_and_grad), and a world that diverged (a NaN
-    start) is flagged and gives no gradient on both paths, whatever the other worlds do."""
+def test_tuning_through_the_kernel_is_the_generic_path():
+    """The value and gradient tune(kernel=True) compiles fly every world in the Pallas kernel
+    (here in its interpreter): the loss, every world's metrics (the saturation margin included)
+    and the gradient equal the generic path's (vmap of each world's own value_and_grad), and a
+    world that diverged (a NaN start) is flagged and gives no gradient on both paths, whatever
+    the other worlds do."""
     piece = _piece("back_and_forth_fast.csv", 0.2)
     problem = qt.make_problem([piece], jax.random.PRNGKey(3), samples=4, settle=0.0)
     p = problem.worlds.state.position
@@ -466,13 +468,22 @@ def test_tuning_through_the_kernel_is_the_generic_path(pieces):
 
 @pytest.mark.slow  # two horizons and the backward kernel: three more kernels in the interpreter
 def test_tuning_through_the_backward_kernel_over_two_horizons():
-    """Trajectories of two durations are two kernel calls whose worlds come back in the problem's
-    order; the backward Pallas kernel gives the generic path's gradient too."""
-    pieces = [_piece("ellipse.csv", 0.2), _piece("back_and_forth_fast.csv", 0.3)]
+    """Trajectories of two durations are two kernel calls (the shorter first) whose worlds come
+    back in the problem's order; the backward Pallas kernel gives the generic path's gradient
+    too, with the tail term on and a diverged world masked out."""
+    pieces = [_piece("back_and_forth_fast.csv", 0.3), _piece("ellipse.csv", 0.2)]
     problem = qt.make_problem(pieces, jax.random.PRNGKey(0), samples=2, settle=0.0)
-    assert problem.horizons == (50, 75)
-    generic, kernel = _kernel_and_generic(problem, qt.LossWeights(saturation=1.0), backward="kernel")
+    assert problem.horizons == (75, 50)
+    p = problem.worlds.state.position
+    problem = problem.replace(worlds=problem.worlds.replace(state=problem.worlds.state.replace(
+        position=p.at[3, 1].set(jnp.nan))))
+    weights = qt.LossWeights(saturation=1.0, tail=0.5, tail_fraction=0.5)
+    generic, kernel = _kernel_and_generic(problem, weights, backward="kernel")
     _assert_same_tuning(kernel, generic, rtol=2e-5)
+    assert list(np.asarray(kernel[0][1]["diverged"])) == [False, False, False, True]
+    # the worlds are those of their own trajectory: the back-and-forth's differ from the ellipse's
+    position = np.asarray(kernel[0][1]["position"])
+    assert abs(position[0] - position[2]) > 1e-3
 
 
 @pytest.mark.slow  # four kernels in the interpreter
@@ -491,28 +502,69 @@ def test_tune_and_evaluate_through_the_kernel():
         np.testing.assert_allclose(getattr(a, name), getattr(b, name), rtol=2e-5, err_msg=name)
 
 
-def test_kernel_choice():
-    """kernel='auto' keeps the generic path on a CPU; kernel=True is
-    refused where the kernel does not fly the configuration, and a bad value is named."""
+def test_kernel_choice(monkeypatch):
+    """kernel='auto' keeps the generic path on a CPU. On a GPU (its check monkeypatched, with a
+    threshold of 2 worlds) it takes the kernel for forward passes, and for the gradient only with
+    backward='kernel'; it stays generic below the threshold, on MJX, and for a problem without
+    horizons. kernel=True is refused, naming the reason, where the kernel cannot fly the worlds;
+    bad values are named."""
     engine = qj.RigidEngine(qj.Scene(ground=True))
     model = engine.build(qj.IRIS, 1 / 250)
     piece = _piece("ellipse.csv", 0.2)
     problem = qt.make_problem([piece], jax.random.PRNGKey(0), samples=2, settle=0.0)
     backends = qt._controller(qj.IRIS, "row")
-    assert qt._kernel_options("auto", "kernel", engine, model, backends, (problem,)) is None  # the CPU
-    assert qt._kernel_options(False, "kernel", engine, model, backends, (problem,)) is None
-    assert qt._kernel_options(True, "kernel", engine, model, backends, (problem, None)) == (("backward", "kernel"),)
-    assert qt._kernel_options(True, None, engine, model, backends, (problem,)) == (("backward", "xla"),)  # forward
-    assert qt._kernel_options(True, None, engine, model, backends, (None,)) is None  # no validation set
-    with pytest.raises(ValueError, match="kernel must be True, False or 'auto'; got 'yes'"):
-        qt._kernel_options("yes", "xla", engine, model, backends, (problem,))
-    with pytest.raises(ValueError, match="backward must be 'xla'"):
-        qt._kernel_options(True, "pallas", engine, model, backends, (problem,))
-    with pytest.raises(ValueError, match="Problem.horizons"):
-        qt._kernel_options(True, "xla", engine, model, backends, (problem.replace(horizons=()),))
     mjx, mjx_model = qt._setup("mjx", None, qj.IRIS, 1 / 250)
+    options = functools.partial(qt._kernel_options, engine=engine, model=model, backends=backends)
+    kernel, xla = (("backward", "kernel"),), (("backward", "xla"),)
+    assert options("auto", "kernel", problems=(problem,)) is None  # the CPU
+    monkeypatch.setattr(qj.batch, "on_gpu", lambda: True)
+    monkeypatch.setattr(qj.batch, "KERNEL_MIN_WORLDS", 2)
+    assert options("auto", "kernel", problems=(problem,)) == kernel
+    assert options("auto", "xla", problems=(problem,)) is None  # the gradient stays on the fused loop
+    assert options("auto", None, problems=(problem,)) == xla  # a forward pass takes the kernel
+    assert options("auto", None, problems=(problem, None)) == xla
+    assert options("auto", None, problems=(None,)) is None  # no validation set
+    monkeypatch.setattr(qj.batch, "KERNEL_MIN_WORLDS", 3)
+    assert options("auto", "kernel", problems=(problem,)) is None  # 2 worlds per horizon
+    monkeypatch.setattr(qj.batch, "KERNEL_MIN_WORLDS", 2)
+    assert qt._kernel_options("auto", "kernel", mjx, mjx_model, backends, (problem,)) is None
+    bare = problem.replace(horizons=())
+    assert options("auto", "kernel", problems=(bare,)) is None
+    assert options(False, "kernel", problems=(problem,)) is None
+    assert options(np.bool_(False), "kernel", problems=(problem,)) is None
+    assert options(True, None, problems=(problem,)) == xla
+    with pytest.raises(ValueError, match="kernel=True, but the Pallas kernel does not cover this: Problem.horizons"):
+        options(True, "xla", problems=(bare,))
+    moved = problem.replace(steps=problem.steps - 1)
+    with pytest.raises(ValueError, match="agree with Problem.steps"):
+        options(True, "xla", problems=(moved,))
     with pytest.raises(ValueError, match="kernel=True, but the Pallas kernel does not cover this"):
         qt._kernel_options(True, "xla", mjx, mjx_model, backends, (problem,))
+    for bad in ("yes", 1, 0.0, None):
+        with pytest.raises(ValueError, match="kernel must be True, False or 'auto'"):
+            options(bad, "xla", problems=(problem,))
+    with pytest.raises(ValueError, match="backward must be 'xla'"):
+        options(True, "pallas", problems=(problem,))
+    # refused before anything is sampled or compiled
+    with pytest.raises(ValueError, match="backward must be 'xla'"):
+        qt.tune([piece], backward="pallas")
+    with pytest.raises(ValueError, match="kernel must be True, False or 'auto'"):
+        qt.evaluate(None, [piece], kernel="always")
+    with pytest.raises(ValueError, match=r"one set of gains per world: gains.Kp must be \(2, 3\)"):
+        qt.kernel_metrics(engine, model, backends, qt.as_gains(None), problem)
+
+
+def test_tracking_losses_refuse_several_vehicles():
+    """The tuning loss measures one vehicle per world; a world of two is refused with that
+    reason (from the metric's init, which reads the vehicle's hover speed)."""
+    engine = qj.RigidEngine(qj.Scene(ground=False, vehicle_contacts=False))
+    pair = engine.build([qj.IRIS, qj.IRIS], 1 / 250)
+    speeds = np.asarray(qj.hover_rotor_speeds(qj.IRIS))
+    backends = (qj.PerVehicle([[qj.ConstantRotorSpeeds(speeds)]] * 2),)
+    starts = [qj.State.create((0.0, 0.0, 5.0)), qj.State.create((3.0, 0.0, 5.0))]
+    s0 = sim.init(engine, pair, backends, jax.tree_util.tree_map(lambda *x: jnp.stack(x), *starts))
+    with pytest.raises(ValueError, match="tracking_losses measures one vehicle per world"):
+        sim.rollout(engine, pair, backends, s0, 5, metrics={"t": qj.metrics.tracking_losses(5)})
 
 
 # ------------------------------------------------------------------------------------- JSON
