@@ -35,8 +35,13 @@ MAX_FLY_STEPS = 5_000_000
 #: Bytes recorded per step in single precision (state, statistics, rotor speeds), for the estimate
 #: in ``--duration``'s error; double precision records twice as much.
 RECORDED_BYTES_PER_STEP = 180
-#: The vehicles ``--vehicle`` names (:data:`quadjax.ROBOTS`).
-VEHICLES = ("Iris", "Hexacopter")
+#: The vehicles ``--vehicle`` names (:data:`quadjax.ROBOTS`), with their rotor counts (for
+#: ``--rotor-out``, checked before JAX is imported; a test checks them against the vehicles).
+ROTORS = {"Iris": 4, "Hexacopter": 6}
+VEHICLES = tuple(ROTORS)
+#: The highest ``--dryden`` altitude, m: the low-altitude model's range (1000 ft,
+#: :data:`quadjax.wind.MAX_ALTITUDE`).
+DRYDEN_MAX_ALTITUDE = 304.8
 
 
 def parse_gains(text: str | None, *, positive: bool = False) -> dict:
@@ -195,6 +200,27 @@ def _check_fly(parser: argparse.ArgumentParser, args: argparse.Namespace) -> dic
                      f"with its origin at z = {LANDING_HEIGHT:g} m, so z must be >= {LANDING_HEIGHT:g} "
                      "(or pass --no-ground)")
     checked["start"] = start
+    if args.gusts is not None and args.dryden is not None:
+        parser.error("--gusts (Gauss-Markov gusts) and --dryden (Dryden turbulence) are two gust models; give one")
+    if args.dryden is not None and args.dryden[1] > DRYDEN_MAX_ALTITUDE:
+        parser.error(f"argument --dryden: ALTITUDE {args.dryden[1]:g} m is above the low-altitude model's range "
+                     f"(<= {DRYDEN_MAX_ALTITUDE:g} m, 1000 ft)")
+    checked["rotor_out"] = None
+    if args.rotor_out is not None:
+        rotor, when = args.rotor_out
+        n = ROTORS[args.vehicle]
+        if not rotor.isdigit() or int(rotor) >= n:
+            parser.error(f"argument --rotor-out: ROTOR must be a rotor of the {args.vehicle}, 0 to {n - 1}; "
+                         f"got {rotor!r}")
+        try:
+            seconds = float(when)
+        except ValueError:
+            seconds = math.nan
+        if not (math.isfinite(seconds) and seconds >= 0):
+            parser.error(f"argument --rotor-out: TIME must be a finite number of seconds >= 0; got {when!r}")
+        checked["rotor_out"] = (int(rotor), seconds)
+    elif args.detection_delay:
+        parser.error("--detection-delay is the delay of a --rotor-out failure's report; give --rotor-out")
     checked["results"] = _output(parser, "--results", args.results, args.overwrite, suffix=".npz")
     checked["plot"] = _output(parser, "--plot", args.plot, args.overwrite, figure=True)
     if checked["plot"] is not None and checked["plot"] == checked["results"]:
@@ -228,6 +254,35 @@ def _health_text(health, dt: float) -> str:
     return "; ".join(seen) if seen else "ok"
 
 
+def _disturbances(qj, args: argparse.Namespace, checked: dict, vehicle) -> tuple:
+    """``(wind, faults)`` of ``fly``'s ``--wind`` / ``--gusts`` / ``--dryden`` / ``--seed`` and
+    ``--rotor-out`` (None where not given)."""
+    import jax
+
+    wind = None
+    mean = tuple(args.wind) if args.wind is not None else (0.0, 0.0, 0.0)
+    key = jax.random.PRNGKey(args.seed)
+    if args.dryden is not None:
+        wind = qj.wind.Wind.dryden(mean, w20=args.dryden[0], altitude=args.dryden[1], key=key)
+    elif args.wind is not None or args.gusts is not None:
+        wind = qj.wind.Wind.create(mean, gust_std=args.gusts or 0.0, key=key)
+    faults = None
+    if checked["rotor_out"] is not None:
+        faults = qj.faults.Faults.rotor_out(vehicle, *checked["rotor_out"], detection_delay=args.detection_delay)
+    return wind, faults
+
+
+def _wind_text(args: argparse.Namespace) -> str:
+    parts = [f"mean {' '.join(f'{x:g}' for x in (args.wind or (0.0, 0.0, 0.0)))} m/s (ENU)"]
+    if args.gusts is not None:
+        parts.append(f"Gauss-Markov gusts {args.gusts:g} m/s")
+    if args.dryden is not None:
+        parts.append(f"Dryden W20 {args.dryden[0]:g} m/s at {args.dryden[1]:g} m")
+    if args.gusts is not None or args.dryden is not None:
+        parts.append(f"seed {args.seed}")
+    return ", ".join(parts)
+
+
 def _fly(args: argparse.Namespace, checked: dict) -> int:
     if checked["video"] and not os.environ.get("DISPLAY"):
         os.environ.setdefault("MUJOCO_GL", "egl")  # headless rendering; read when mujoco is imported
@@ -250,11 +305,13 @@ def _fly(args: argparse.Namespace, checked: dict) -> int:
         start = [float(x) for x in np.asarray(qj.trajectories.gaussian(np.float32(-5.0)).p)]
     duration = checked["duration"]
     ctrl = qj.NonlinearController(trajectory=trajectory, results_file=checked["results"],
-                                  sampling=args.sampling, **checked["gains"], **checked["controller"])
+                                  sampling=args.sampling, fault_tolerant=args.fault_tolerant, **checked["gains"],
+                                  **checked["controller"])
     config = qj.MultirotorConfig(backends=[ctrl], scene=qj.Scene(ground=not args.no_ground), dt=args.dt)
     t0 = time.perf_counter()
     drone = qj.Multirotor("/World/quadrotor", vehicle, 0, start, [0.0, 0.0, 0.0, 1.0], config)
-    _, result = drone.run(duration=duration)
+    wind, faults = _disturbances(qj, args, checked, vehicle)
+    _, result = drone.run(drone.start(wind=wind, faults=faults), duration=duration)
     jax.block_until_ready(result)
     wall = time.perf_counter() - t0
     stats = qj.sim.statistics_dict(result.statistics[0])
@@ -271,6 +328,12 @@ def _fly(args: argparse.Namespace, checked: dict) -> int:
         "health": _health_text(result.health, args.dt),
         "wall_time_s": wall,
     }
+    if wind is not None:
+        summary["wind"] = _wind_text(args)
+    if faults is not None:
+        rotor, when = checked["rotor_out"]
+        summary["fault"] = (f"rotor {rotor} out at {when:g} s, reported {args.detection_delay:g} s later"
+                            f"{', fault-tolerant controller' if args.fault_tolerant else ''}")
     for path in drone.stop(result, overwrite=args.overwrite):
         summary["results"] = path
     if checked["plot"]:
@@ -394,6 +457,25 @@ def build_parser() -> argparse.ArgumentParser:
     fly.add_argument("--feedforward-floor", type=_number("a fraction of the hover thrust", minimum=0.0),
                      help="fade the jerk feed-forward where the thrust is below this fraction of hover thrust "
                           "(none: the --gains-file's value, else 0, the tutorial's law; docs/tuning.md)")
+    fly.add_argument("--wind", nargs=3, type=_number("m/s"), metavar=("E", "N", "U"),
+                     help="mean wind, m/s, world frame (ENU) (none: calm unless --gusts or --dryden)")
+    fly.add_argument("--gusts", type=_number("m/s", minimum=0.0),
+                     help="Gauss-Markov gusts about the mean wind: this standard deviation per axis, m/s "
+                          "(time constant 2 s; quadjax.wind.Wind.create)")
+    fly.add_argument("--dryden", nargs=2, type=_number("m/s, m", minimum=0.0), metavar=("W20", "ALTITUDE"),
+                     help="Dryden turbulence (MIL-F-8785C, low altitude) about the mean wind: W20 the wind speed at "
+                          f"6.1 m (20 ft), m/s, at ALTITUDE m above ground (<= {DRYDEN_MAX_ALTITUDE:g}; "
+                          "quadjax.wind.Wind.dryden)")
+    fly.add_argument("--seed", type=_number("", integer=True, minimum=0), default=0,
+                     help="PRNG seed of the gusts' or the turbulence's noise")
+    fly.add_argument("--rotor-out", nargs=2, metavar=("ROTOR", "TIME"),
+                     help="rotor ROTOR (0-based) fails, thrust and drag moment 0, from TIME s on "
+                          "(quadjax.faults.Faults.rotor_out; docs/faults.md)")
+    fly.add_argument("--detection-delay", type=_number("seconds", minimum=0.0), default=0.0,
+                     help="with --rotor-out: seconds until the ESC telemetry reports the failed rotor")
+    fly.add_argument("--fault-tolerant", action="store_true",
+                     help="the controller reads the ESC telemetry and flies on the rotors left (rotor-out "
+                          "allocation, heading given up; NonlinearController(fault_tolerant=True))")
     fly.add_argument("--results", help="write the statistics npz here (.npz appended if missing)")
     fly.add_argument("--plot", help="write a plot here (format by extension; .png appended if none)")
     fly.add_argument("--video", help="write a video of the flight here (.mp4 or .gif; MuJoCo's renderer, headless "

@@ -789,11 +789,13 @@ class Multirotor:
     def dt(self) -> float:
         return self.config.dt
 
-    def start(self, state: State | None = None, faults: faults_mod.Faults | None = None) -> SimState:
+    def start(self, state: State | None = None, faults: faults_mod.Faults | None = None,
+              wind: Wind | None = None) -> SimState:
         """Initial simulation state (backends initialised, vehicle at ``init_pos``); ``faults``: the
-        flight's fault schedule (:class:`quadjax.faults.Faults`, ``docs/faults.md``)."""
+        flight's fault schedule (:class:`quadjax.faults.Faults`, ``docs/faults.md``); ``wind``: its
+        wind (:class:`quadjax.wind.Wind`, ``docs/wind.md``)."""
         return init(self.engine, self.model, self.backends, self.initial_state if state is None else state,
-                    faults=faults)
+                    wind=wind, faults=faults)
 
     def run(self, sim_state: SimState | None = None, duration: float = 10.0) -> tuple[SimState, Rollout]:
         """Fly for ``duration`` seconds (rounded to whole physics steps). Warns if it diverged."""

@@ -58,6 +58,21 @@ REJECTED = [
     (["fly", "--results", "{tmp}/old"], "--results '{tmp}/old.npz' already exists; pass --overwrite to replace it"),
     (["fly", "--plot", "{tmp}/old.png"], "--plot '{tmp}/old.png' already exists; pass --overwrite"),
     (["fly", "--plot", "{tmp}/p.xyz"], "--plot '{tmp}/p.xyz' has the unknown image format 'xyz'"),
+    (["fly", "--wind", "1", "inf", "0"], "argument --wind: expected a finite number (m/s); got 'inf'"),
+    (["fly", "--gusts", "-1"], "argument --gusts: expected a finite number >= 0 (m/s); got '-1'"),
+    (["fly", "--gusts", "1", "--dryden", "1", "5"], "--gusts (Gauss-Markov gusts) and --dryden (Dryden turbulence) "
+                                                    "are two gust models; give one"),
+    (["fly", "--dryden", "-1", "5"], "argument --dryden: expected a finite number >= 0 (m/s, m); got '-1'"),
+    (["fly", "--dryden", "5", "400"], "argument --dryden: ALTITUDE 400 m is above the low-altitude model's range "
+                                      "(<= 304.8 m, 1000 ft)"),
+    (["fly", "--seed", "-2", "--gusts", "1"], "argument --seed: expected an integer >= 0; got '-2'"),
+    (["fly", "--rotor-out", "4", "1"], "argument --rotor-out: ROTOR must be a rotor of the Iris, 0 to 3; got '4'"),
+    (["fly", "--vehicle", "Hexacopter", "--rotor-out", "x", "1"], "ROTOR must be a rotor of the Hexacopter, 0 to 5; "
+                                                                  "got 'x'"),
+    (["fly", "--rotor-out", "1", "nan"], "argument --rotor-out: TIME must be a finite number of seconds >= 0; "
+                                         "got 'nan'"),
+    (["fly", "--detection-delay", "0.1"], "--detection-delay is the delay of a --rotor-out failure's report; "
+                                          "give --rotor-out"),
     (["tune", "--trajectory", "ellipse", "--out", "{tmp}/old.npz"], "--out '{tmp}/old.npz' already exists"),
     (["tune", "--trajectory", "ellipse", "--out", "{tmp}/g.json", "--gains", "Ki=0"], "gain Ki = 0.0 is not positive"),
     (["tune", "--trajectory", "ellipse", "--out", "{tmp}/g.json", "--samples", "0"],
@@ -313,3 +328,14 @@ def test_fly_builds_the_controller_with_the_floor(tmp_path, monkeypatch):
     base = ["fly", "--trajectory", "ellipse", "--gains-file", str(path), "--xla-defaults"]
     assert cli.main(base) == 2 and cli.main(base + ["--feedforward-floor", "0.25"]) == 2
     assert [s["feedforward_floor"] for s in seen] == [0.5, 0.25] and seen[0]["Kp"] == 12.0
+
+
+def test_cli_constants_are_the_librarys():
+    """The rotor counts and the Dryden altitude limit the CLI checks before importing JAX are
+    those of the vehicles and of quadjax.wind."""
+    import quadjax as qj
+
+    assert set(cli.ROTORS) == set(cli.VEHICLES) <= set(qj.ROBOTS)
+    for name, n in cli.ROTORS.items():
+        assert len(qj.ROBOTS[name].rotor_directions) == n, name
+    assert cli.DRYDEN_MAX_ALTITUDE == pytest.approx(qj.wind.MAX_ALTITUDE, abs=1e-9)

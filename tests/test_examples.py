@@ -7,6 +7,7 @@ import os
 import subprocess
 import sys
 
+import jax
 import numpy as np
 import pytest
 
@@ -30,6 +31,30 @@ def test_cli_fly(tmp_path, capsys):
     np.testing.assert_allclose(stats["p"][0], qj.load_csv(traj).p[0], atol=1e-5)
     assert summary["steps"] == 750 and summary["rms_position_error_m"] < 0.2
     assert summary["health"] == "ok" and summary["diverged"] is False
+
+
+def test_cli_fly_in_wind_with_a_rotor_out(capsys):
+    """``quadjax fly --wind --gusts --seed --rotor-out --detection-delay --fault-tolerant`` flies
+    what the Python API flies with that wind and fault schedule: the same errors, the fault in the
+    health line, the disturbances in the summary."""
+    argv = ["fly", "--trajectory", "ellipse", "--duration", "1.5", "--vehicle", "Hexacopter", "--wind", "2", "-1", "0",
+            "--gusts", "0.8", "--seed", "3", "--rotor-out", "1", "1.0", "--detection-delay", "0.1", "--fault-tolerant",
+            "--xla-defaults", "--json"]
+    assert cli.main(argv) == 0
+    summary = json.loads(capsys.readouterr().out)
+    assert summary["wind"] == "mean 2 -1 0 m/s (ENU), Gauss-Markov gusts 0.8 m/s, seed 3"
+    assert summary["fault"] == "rotor 1 out at 1 s, reported 0.1 s later, fault-tolerant controller"
+    assert "fault at 1.00 s" in summary["health"]
+    traj = qj.load_csv(PROJECT_DIR / "quadjax" / "data" / "trajectories" / "ellipse.csv")
+    ctrl = qj.NonlinearController(trajectory=traj, fault_tolerant=True)
+    drone = qj.Multirotor("/World/quadrotor", qj.HEXACOPTER, 0, np.asarray(traj.p[0]), [0.0, 0.0, 0.0, 1.0],
+                          qj.MultirotorConfig(backends=[ctrl]))
+    wind = qj.wind.Wind.create((2.0, -1.0, 0.0), gust_std=0.8, key=jax.random.PRNGKey(3))
+    faults = qj.faults.Faults.rotor_out(qj.HEXACOPTER, 1, 1.0, detection_delay=0.1)
+    _, result = drone.run(drone.start(wind=wind, faults=faults), duration=1.5)
+    err = np.linalg.norm(np.asarray(result.statistics[0].ep), axis=1)
+    np.testing.assert_allclose(summary["rms_position_error_m"], np.sqrt(np.mean(err**2)), rtol=1e-5)
+    np.testing.assert_allclose(summary["max_position_error_m"], err.max(), rtol=1e-5)
 
 
 def test_cli_bad_input(tmp_path, capsys):
