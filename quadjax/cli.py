@@ -373,7 +373,8 @@ def _tune(args: argparse.Namespace, checked: dict) -> int:
         learning_rate=args.learning_rate, iterations=args.iterations, patience=args.patience,
         min_delta=args.min_delta, validation=args.validation_samples or None,
         validation_statistic=args.validation_statistic, progress=not args.no_progress,
-        feedforward_floor=args.feedforward_floor,
+        feedforward_floor=args.feedforward_floor, kernel={"auto": "auto", "on": True, "off": False}[args.kernel],
+        backward=args.backward,
     )
     last = result.info[result.best_iteration]
     summary = {
@@ -553,6 +554,12 @@ def build_parser() -> argparse.ArgumentParser:
     tune.add_argument("--dt", type=_number("seconds", above=0.0, below=1.0), default=DT, help="physics step, s")
     tune.add_argument("--no-ground", action="store_true", help="no ground plane (free flight only)")
     tune.add_argument("--float64", action="store_true", help="run in double precision")
+    tune.add_argument("--kernel", default="auto", choices=["auto", "on", "off"],
+                      help="fly the worlds in the Pallas kernel: auto (on a GPU from 4,096 worlds per trajectory "
+                           "duration; the gradient with --backward kernel only), on (on a CPU: Pallas' interpreter, "
+                           "slow), off (docs/tuning.md, 'Tuning through the kernel')")
+    tune.add_argument("--backward", default="xla", choices=["xla", "kernel"],
+                      help="the kernel's reverse pass: the XLA loop's VJP, or the backward Pallas kernel")
     tune.add_argument("--no-progress", action="store_true", help="no progress bar")
     tune.add_argument("--json", action="store_true", help="print the summary as JSON")
     tune.set_defaults(func=_tune, check=_check_tune)

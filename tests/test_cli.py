@@ -339,3 +339,22 @@ def test_cli_constants_are_the_librarys():
     for name, n in cli.ROTORS.items():
         assert len(qj.ROBOTS[name].rotor_directions) == n, name
     assert cli.DRYDEN_MAX_ALTITUDE == pytest.approx(qj.wind.MAX_ALTITUDE, abs=1e-9)
+
+
+def test_tune_hands_the_kernel_choice_to_tune(tmp_path, monkeypatch):
+    """``quadjax tune --kernel on|off|auto --backward ...`` reaches :func:`quadjax.tune.tune`
+    (stopped there: no tuning)."""
+    from quadjax import tune as qt
+
+    seen = []
+
+    def spy(*args, **kwargs):
+        seen.append((kwargs["kernel"], kwargs["backward"]))
+        raise ValueError("stop before tuning")
+
+    monkeypatch.setattr(qt, "tune", spy)
+    base = ["tune", "--trajectory", "ellipse", "--out", str(tmp_path / "g.json"), "--no-progress"]
+    assert cli.main(base) == 2
+    assert cli.main(base + ["--kernel", "on", "--backward", "kernel"]) == 2
+    assert cli.main(base + ["--kernel", "off"]) == 2
+    assert seen == [("auto", "xla"), (True, "kernel"), (False, "xla")]
