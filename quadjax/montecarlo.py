@@ -279,6 +279,11 @@ _FIELDS: dict[str, tuple[str, Any, float | None, bool]] = {
     "failure_time": ("s", 1, 0.0, False),
     "failure_efficiency": ("", 1, 0.0, False),
     "detection_delay": ("s", 1, 0.0, False),
+    "parasitic_drag": ("scale", "shared", 0.0, False),
+    "rotor_drag": ("scale", 1, 0.0, False),
+    "induced_drag": ("scale", 1, 0.0, False),
+    "flapping": ("scale", 1, 0.0, False),
+    "translational_lift": ("scale", 1, 0.0, False),
 }
 
 #: The rotor-failure fields (drawn from their own uniform block, like the sensor-noise scales).
@@ -289,6 +294,11 @@ _PLAIN_FIELDS = ("failure_probability", "failed_rotor")
 #: other field's draws as they were.
 _DRYDEN_FIELDS = ("dryden_w20", "dryden_altitude")
 
+#: The aerodynamic sweep fields: scale factors of the nominal vehicle's
+#: :class:`quadjax.aerodynamics.Aerodynamics` coefficients of the same names, drawn from a block of
+#: their own (adding them left every other field's draws as they were).
+_AERO_FIELDS = ("parasitic_drag", "rotor_drag", "induced_drag", "flapping", "translational_lift")
+
 #: The noise parameters each sensor-noise sweep field scales.
 _NOISE_FIELDS = {
     "imu": ("imu_noise", ("gyro_noise_density", "gyro_random_walk", "gyro_turn_on_bias", "accel_noise_density",
@@ -298,6 +308,12 @@ _NOISE_FIELDS = {
     "barometer": ("barometer_noise", ("noise_std", "drift_random_walk")),
     "magnetometer": ("magnetometer_noise", ("noise_density", "random_walk")),
 }
+
+
+def _one(d) -> bool:
+    """A distribution (or a tuple of them) fixed at one (a scale factor that changes nothing)."""
+    ds = d if isinstance(d, tuple) else (d,)
+    return all(isinstance(x, Fixed) and x.value == 1.0 for x in ds)
 
 
 def _zero(d) -> bool:
@@ -340,6 +356,10 @@ class Sweep:
     failure_time: when, s (default 2 s); failure_efficiency: the failed rotor's efficiency after
         it, in [0, 1] (default 0: out); detection_delay: s from the failure until the ESC
         telemetry reports it (default 0; :func:`quadjax.faults.telemetry`).
+    parasitic_drag, rotor_drag, induced_drag, flapping, translational_lift: scale factors of the
+        nominal vehicle's aerodynamic coefficients of those names (:class:`quadjax.aerodynamics.Aerodynamics`:
+        ``c_D``, ``k_d``, ``k_z``, ``k_flap``, ``k_h``; the vehicle must have ``aero`` unless they are
+        fixed at 1); ``parasitic_drag`` as ``drag``: one distribution for the three axes or three.
 
     Distributions whose support is certainly unphysical (a Fixed or Uniform mass scale <= 0, a
     negative drag scale, rotor lag or gust std, a gust time constant <= 0) are rejected here;
@@ -370,6 +390,11 @@ class Sweep:
     failure_time: Any = 2.0
     failure_efficiency: Any = 0.0
     detection_delay: Any = 0.0
+    parasitic_drag: Any = 1.0
+    rotor_drag: Any = 1.0
+    induced_drag: Any = 1.0
+    flapping: Any = 1.0
+    translational_lift: Any = 1.0
     failure_probability: float = 0.0
     failed_rotor: int | None = None
 
@@ -445,6 +470,11 @@ class Sweep:
                     and not self.has_dryden)
 
     @property
+    def has_aero(self) -> bool:
+        """True when some aerodynamic coefficient varies (a field of :data:`_AERO_FIELDS` not fixed at 1)."""
+        return any(not _one(getattr(self, f)) for f in _AERO_FIELDS)
+
+    @property
     def has_dryden(self) -> bool:
         """True when the worlds fly in Dryden turbulence (``dryden_w20`` not fixed at zero)."""
         return not _zero(self.dryden_w20)
@@ -503,7 +533,12 @@ def _sample(key: Array, n: int, vehicle: Vehicle, start: State, sweep: Sweep, se
     noise_names = [f for f, _ in _NOISE_FIELDS.values()]
     # the sensor-noise scales, the failure fields and the Dryden fields draw apart (below): adding
     # them left every other field's draws as they were
-    names = [f for f in _FIELDS if f not in noise_names and f not in _FAULT_FIELDS and f not in _DRYDEN_FIELDS]
+    names = [f for f in _FIELDS if f not in noise_names and f not in _FAULT_FIELDS and f not in _DRYDEN_FIELDS
+             and f not in _AERO_FIELDS]
+    if sweep.has_aero and nominal.aero is None:
+        varied = [f for f in _AERO_FIELDS if not _one(getattr(sweep, f))]
+        raise ValueError(f"sweep fields {varied} scale the vehicle's aerodynamic coefficients, but the vehicle has "
+                         "none (vehicle.aero is None; e.g. qj.IRIS.replace(aero=qj.aerodynamics.IRIS_AERODYNAMICS))")
 
     # One uniform block for every field (3 columns each, in _FIELDS order, plus 4 for the second
     # tilt angle and the initial gust), each column mapped through its distribution's inverse
@@ -517,6 +552,10 @@ def _sample(key: Array, n: int, vehicle: Vehicle, start: State, sweep: Sweep, se
     u_dryden = _uniform01(jax.random.fold_in(key, 6), (n, len(_DRYDEN_FIELDS) + 5), dtype) if sweep.has_dryden else None
     if stratified and u_dryden is not None:
         u_dryden = _latin_hypercube(jax.random.fold_in(key, 7), u_dryden)
+    # the aerodynamic scales: 3 columns for the parasitic drag's axes, one for each other
+    u_aero = _uniform01(jax.random.fold_in(key, 8), (n, len(_AERO_FIELDS) + 2), dtype) if sweep.has_aero else None
+    if stratified and u_aero is not None:
+        u_aero = _latin_hypercube(jax.random.fold_in(key, 9), u_aero)
 
     def draw(name: str) -> Array:
         """(n,) for scalar fields, (n, 3) for three-axis fields."""
@@ -526,6 +565,12 @@ def _sample(key: Array, n: int, vehicle: Vehicle, start: State, sweep: Sweep, se
             return d.transform(u_noise[:, noise_names.index(name)])
         if name in _DRYDEN_FIELDS:  # likewise
             return d.transform(u_dryden[:, _DRYDEN_FIELDS.index(name)])
+        if name in _AERO_FIELDS:  # likewise; parasitic_drag (3 axes) in columns 0-2
+            if name != "parasitic_drag":
+                return d.transform(u_aero[:, 2 + _AERO_FIELDS.index(name)])
+            if isinstance(d, tuple):
+                return jnp.stack([di.transform(u_aero[:, i]) for i, di in enumerate(d)], axis=-1)
+            return jnp.broadcast_to(d.transform(u_aero[:, 0])[:, None], (n, 3))
         c = 3 * names.index(name)
         if isinstance(d, tuple):
             return jnp.stack([di.transform(u[:, c + i]) for i, di in enumerate(d)], axis=-1)
@@ -542,6 +587,10 @@ def _sample(key: Array, n: int, vehicle: Vehicle, start: State, sweep: Sweep, se
     vehicles = jax.vmap(lambda m, i, k, d, t: nominal.replace(
         mass=m, inertia=i, thrust_coefficient=k, drag=d,
         rotor_time_constant=t.astype(jnp.asarray(nominal.rotor_time_constant).dtype)))(mass, inertia, k_t, drag, tau)
+    if sweep.has_aero:
+        a = nominal.aero
+        scaled = {f: getattr(a, f) * draw(f).astype(jnp.asarray(getattr(a, f)).dtype) for f in _AERO_FIELDS}
+        vehicles = vehicles.replace(aero=batch.broadcast(a, n).replace(**scaled))
 
     # the same distribution for roll and pitch, independent columns
     roll, pitch = draw("tilt"), sweep.tilt.transform(u[:, cols])
@@ -628,6 +677,8 @@ def world_parameters(worlds: Worlds) -> dict[str, np.ndarray]:
         out.update(mass=np.asarray(v.mass), inertia=np.asarray(v.inertia),
                    thrust_coefficient=np.asarray(v.thrust_coefficient), drag=np.asarray(v.drag),
                    rotor_time_constant=np.asarray(v.rotor_time_constant))
+        if v.aero is not None:  # the coefficients the sweep's aerodynamic fields scale
+            out.update({f"aero_{f}": np.asarray(getattr(v.aero, f)) for f in _AERO_FIELDS})
     if worlds.gains is not None:
         for f in dataclasses.fields(worlds.gains):
             out[f"gains_{f.name}"] = np.asarray(getattr(worlds.gains, f.name))
@@ -684,6 +735,9 @@ def invalid_worlds(worlds: Worlds, landing_height: float | None = None) -> dict[
             reasons["thrust_coefficient"] = ~np.all(p["thrust_coefficient"] > 0, axis=1)
             reasons["drag"] = ~np.all(p["drag"] >= 0, axis=1)
             reasons["rotor_time_constant"] = ~(p["rotor_time_constant"] >= 0)
+            if "aero_rotor_drag" in p:  # a Normal scale may draw a negative coefficient
+                reasons["aerodynamics"] = ~np.all(np.stack(
+                    [np.all(p[f"aero_{f}"].reshape(n, -1) >= 0, axis=1) for f in _AERO_FIELDS]), axis=0)
             w_max = np.asarray(worlds.vehicle.max_rotor_speed, np.float64).reshape(n, -1)
             thrust = np.sum(p["thrust_coefficient"].reshape(n, -1) * w_max**2, axis=1)
             reasons["thrust_to_weight"] = (p["mass"] > 0) & ~(thrust <= MAX_THRUST_TO_WEIGHT * p["mass"] * GRAVITY)

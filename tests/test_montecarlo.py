@@ -355,3 +355,45 @@ def test_run_compiles_only_its_flight():
         logger.removeHandler(handler)
     compiled = re.findall(r"Finished XLA compilation of (\S+)", log.getvalue())
     assert compiled and all(name in ("jit(one)", "jit(start)", "jit(segment)", "jit(finish)") for name in compiled), compiled
+
+
+def test_aerodynamic_coefficients_are_swept():
+    """The aerodynamic sweep fields scale the nominal vehicle's coefficients per world (within
+    their ranges, the parasitic drag per axis), draw from a block of their own (every other
+    field's draws are unchanged), are reported by world_parameters, flag a negative coefficient
+    invalid, are refused without a vehicle model of them, and fly through mc.run."""
+    iris = qj.IRIS.replace(aero=qj.aerodynamics.IRIS_AERODYNAMICS)
+    start = qj.State.create((0.0, 0.0, 1.0))
+    base = mc.Sweep(mass=mc.Uniform(0.8, 1.2), wind_speed=mc.Uniform(0.0, 3.0))
+    sweep = base.replace(rotor_drag=mc.Uniform(0.5, 1.5), flapping=mc.Fixed(2.0),
+                         parasitic_drag=(mc.Uniform(0.5, 1.5), mc.Fixed(1.0), mc.Uniform(0.0, 2.0)))
+    key = jax.random.PRNGKey(4)
+    plain, swept = mc.sample(key, 256, iris, start, base), mc.sample(key, 256, iris, start, sweep)
+    assert not base.has_aero and sweep.has_aero
+    np.testing.assert_array_equal(plain.vehicle.mass, swept.vehicle.mass)
+    np.testing.assert_array_equal(plain.wind.mean, swept.wind.mean)
+    np.testing.assert_array_equal(plain.state.position, swept.state.position)
+    nominal = jax.tree_util.tree_map(lambda x: np.asarray(x, np.float64), iris.aero)
+    a = jax.tree_util.tree_map(lambda x: np.asarray(x, np.float64), swept.vehicle.aero)
+    r = a.rotor_drag / nominal.rotor_drag
+    assert r.shape == (256,) and 0.5 <= r.min() < 0.55 and 1.45 < r.max() <= 1.5
+    np.testing.assert_allclose(a.flapping, 2.0 * nominal.flapping, rtol=1e-6)
+    np.testing.assert_allclose(a.induced_drag, nominal.induced_drag, rtol=1e-6)  # not swept: nominal
+    c = a.parasitic_drag / nominal.parasitic_drag
+    assert c.shape == (256, 3) and np.allclose(c[:, 1], 1.0)
+    assert 1.4 < c[:, 2].max() <= 2.0 and np.corrcoef(c[:, 0], c[:, 2])[0, 1] < 0.3  # independent axes
+    p = mc.world_parameters(swept)
+    np.testing.assert_array_equal(p["aero_rotor_drag"], np.asarray(swept.vehicle.aero.rotor_drag))
+    assert not any(v.any() for v in mc.invalid_worlds(swept).values())
+    negative = mc.sample(key, 256, iris, start, base.replace(rotor_drag=mc.Normal(1.0, 1.0)))
+    bad = mc.invalid_worlds(negative)["aerodynamics"]
+    np.testing.assert_array_equal(bad, np.asarray(negative.vehicle.aero.rotor_drag) < 0)
+    assert 0 < bad.sum() < 256
+    with pytest.raises(ValueError, match=r"sweep fields \['rotor_drag'\] scale the vehicle's aerodynamic"):
+        mc.sample(key, 4, qj.IRIS, start, base.replace(rotor_drag=mc.Uniform(0.5, 1.5)))
+    with pytest.raises(ValueError, match="sweep field 'rotor_drag' must stay >= 0"):
+        mc.Sweep(rotor_drag=mc.Uniform(-1.0, 1.0))
+    engine = qj.RigidEngine(qj.Scene(ground=False))
+    worlds = mc.sample(key, 8, iris, start, sweep.replace(wind_speed=5.0))
+    res = mc.run(engine, engine.build(iris, 1 / 250), (qj.NonlinearController(Kp=6.0),), worlds, 50, progress=False)
+    assert not np.any(res.outcome["diverged"]) and not np.any(res.outcome["invalid"])
