@@ -42,6 +42,9 @@ VEHICLES = tuple(ROTORS)
 #: The highest ``--dryden`` altitude, m: the low-altitude model's range (1000 ft,
 #: :data:`quadjax.wind.MAX_ALTITUDE`).
 DRYDEN_MAX_ALTITUDE = 304.8
+#: The largest ``--seed``: a PRNG key holds 32 bits of it (``jax.random.PRNGKey``), so larger
+#: seeds would repeat smaller ones.
+MAX_SEED = 2**32 - 1
 
 
 def parse_gains(text: str | None, *, positive: bool = False) -> dict:
@@ -67,10 +70,10 @@ class _Parser(argparse.ArgumentParser):
 
 # ------------------------------------------------------------------------------ argument types
 def _number(what: str, *, integer: bool = False, minimum: float | None = None, above: float | None = None,
-            below: float | None = None):
+            below: float | None = None, maximum: float | None = None):
     """An argparse ``type``: a finite number (``integer``: an int) within the bounds."""
     bounds = [f">= {minimum:g}" if minimum is not None else "", f"> {above:g}" if above is not None else "",
-              f"< {below:g}" if below is not None else ""]
+              f"< {below:g}" if below is not None else "", f"<= {maximum:d}" if maximum is not None else ""]
     expected = f"{'an integer' if integer else 'a finite number'}{' ' if any(bounds) else ''}" \
                f"{' and '.join(b for b in bounds if b)}{f' ({what})' if what else ''}"
 
@@ -80,7 +83,8 @@ def _number(what: str, *, integer: bool = False, minimum: float | None = None, a
         except ValueError:
             raise argparse.ArgumentTypeError(f"expected {expected}; got {text!r}") from None
         if not math.isfinite(value) or (minimum is not None and value < minimum) \
-                or (above is not None and value <= above) or (below is not None and value >= below):
+                or (above is not None and value <= above) or (below is not None and value >= below) \
+                or (maximum is not None and value > maximum):
             raise argparse.ArgumentTypeError(f"expected {expected}; got {text!r}")
         return value
 
@@ -205,22 +209,32 @@ def _check_fly(parser: argparse.ArgumentParser, args: argparse.Namespace) -> dic
     if args.dryden is not None and args.dryden[1] > DRYDEN_MAX_ALTITUDE:
         parser.error(f"argument --dryden: ALTITUDE {args.dryden[1]:g} m is above the low-altitude model's range "
                      f"(<= {DRYDEN_MAX_ALTITUDE:g} m, 1000 ft)")
+    if args.seed is not None and args.gusts is None and args.dryden is None:
+        parser.error("--seed seeds the noise of --gusts or --dryden; give one of them")
     checked["rotor_out"] = None
     if args.rotor_out is not None:
         rotor, when = args.rotor_out
         n = ROTORS[args.vehicle]
-        if not rotor.isdigit() or int(rotor) >= n:
+        try:
+            index = int(rotor)
+        except ValueError:
+            index = -1
+        if not 0 <= index < n:
             parser.error(f"argument --rotor-out: ROTOR must be a rotor of the {args.vehicle}, 0 to {n - 1}; "
                          f"got {rotor!r}")
         try:
-            seconds = float(when)
-        except ValueError:
-            seconds = math.nan
-        if not (math.isfinite(seconds) and seconds >= 0):
-            parser.error(f"argument --rotor-out: TIME must be a finite number of seconds >= 0; got {when!r}")
-        checked["rotor_out"] = (int(rotor), seconds)
-    elif args.detection_delay:
-        parser.error("--detection-delay is the delay of a --rotor-out failure's report; give --rotor-out")
+            seconds = _number("seconds", minimum=0.0)(when)
+        except argparse.ArgumentTypeError as e:
+            parser.error(f"argument --rotor-out: TIME: {e}")
+        if seconds >= duration:
+            parser.error(f"argument --rotor-out: TIME {seconds:g} s is not within the flight ({origin})")
+        checked["rotor_out"] = (index, seconds)
+        if args.detection_delay and not args.fault_tolerant:
+            parser.error("--detection-delay is when the ESC telemetry reports the failure to the controller; only "
+                         "--fault-tolerant reads it")
+    elif args.detection_delay or args.fault_tolerant:
+        parser.error(f"{'--detection-delay' if args.detection_delay else '--fault-tolerant'} is about a rotor "
+                     "failure; give --rotor-out")
     checked["results"] = _output(parser, "--results", args.results, args.overwrite, suffix=".npz")
     checked["plot"] = _output(parser, "--plot", args.plot, args.overwrite, figure=True)
     if checked["plot"] is not None and checked["plot"] == checked["results"]:
@@ -241,6 +255,10 @@ def _check_tune(parser: argparse.ArgumentParser, args: argparse.Namespace) -> di
     checked["out"] = _output(parser, "--out", args.out, args.overwrite)
     if not args.optimizer.isidentifier() or args.optimizer.startswith("_"):
         parser.error(f"argument --optimizer: expected an optax optimiser's name (e.g. adam); got {args.optimizer!r}")
+    if args.kernel == "on" and args.engine != "rigid":
+        parser.error(f"--kernel on: the Pallas kernel flies the rigid engine only; got --engine {args.engine}")
+    if args.kernel == "off" and args.backward == "kernel":
+        parser.error("--backward kernel is the Pallas kernel's reverse pass; --kernel off never flies the kernel")
     return checked
 
 
@@ -261,7 +279,7 @@ def _disturbances(qj, args: argparse.Namespace, checked: dict, vehicle) -> tuple
 
     wind = None
     mean = tuple(args.wind) if args.wind is not None else (0.0, 0.0, 0.0)
-    key = jax.random.PRNGKey(args.seed)
+    key = jax.random.PRNGKey(args.seed or 0)
     if args.dryden is not None:
         wind = qj.wind.Wind.dryden(mean, w20=args.dryden[0], altitude=args.dryden[1], key=key)
     elif args.wind is not None or args.gusts is not None:
@@ -279,7 +297,7 @@ def _wind_text(args: argparse.Namespace) -> str:
     if args.dryden is not None:
         parts.append(f"Dryden W20 {args.dryden[0]:g} m/s at {args.dryden[1]:g} m")
     if args.gusts is not None or args.dryden is not None:
-        parts.append(f"seed {args.seed}")
+        parts.append(f"seed {args.seed or 0}")
     return ", ".join(parts)
 
 
@@ -397,6 +415,7 @@ def _tune(args: argparse.Namespace, checked: dict) -> int:
         samples=args.samples, seed=args.seed, engine=args.engine, vehicle=args.vehicle, dt=args.dt,
         settle_s=args.settle, optimizer=args.optimizer, learning_rate=args.learning_rate, share=args.share,
         validation_samples=args.validation_samples, validation_statistic=args.validation_statistic,
+        kernel=args.kernel, backward=args.backward,
         sweep={"mass_scale": [1 - args.mass_range, 1 + args.mass_range],
                "drag_scale": [max(0.0, 1 - args.drag_range), 1 + args.drag_range],
                "start_offset_std_m": args.start_offset},
@@ -418,7 +437,9 @@ class _Formatter(argparse.HelpFormatter):
 
     def _get_help_string(self, action: argparse.Action) -> str:
         text = action.help or ""
-        if action.default not in (None, False, argparse.SUPPRESS) and "%(default)" not in text:
+        default = action.default
+        if default is not None and default is not False and default is not argparse.SUPPRESS \
+                and "%(default)" not in text:
             text += " (default: %(default)s)"
         return text
 
@@ -460,21 +481,21 @@ def build_parser() -> argparse.ArgumentParser:
                           "(none: the --gains-file's value, else 0, the tutorial's law; docs/tuning.md)")
     fly.add_argument("--wind", nargs=3, type=_number("m/s"), metavar=("E", "N", "U"),
                      help="mean wind, m/s, world frame (ENU) (none: calm unless --gusts or --dryden)")
-    fly.add_argument("--gusts", type=_number("m/s", minimum=0.0),
+    fly.add_argument("--gusts", type=_number("m/s", minimum=0.0), metavar="STD",
                      help="Gauss-Markov gusts about the mean wind: this standard deviation per axis, m/s "
                           "(time constant 2 s; quadjax.wind.Wind.create)")
     fly.add_argument("--dryden", nargs=2, type=_number("m/s, m", minimum=0.0), metavar=("W20", "ALTITUDE"),
                      help="Dryden turbulence (MIL-F-8785C, low altitude) about the mean wind: W20 the wind speed at "
-                          f"6.1 m (20 ft), m/s, at ALTITUDE m above ground (<= {DRYDEN_MAX_ALTITUDE:g}; "
-                          "quadjax.wind.Wind.dryden)")
-    fly.add_argument("--seed", type=_number("", integer=True, minimum=0), default=0,
-                     help="PRNG seed of the gusts' or the turbulence's noise")
+                          f"6.1 m (20 ft), m/s, at ALTITUDE m above ground (<= {DRYDEN_MAX_ALTITUDE:g}; below "
+                          "3.05 m the model's 3.05 m; quadjax.wind.Wind.dryden)")
+    fly.add_argument("--seed", type=_number("", integer=True, minimum=0, maximum=MAX_SEED),
+                     help="PRNG seed of the gusts' or the turbulence's noise (none: 0)")
     fly.add_argument("--rotor-out", nargs=2, metavar=("ROTOR", "TIME"),
                      help="rotor ROTOR (0-based) fails, thrust and drag moment 0, from TIME s on "
                           "(quadjax.faults.Faults.rotor_out; docs/faults.md)")
     fly.add_argument("--detection-delay", type=_number("seconds", minimum=0.0), default=0.0,
                      help="with --rotor-out: seconds until the ESC telemetry reports the failed rotor")
-    fly.add_argument("--fault-tolerant", action="store_true",
+    fly.add_argument("--fault-tolerant", action="store_true",  # with --rotor-out
                      help="the controller reads the ESC telemetry and flies on the rotors left (rotor-out "
                           "allocation, heading given up; NonlinearController(fault_tolerant=True))")
     fly.add_argument("--results", help="write the statistics npz here (.npz appended if missing)")
@@ -520,7 +541,7 @@ def build_parser() -> argparse.ArgumentParser:
                       help="early stopping patience, iterations")
     tune.add_argument("--min-delta", type=_number("", minimum=0.0), default=1e-4,
                       help="smallest loss improvement that counts")
-    tune.add_argument("--seed", type=_number("", integer=True, minimum=0), default=0,
+    tune.add_argument("--seed", type=_number("", integer=True, minimum=0, maximum=MAX_SEED), default=0,
                       help="PRNG seed of the Monte Carlo samples")
     tune.add_argument("--validation-samples", type=_number("", integer=True, minimum=0), default=0,
                       help="validation samples per trajectory; early stopping and the result then use the "

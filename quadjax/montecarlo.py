@@ -19,8 +19,10 @@ roll, pitch (``tilt``, each drawn independently) and ``yaw``. The wind is a cons
 (``wind_speed`` in a horizontal direction ``wind_direction``, plus ``wind_vertical``) and a
 Gauss-Markov gust process (:mod:`quadjax.wind`: ``gust_std`` and ``gust_time_constant``) or
 Dryden turbulence (``dryden_w20`` and ``dryden_altitude``), with its own PRNG key per world.
+The aerodynamic coefficients of a vehicle that has them (``vehicle.aero``) are scaled by
+``parasitic_drag``, ``rotor_drag``, ``induced_drag``, ``flapping`` and ``translational_lift``.
 Every field takes a number (fixed), a :class:`Fixed`, :class:`Uniform` or :class:`Normal`
-(optionally truncated); the three-axis fields (``inertia``, ``drag``,
+(optionally truncated); the three-axis fields (``inertia``, ``drag``, ``parasitic_drag``,
 ``position``, ``velocity``, ``angular_velocity``, ``gust_std``) also take a sequence of three.
 
 Rotor failures (:mod:`quadjax.faults`): with probability ``failure_probability`` a world loses

@@ -65,14 +65,22 @@ REJECTED = [
     (["fly", "--dryden", "-1", "5"], "argument --dryden: expected a finite number >= 0 (m/s, m); got '-1'"),
     (["fly", "--dryden", "5", "400"], "argument --dryden: ALTITUDE 400 m is above the low-altitude model's range "
                                       "(<= 304.8 m, 1000 ft)"),
-    (["fly", "--seed", "-2", "--gusts", "1"], "argument --seed: expected an integer >= 0; got '-2'"),
+    (["fly", "--seed", "-2", "--gusts", "1"], "argument --seed: expected an integer >= 0 and <= 4294967295; got '-2'"),
+    (["fly", "--seed", "4294967296", "--gusts", "1"], "argument --seed: expected an integer >= 0 and <= 4294967295"),
+    (["fly", "--seed", "3"], "--seed seeds the noise of --gusts or --dryden; give one of them"),
     (["fly", "--rotor-out", "4", "1"], "argument --rotor-out: ROTOR must be a rotor of the Iris, 0 to 3; got '4'"),
     (["fly", "--vehicle", "Hexacopter", "--rotor-out", "x", "1"], "ROTOR must be a rotor of the Hexacopter, 0 to 5; "
                                                                   "got 'x'"),
-    (["fly", "--rotor-out", "1", "nan"], "argument --rotor-out: TIME must be a finite number of seconds >= 0; "
+    (["fly", "--rotor-out", "²", "1"], "argument --rotor-out: ROTOR must be a rotor of the Iris, 0 to 3; got '²'"),
+    (["fly", "--rotor-out", "1", "nan"], "argument --rotor-out: TIME: expected a finite number >= 0 (seconds); "
                                          "got 'nan'"),
-    (["fly", "--detection-delay", "0.1"], "--detection-delay is the delay of a --rotor-out failure's report; "
-                                          "give --rotor-out"),
+    (["fly", "--rotor-out", "1", "100"], "argument --rotor-out: TIME 100 s is not within the flight (the default "
+                                         "duration (10 s))"),
+    (["fly", "--rotor-out", "1", "1", "--detection-delay", "0.1"], "--detection-delay is when the ESC telemetry "
+                                                                   "reports the failure to the controller; only "
+                                                                   "--fault-tolerant reads it"),
+    (["fly", "--detection-delay", "0.1"], "--detection-delay is about a rotor failure; give --rotor-out"),
+    (["fly", "--fault-tolerant"], "--fault-tolerant is about a rotor failure; give --rotor-out"),
     (["tune", "--trajectory", "ellipse", "--out", "{tmp}/old.npz"], "--out '{tmp}/old.npz' already exists"),
     (["tune", "--trajectory", "ellipse", "--out", "{tmp}/g.json", "--gains", "Ki=0"], "gain Ki = 0.0 is not positive"),
     (["tune", "--trajectory", "ellipse", "--out", "{tmp}/g.json", "--samples", "0"],
@@ -82,6 +90,12 @@ REJECTED = [
     (["tune", "--trajectory", "ellipse", "--out", "{tmp}/g.json", "--validation-statistic", "p200"],
      "argument --validation-statistic: expected 'mean', 'max' or 'pNN' with 0 <= NN <= 100"),
     (["tune", "--trajectory", "nope", "--out", "{tmp}/g.json"], "argument --trajectory: trajectory file not found: nope"),
+    (["tune", "--trajectory", "ellipse", "--out", "{tmp}/g.json", "--kernel", "on", "--engine", "mjx"],
+     "--kernel on: the Pallas kernel flies the rigid engine only; got --engine mjx"),
+    (["tune", "--trajectory", "ellipse", "--out", "{tmp}/g.json", "--kernel", "off", "--backward", "kernel"],
+     "--backward kernel is the Pallas kernel's reverse pass; --kernel off never flies the kernel"),
+    (["tune", "--trajectory", "ellipse", "--out", "{tmp}/g.json", "--seed", "4294967296"],
+     "argument --seed: expected an integer >= 0 and <= 4294967295"),
 ]
 
 CHILD = r"""
@@ -335,7 +349,7 @@ def test_cli_constants_are_the_librarys():
     those of the vehicles and of quadjax.wind."""
     import quadjax as qj
 
-    assert set(cli.ROTORS) == set(cli.VEHICLES) <= set(qj.ROBOTS)
+    assert set(cli.ROTORS) <= set(qj.ROBOTS)
     for name, n in cli.ROTORS.items():
         assert len(qj.ROBOTS[name].rotor_directions) == n, name
     assert cli.DRYDEN_MAX_ALTITUDE == pytest.approx(qj.wind.MAX_ALTITUDE, abs=1e-9)
