@@ -671,6 +671,28 @@ def test_tune_on_the_ekf_estimate_with_sensor_noise():
     assert all(i["grad_norm"] > 0 and i["diverged"] == 0 for i in r.info)
 
 
+@pytest.mark.slow  # the EKF chain in Pallas' interpreter
+def test_validation_on_the_ekf_estimate_through_the_kernel():
+    """The forward pass tune(sensors=...) compiles for its validation worlds (what kernel='auto'
+    flies through the kernel on a GPU) flies the sensors and the EKF chain in the kernel: every
+    world's metrics match the generic path's to the EKF's amplified rounding (docs/tuning.md:
+    about 3e-4 relative). (The gradient through the kernel with the EKF is not tested: on the CPU
+    XLA's compile of it runs out of memory, docs/tuning.md.)"""
+    from quadjax import sensors
+
+    suite = sensors.SensorSuite.create()
+    problem = qt.make_problem([_piece("back_and_forth_fast.csv", 0.2)], jax.random.PRNGKey(0), samples=2,
+                              settle=0.0, sensors=suite)
+    engine = qj.RigidEngine(qj.Scene(ground=True))
+    model = engine.build(qj.IRIS, 1 / 250)
+    gains = qt.as_gains(None)
+    out = [qt._compiled("metrics", engine, qt._ByValue(qj.IRIS), qt.LossWeights(), False, "row", qt._ByValue(suite),
+                        0.0, kernel)(gains, problem, model) for kernel in (None, (("backward", "xla"),))]
+    for k in ("position", "attitude", "effort", "max_position"):
+        np.testing.assert_allclose(np.asarray(out[1][k]), np.asarray(out[0][k]), rtol=2e-3, err_msg=k)
+    assert not np.asarray(out[1]["diverged"]).any()
+
+
 @pytest.mark.slow
 def test_documented_recipe_meets_its_targets():
     """The README's / docs/tuning.md's recipe (training key 0, the controller's feedforward_floor
