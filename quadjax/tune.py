@@ -936,7 +936,7 @@ def tune(
         GPU when each horizon's worlds (the samples of the trajectories of one duration) number
         :data:`quadjax.batch.KERNEL_MIN_WORLDS` or more and the kernel covers the configuration
         (:func:`quadjax.kernels.supports`: the rigid engine) — the validation pass always, the
-        gradient with ``backward="kernel"`` only —, ``True`` always (on a CPU it runs in Pallas'
+        gradient with ``backward="kernel"`` only and not with ``sensors`` —, ``True`` always (on a CPU it runs in Pallas'
         interpreter, slowly: for tests), ``False`` never. Same losses and gradients as the generic
         path to float32 rounding (with ``sensors``, the EKF's GPS updates amplify rounding to
         about 3e-4 relative); ``checkpoint`` is then not used. (``batch.rollout`` says
@@ -987,8 +987,11 @@ def tune(
     suite = None if sensors is None else _ByValue(sensors)
     floor = float(feedforward_floor)
     controller = _controller(vehicle, sampling, sensors, floor)
+    # "auto" keeps a gradient through the EKF off the kernel: that combination is untested (docs/tuning.md)
+    grad_kernel = False if kernel == "auto" and sensors is not None else kernel
     compiled = _compiled("value_and_grad", engine, _ByValue(vehicle), weights, _checkpoint(engine, checkpoint),
-                         sampling, suite, floor, _kernel_options(kernel, backward, engine, model, controller, (problem,)))
+                         sampling, suite, floor,
+                         _kernel_options(grad_kernel, backward, engine, model, controller, (problem,)))
     forward = _compiled("metrics", engine, _ByValue(vehicle), _forward_weights(weights), False, sampling, suite,
                         floor, _kernel_options(kernel, None, engine, model, controller, (validation,)))
 
