@@ -59,6 +59,24 @@ def test_cli_fly_in_wind_with_a_rotor_out(capsys):
     np.testing.assert_allclose(summary["max_position_error_m"], err.max(), rtol=1e-5)
 
 
+def test_cli_fly_in_dryden_turbulence(capsys):
+    """``quadjax fly --wind --dryden W20 ALTITUDE --seed`` flies Wind.dryden of that mean, W20,
+    altitude and seed (the Iris on the ellipse, started by sim.init for the reference)."""
+    argv = ["fly", "--trajectory", "ellipse", "--duration", "1", "--wind", "3", "1", "0", "--dryden", "8", "5",
+            "--seed", "2", "--xla-defaults", "--json"]
+    assert cli.main(argv) == 0
+    summary = json.loads(capsys.readouterr().out)
+    assert summary["wind"] == "mean 3 1 0 m/s (ENU), Dryden W20 8 m/s at 5 m, seed 2"
+    traj = qj.load_csv(PROJECT_DIR / "quadjax" / "data" / "trajectories" / "ellipse.csv")
+    drone = qj.Multirotor("/World/quadrotor", qj.IRIS, 0, np.asarray(traj.p[0]), [0.0, 0.0, 0.0, 1.0],
+                          qj.MultirotorConfig(backends=[qj.NonlinearController(trajectory=traj)]))
+    wind = qj.wind.Wind.dryden((3.0, 1.0, 0.0), w20=8.0, altitude=5.0, key=jax.random.PRNGKey(2))
+    _, result = drone.run(qj.sim.init(drone.engine, drone.model, drone.backends, drone.initial_state, wind=wind),
+                          duration=1.0)
+    err = np.linalg.norm(np.asarray(result.statistics[0].ep), axis=1)
+    np.testing.assert_allclose(summary["rms_position_error_m"], np.sqrt(np.mean(err**2)), rtol=1e-5)
+
+
 def test_cli_bad_input(tmp_path, capsys):
     bad = tmp_path / "bad.csv"
     bad.write_text("0,1,2\n")
