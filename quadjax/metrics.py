@@ -212,11 +212,9 @@ def tracking_losses(steps: Array, hover_speed: Any = None, margin: tuple[float, 
     if margin is not None:
         threshold, sharpness = (float(x) for x in margin)
 
-    single = "tracking_losses measures one vehicle per world (the tuning loss); this world has several"
-
     def init(view):
         if not _single(view):
-            raise ValueError(single)
+            raise ValueError("tracking_losses measures one vehicle per world (the tuning loss); this world has several")
         z = jnp.zeros((), _dtype(view))
         acc = dict(k=jnp.asarray(0, jnp.int32), ep=z, er=z, u=z, max=z)
         if hover_speed is None:  # one scalar: every rotor's equal share is the same speed
@@ -229,9 +227,7 @@ def tracking_losses(steps: Array, hover_speed: Any = None, margin: tuple[float, 
         if view.statistics is None or view.reference is None:
             raise ValueError("tracking_losses needs a backend that records StepStatistics (its e_p and e_R), "
                              "e.g. NonlinearController")
-        if not _single(view):
-            raise ValueError(single)
-        inside = acc["k"] < steps
+        inside = acc["k"] < steps  # (one vehicle per world: checked in init)
         err2 = _position_error_sq(view)
         er = vec(view.statistics.er)
         er2 = _worst(linalg.vdot(er, er), view)

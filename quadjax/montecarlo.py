@@ -312,16 +312,15 @@ _NOISE_FIELDS = {
 }
 
 
-def _one(d) -> bool:
-    """A distribution (or a tuple of them) fixed at one (a scale factor that changes nothing)."""
+def _fixed_at(d, value: float) -> bool:
+    """A distribution (or a tuple of them) fixed at ``value``."""
     ds = d if isinstance(d, tuple) else (d,)
-    return all(isinstance(x, Fixed) and x.value == 1.0 for x in ds)
+    return all(isinstance(x, Fixed) and x.value == value for x in ds)
 
 
 def _zero(d) -> bool:
     """A distribution (or a tuple of them) fixed at zero."""
-    ds = d if isinstance(d, tuple) else (d,)
-    return all(isinstance(x, Fixed) and x.value == 0.0 for x in ds)
+    return _fixed_at(d, 0.0)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -474,7 +473,7 @@ class Sweep:
     @property
     def has_aero(self) -> bool:
         """True when some aerodynamic coefficient varies (a field of :data:`_AERO_FIELDS` not fixed at 1)."""
-        return any(not _one(getattr(self, f)) for f in _AERO_FIELDS)
+        return any(not _fixed_at(getattr(self, f), 1.0) for f in _AERO_FIELDS)
 
     @property
     def has_dryden(self) -> bool:
@@ -538,7 +537,7 @@ def _sample(key: Array, n: int, vehicle: Vehicle, start: State, sweep: Sweep, se
     names = [f for f in _FIELDS if f not in noise_names and f not in _FAULT_FIELDS and f not in _DRYDEN_FIELDS
              and f not in _AERO_FIELDS]
     if sweep.has_aero and nominal.aero is None:
-        varied = [f for f in _AERO_FIELDS if not _one(getattr(sweep, f))]
+        varied = [f for f in _AERO_FIELDS if not _fixed_at(getattr(sweep, f), 1.0)]
         raise ValueError(f"sweep fields {varied} scale the vehicle's aerodynamic coefficients, but the vehicle has "
                          "none (vehicle.aero is None; e.g. qj.IRIS.replace(aero=qj.aerodynamics.IRIS_AERODYNAMICS))")
 

@@ -447,10 +447,10 @@ def kernel_metrics(engine: Any, model: Any, backends: tuple, gains: Gains, probl
             raise ValueError(f"kernel_metrics takes one set of gains per world: gains{jax.tree_util.keystr(path)} "
                              f"must be ({problem.size}, 3); got shape {jnp.shape(x)} (per_world(gains, n) repeats "
                              "one set)")
-    per_world = np.repeat(np.asarray(problem.horizons, np.int64), problem.samples)
+    horizon_of = np.repeat(np.asarray(problem.horizons, np.int64), problem.samples)  # each world's
     parts, order = [], []
     for h in sorted(set(problem.horizons)):
-        idx = np.flatnonzero(per_world == h)
+        idx = np.flatnonzero(horizon_of == h)
         pick = (lambda x: x) if len(idx) == problem.size else (lambda x, i=idx: x[i])
         worlds = jax.tree_util.tree_map(pick, problem.worlds).replace(gains=jax.tree_util.tree_map(pick, gains))
         loop = sim.Loop(engine, backends, (("tracking", metrics_mod.tracking_losses(int(h), None, margin)),))
@@ -791,17 +791,14 @@ def _kernel_options(kernel: bool | str, backward: str | None, engine: Any, model
     problems = [p for p in problems if p is not None]
     if kernel is False or not problems:  # nothing to fly through it (e.g. no validation set)
         return None
-    if kernel == "auto":
-        if not batch.on_gpu() or backward == "xla":
-            return None
-        for p in problems:
-            if _horizons_refusal(p) is not None:
-                return None
-            sizes = np.unique(np.repeat(np.asarray(p.horizons), p.samples), return_counts=True)[1]
-            if sizes.min() < batch.KERNEL_MIN_WORLDS:
-                return None
+    if kernel == "auto" and (not batch.on_gpu() or backward == "xla"):
+        return None
     for p in problems:
-        reason = _horizons_refusal(p) or batch.kernel_refusal(engine, model, backends, p.worlds)
+        reason = _horizons_refusal(p)
+        if reason is None and kernel == "auto":  # the worlds of the smallest horizon group
+            if p.samples * min(p.horizons.count(h) for h in set(p.horizons)) < batch.KERNEL_MIN_WORLDS:
+                return None
+        reason = reason or batch.kernel_refusal(engine, model, backends, p.worlds)
         if reason is not None:
             if kernel == "auto":
                 return None
