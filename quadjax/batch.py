@@ -202,8 +202,9 @@ def _kernel_rollout(engine: Engine, backends: tuple, num_steps: int, options: di
     if options.get("record_states") or options.get("record_statistics") or options.get("record_every", 1) != 1:
         raise ValueError("fused='kernel', but the kernel does not cover this: recording states or statistics "
                          "is not done in the kernel (it keeps no per-step rows)")
+    final_state = bool(options.pop("final_state", True))
     loop = sim.Loop(engine, backends, tuple(options.pop("metrics", None) or ()),
-                    bounds=options.pop("bounds", sim.health_mod.Bounds()))
+                    bounds=options.pop("bounds", sim.health_mod.Bounds()), carry_statistics=final_state)
 
     def many(model, worlds, reference):
         if reference is not None:
@@ -211,7 +212,7 @@ def _kernel_rollout(engine: Engine, backends: tuple, num_steps: int, options: di
                              "(reference=) is not sampled in the kernel")
         final, out = kernels.rollout_worlds(loop, engine, model, backends, worlds, init_world, num_steps, mesh,
                                             **tuning)
-        return _without_trajectories(final), out
+        return (_without_trajectories(final) if final_state else None), out
 
     return many
 
@@ -229,7 +230,7 @@ def _compiled(engine: Engine, backends: tuple, num_steps: int, options: tuple, s
     def one(model, world, reference):
         m, s0 = init_world(engine, model, backends, world, reference)
         final, out = sim.rollout(engine, m, backends, s0, num_steps, **kwargs)
-        return _without_trajectories(final), out
+        return (None if final is None else _without_trajectories(final)), out
 
     return jax.jit(jax.vmap(one, in_axes=(None, 0, None), axis_name=WORLD_AXIS))
 
@@ -243,8 +244,10 @@ def _segmented(engine: Engine, backends: tuple, num_steps: int, steps_per_call: 
     fused = kw.pop("fused", False)
     record_every = int(kw.pop("record_every", 1))
     checkpoint, unroll = kw.pop("checkpoint", False), int(kw.pop("unroll", 1))
+    final_state = bool(kw.pop("final_state", True))
     loop = sim.Loop(engine, backends, tuple(kw.pop("metrics", None) or ()), bool(kw.pop("record_states", False)),
-                    bool(kw.pop("record_statistics", False)), kw.pop("bounds", sim.health_mod.Bounds()))
+                    bool(kw.pop("record_statistics", False)), kw.pop("bounds", sim.health_mod.Bounds()),
+                    carry_statistics=final_state)
     if kw:
         raise TypeError(f"unknown rollout option(s) {sorted(kw)}")
     checkpoint = sim._checkpoint_mode(engine, checkpoint)
@@ -271,7 +274,7 @@ def _segmented(engine: Engine, backends: tuple, num_steps: int, steps_per_call: 
     def finish(model, world, reference, carry):
         m, s0, _, _, tables = prepared(model, world, reference)
         final, out = loop.finish(m, s0, carry, tables, num_steps, None)
-        return _without_trajectories(final), out
+        return (_without_trajectories(final) if final_state else None), out
 
     vm = functools.partial(jax.vmap, axis_name=WORLD_AXIS)
     return (jax.jit(vm(start, in_axes=(None, 0, None))), jax.jit(vm(segment, in_axes=(None, 0, None, 0))),
@@ -446,7 +449,9 @@ def rollout(
     """Fly every world of ``worlds`` for ``num_steps`` steps; results have a leading batch axis.
 
     ``rollout_kwargs`` go to :func:`quadjax.sim.rollout` (``metrics``, ``record_states``,
-    ``record_statistics``, ``record_every``, ``checkpoint``, ``unroll``, ``fused``, ``bounds``).
+    ``record_statistics``, ``record_every``, ``checkpoint``, ``unroll``, ``fused``, ``bounds``,
+    ``final_state``: ``False`` returns ``(None, Rollout)``, neither computing nor copying the final
+    states, and is faster: what :func:`quadjax.montecarlo.run` and tuning use).
     ``reference``: the loop's own reference for every world (:func:`quadjax.sim.init`; one table,
     not copied per world), so that any backend's flight gets position errors. Unlike
     :func:`quadjax.sim.rollout`, nothing is recorded per step unless ``record_states`` /

@@ -1043,7 +1043,8 @@ def run(
         _, out = batch.rollout(engine, model, backends, part, num_steps, chunk_size=chunk, shard=shard,
                                progress=progress, record_states=False, record_statistics=False,
                                record_every=every, unroll=int(unroll), metrics=wanted or None, host=True,
-                               fused=fused, reference=reference, bounds=bounds, steps_per_call=steps_per_call)
+                               fused=fused, reference=reference, bounds=bounds, steps_per_call=steps_per_call,
+                               final_state=False)
         paths = np.asarray(out.rows["positions"])[:record_paths] if record else None
         return out.outcome, out.health, paths
 

@@ -420,6 +420,18 @@ def _with_trajectories(ctrl: tuple, trajectories: tuple) -> tuple:
     return tuple(_with_trajectory(cs, t) for cs, t in zip(ctrl, trajectories))
 
 
+def _without_statistics(cs: Any) -> Any:
+    """A backend state without the :class:`StepStatistics` it holds (a chain's stages too). A
+    step's statistics are written by its backend and read by the loop's metrics in that step; no
+    later step reads them, so a loop that returns no final state need not carry them."""
+    stages = _stages(cs)
+    if stages is not None:
+        return cs.replace(stages=tuple(_without_statistics(s) for s in stages))
+    if _statistics(cs) is not None:
+        return cs.replace(statistics=None)
+    return cs
+
+
 def _table(reference: Any) -> Trajectory | None:
     return reference if isinstance(reference, Trajectory) else None
 
@@ -494,7 +506,8 @@ def rollout(
     unroll: int = 1,
     fused: bool | str = False,
     bounds: health_mod.Bounds = health_mod.Bounds(),
-) -> tuple[SimState, Rollout]:
+    final_state: bool = True,
+) -> tuple[SimState | None, Rollout]:
     """Fly ``num_steps`` physics steps with ``lax.scan``; pure, jittable (``num_steps`` static).
 
     Parameters
@@ -522,6 +535,10 @@ def rollout(
         (default): the step on arrays. Same values to rounding.
     bounds:
         The envelope of :class:`quadjax.health.Health` (``Rollout.health``).
+    final_state:
+        ``False``: return ``(None, Rollout)``, for callers that read only the rollout (Monte Carlo,
+        tuning losses); the loop then does not carry the backends' per-step statistics
+        (:class:`Loop`'s ``carry_statistics``). Same ``Rollout``.
     """
     if num_steps < 1:
         raise ValueError(f"num_steps must be at least 1; got {num_steps}")
@@ -552,10 +569,11 @@ def rollout(
         elif fused is True:
             raise ValueError(f"fused=True, but the fused rollout does not cover this: {reason}")
     loop = Loop(engine, tuple(backends), tuple(extra.items()), bool(record_states), bool(record_statistics),
-                bounds)
+                bounds, carry_statistics=bool(final_state))
     carry, loop_model, trajectories = loop.start(model, sim_state, components)
     carry, rows = loop.scan(carry, loop_model, trajectories, num_steps, record_every, checkpoint, unroll)
-    return loop.finish(model, sim_state, carry, trajectories, num_steps, rows)
+    final, out = loop.finish(model, sim_state, carry, trajectories, num_steps, rows)
+    return (final if final_state else None), out
 
 
 @dataclasses.dataclass(frozen=True)
@@ -567,6 +585,11 @@ class Loop:
     stages, then every metric's update, and the recorded row); ``finish`` joins the carry back and
     finishes the metrics. :func:`rollout` scans ``body``; :mod:`quadjax.kernels` runs the same
     ``body`` inside a Pallas kernel.
+
+    ``carry_statistics=False`` leaves the backends' :class:`StepStatistics` out of the carry (each
+    step's are still computed and seen by the metrics and the recording): a loop whose final state
+    nobody reads then writes ~20 fewer values per world and step. The final state's backend
+    states then hold ``statistics=None``.
     """
 
     engine: Any
@@ -575,6 +598,13 @@ class Loop:
     record_states: bool = False
     record_statistics: bool = False
     bounds: health_mod.Bounds = health_mod.Bounds()
+    carry_statistics: bool = True
+
+    def _carried(self, s: SimState) -> SimState:
+        """``s`` as the carry holds it (without its tables, and without the backends' statistics
+        unless ``carry_statistics``)."""
+        s = _without_loop_tables(s)
+        return s if self.carry_statistics else s.replace(ctrl=tuple(_without_statistics(cs) for cs in s.ctrl))
 
     def all_metrics(self) -> dict:
         scene = getattr(self.engine, "scene", None)
@@ -591,7 +621,7 @@ class Loop:
         backends' tabulated trajectories, which stay out of the carry (they never change; a
         checkpointed backward pass would otherwise save a copy of each at every step)."""
         trajectories = tuple(_trajectory_of(cs) for cs in sim_state.ctrl) + (_table(sim_state.reference),)
-        s = _without_loop_tables(sim_state)
+        s = self._carried(sim_state)
         if s.wind is not None:
             s = s.replace(wind=_prepared_wind(s.wind, model.dt.dtype))
         loop_model = model
@@ -611,7 +641,7 @@ class Loop:
         s, accs = carry
         s = _with_loop_tables(s, trajectories)
         new, view = _view(self.engine, loop_model, self.backends, s)
-        new = _without_loop_tables(new)
+        new = self._carried(new)
         metrics = self.all_metrics()
         updated = {k: metrics[k].update(accs[k], view) for k in metrics}
         accs = {k: u[0] for k, u in updated.items()}
@@ -655,7 +685,7 @@ class Loop:
         trajectories = tuple(trajectories)
         if len(trajectories) == len(self.backends):  # a caller that passes the backends' tables only
             trajectories = trajectories + (_table(sim_state.reference),)
-        reference = _without_loop_tables(sim_state)
+        reference = self._carried(sim_state)
         if reference.wind is not None:  # as Loop.start carries it
             reference = reference.replace(wind=_prepared_wind(reference.wind, model.dt.dtype))
         final = join_like(reference, final)

@@ -390,7 +390,7 @@ def world_metrics(engine: Any, model: Any, backends: tuple, gains: Gains, world:
     """
     m, s0 = batch.init_world(engine, model, backends, world.replace(gains=gains))
     _, out = sim.rollout(engine, m, backends, s0, num_steps, record_states=False, record_statistics=False,
-                         checkpoint=checkpoint, fused="auto",
+                         checkpoint=checkpoint, fused="auto", final_state=False,
                          metrics={"tracking": metrics_mod.tracking_losses(steps, None, margin)})
     return _flagged(out)
 
@@ -453,7 +453,8 @@ def kernel_metrics(engine: Any, model: Any, backends: tuple, gains: Gains, probl
         idx = np.flatnonzero(horizon_of == h)
         pick = (lambda x: x) if len(idx) == problem.size else (lambda x, i=idx: x[i])
         worlds = jax.tree_util.tree_map(pick, problem.worlds).replace(gains=jax.tree_util.tree_map(pick, gains))
-        loop = sim.Loop(engine, backends, (("tracking", metrics_mod.tracking_losses(int(h), None, margin)),))
+        loop = sim.Loop(engine, backends, (("tracking", metrics_mod.tracking_losses(int(h), None, margin)),),
+                        carry_statistics=False)
         _, out = kernels.rollout_worlds(loop, engine, model, backends, worlds, batch.init_world, problem.num_steps,
                                         **tuning)
         parts.append(_flagged(out))

@@ -285,3 +285,42 @@ def test_two_processes_under_jax_distributed_equal_one(tmp_path):
     for r in results:
         assert r["processes"] == 2 and r["devices"] == 2
         np.testing.assert_allclose(r["rms"], np.asarray(ref.outcome.rms_position_error), rtol=1e-5)
+
+
+def _carries_statistics(tree) -> bool:
+    leaves = jax.tree_util.tree_leaves(tree, is_leaf=lambda x: isinstance(x, qj.StepStatistics))
+    return any(isinstance(x, qj.StepStatistics) for x in leaves)
+
+
+@pytest.mark.parametrize("path", ["arrays", "fused", "segments", "kernel"])
+def test_final_state_false_flies_the_same_rollout_without_carrying_statistics(path):
+    # what mc.run and tuning fly: no final state, so the loop's carry leaves the per-step
+    # statistics out; every metric, flag and recorded statistic stays the same
+    engine = qj.RigidEngine(qj.Scene())
+    model = engine.build(qj.IRIS)
+    traj = qj.load_csv(PROJECT_DIR / "quadjax" / "data" / "trajectories" / "relay_90deg.csv")
+    # a chain: the statistics sit in a stage's state
+    backends = (qj.backends.chain(qj.NonlinearController(trajectory=traj, Ki=0.5, Kr=2.0)),)
+    sweep = mc.Sweep(mass=mc.Uniform(0.8, 1.2), position=mc.Normal(0.0, 0.2), wind_speed=mc.Uniform(0.0, 3.0),
+                     gust_std=mc.Uniform(0.0, 1.0))
+    worlds = mc.sample(jax.random.PRNGKey(4), 24, qj.IRIS, qj.State.create(np.asarray(traj.p[0])), sweep)
+    steps = 100
+    kw = {"arrays": dict(fused=False), "fused": dict(fused=True), "segments": dict(fused=True, steps_per_call=50),
+          "kernel": dict(fused="kernel", block=16)}[path]
+    if path != "kernel":
+        kw.update(record_statistics=True, record_every=10)
+    final, full = batch.rollout(engine, model, backends, worlds, steps, host=True, **kw)
+    none, lean = batch.rollout(engine, model, backends, worlds, steps, host=True, final_state=False, **kw)
+    assert none is None and _carries_statistics(final)
+    flat_full, tree_full = jax.tree_util.tree_flatten(full)
+    flat_lean, tree_lean = jax.tree_util.tree_flatten(lean)
+    assert tree_full == tree_lean
+    for a, b in zip(flat_full, flat_lean):
+        np.testing.assert_allclose(b, a, rtol=1e-5, atol=1e-6)  # float32 rounding: XLA fuses the lean loop differently
+    assert np.ptp(full.outcome.rms_position_error) > 0.01  # the worlds differ
+    # the loop's carry: no statistics with carry_statistics=False
+    m, s0 = batch.init_world(engine, model, backends, jax.tree_util.tree_map(lambda x: x[0], worlds))
+    for components in (False, True):
+        carry, _, _ = sim.Loop(engine, backends, carry_statistics=False).start(m, s0, components)
+        assert not _carries_statistics(carry)
+        assert _carries_statistics(sim.Loop(engine, backends).start(m, s0, components)[0])
