@@ -3,7 +3,7 @@
 the Iris does not.
 
 Four flights of the relay (the tutorial's trajectory, pitching close to 90 degrees) in the same
-turbulent wind (Dryden, or ``--gust`` for the Gauss-Markov gust), on the rigid engine:
+turbulent wind (Dryden, or ``--gusts`` for the Gauss-Markov gust), on the rigid engine:
 
 1. the Iris, no fault (the tutorial's controller: Ki 0.5, Kr 2);
 2. the hexacopter, no fault, and 3. the hexacopter with one rotor out from 2 s, both with the
@@ -17,7 +17,10 @@ Writes one figure (paths, errors, altitude, the hexacopter's rotor speeds and he
 and prints each flight's errors and health events.
 
     python examples/faults_and_wind.py
-    python examples/faults_and_wind.py --rotor 3 --delay 0.25 --w20 15 --plot /tmp/faults.png
+    python examples/faults_and_wind.py --rotor-out 3 2.0 --detection-delay 0.25 --dryden 15 10 --plot /tmp/faults.png
+
+The options are spelled as ``quadjax fly``'s (``--wind``, ``--gusts``, ``--dryden``, ``--seed``,
+``--rotor-out``, ``--detection-delay``), which flies one of these flights from the shell.
 """
 
 from __future__ import annotations
@@ -34,41 +37,53 @@ IRIS_GAINS = dict(Ki=0.5, Kr=2.0)
 
 def turbulence(qj, key, mean, args):
     """The wind every flight meets: the one place to change it. Dryden turbulence (MIL-F-8785C's
-    low-altitude model, ``--w20`` m/s at 20 ft, at ``--altitude`` m; ``quadjax.wind.Wind.dryden``)
-    by default, or with ``--gust`` the Gauss-Markov gust (m/s per axis, 2 s correlation time)."""
-    if args.gust is not None:
-        return qj.wind.Wind.create(mean=mean, gust_std=args.gust, gust_time_constant=2.0, key=key)
-    return qj.wind.Wind.dryden(mean=mean, w20=args.w20, altitude=args.altitude, key=key)
+    low-altitude model, ``--dryden W20 ALTITUDE``: W20 m/s at 20 ft, at ALTITUDE m;
+    ``quadjax.wind.Wind.dryden``) by default, or with ``--gusts STD`` the Gauss-Markov gust (m/s
+    per axis, 2 s correlation time)."""
+    if args.gusts is not None:
+        return qj.wind.Wind.create(mean=mean, gust_std=args.gusts, gust_time_constant=2.0, key=key)
+    w20, altitude = args.dryden
+    return qj.wind.Wind.dryden(mean=mean, w20=w20, altitude=altitude, key=key)
 
 
 def main(argv=None) -> dict:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0],
                                      formatter_class=argparse.ArgumentDefaultsHelpFormatter)
     parser.add_argument("--trajectory", default="relay_90deg", help="Pegasus-format CSV or built-in trajectory name")
-    parser.add_argument("--rotor", type=int, default=0, help="the rotor that fails (0-based, each vehicle's order)")
-    parser.add_argument("--time", type=float, default=2.0, help="when it fails, s")
-    parser.add_argument("--delay", type=float, default=0.0, help="s until the ESC telemetry reports it")
+    parser.add_argument("--rotor-out", nargs=2, type=float, default=(0, 2.0), metavar=("ROTOR", "TIME"),
+                        help="rotor ROTOR (0-based, each vehicle's order) fails at TIME s")
+    parser.add_argument("--detection-delay", type=float, default=0.0, help="s until the ESC telemetry reports it")
     parser.add_argument("--wind", type=float, nargs=3, default=(2.0, 1.0, 0.0), metavar=("E", "N", "U"),
                         help="mean wind, m/s (ENU)")
-    parser.add_argument("--w20", type=float, default=10.0, help="Dryden turbulence: wind speed at 20 ft, m/s")
-    parser.add_argument("--altitude", type=float, default=10.0, help="Dryden turbulence: altitude of its scales, m")
-    parser.add_argument("--gust", type=float, default=None,
-                        help="fly the Gauss-Markov gust of this standard deviation per axis (m/s) instead of Dryden")
-    parser.add_argument("--seed", type=int, default=0, help="the turbulence's PRNG seed")
+    gusts = parser.add_mutually_exclusive_group()
+    gusts.add_argument("--dryden", type=float, nargs=2, default=(10.0, 10.0), metavar=("W20", "ALTITUDE"),
+                       help="Dryden turbulence: W20 the wind speed at 20 ft (m/s), at ALTITUDE m")
+    gusts.add_argument("--gusts", type=float, default=None, metavar="STD",
+                       help="fly the Gauss-Markov gust of this standard deviation per axis (m/s) instead of Dryden")
+    parser.add_argument("--seed", type=int, default=0, help="the turbulence's PRNG seed (0 to 2**32 - 1)")
     parser.add_argument("--quick", action="store_true", help="fly 4 s only (for tests)")
     parser.add_argument("--plot", default="results/faults_and_wind.png", help="figure to write")
     parser.add_argument("--overwrite", action="store_true", help="replace an existing --plot file")
     args = parser.parse_args(argv)
-    if not 0 <= args.rotor < 4:
-        parser.error(f"--rotor must be one the Iris has too (0..3); got {args.rotor}")
-    if not (math.isfinite(args.time) and args.time >= 0) or not (math.isfinite(args.delay) and args.delay >= 0):
-        parser.error("--time and --delay must be finite numbers of seconds >= 0")
-    if args.gust is not None and not (math.isfinite(args.gust) and args.gust >= 0):
-        parser.error(f"--gust must be a finite number >= 0 (m/s); got {args.gust}")
-    if not (math.isfinite(args.w20) and args.w20 >= 0):
-        parser.error(f"--w20 must be a finite number >= 0 (m/s); got {args.w20}")
-    if not (math.isfinite(args.altitude) and 0 < args.altitude <= 304.8):
-        parser.error(f"--altitude must be in (0, 304.8] m (the Dryden low-altitude model's range); got {args.altitude}")
+    rotor, args.time = args.rotor_out
+    if rotor not in (0, 1, 2, 3):
+        parser.error(f"--rotor-out's ROTOR must be one the Iris has too (0..3); got {rotor:g}")
+    args.rotor = int(rotor)
+    if not (math.isfinite(args.time) and args.time >= 0):
+        parser.error(f"--rotor-out's TIME must be a finite number of seconds >= 0; got {args.time}")
+    if not (math.isfinite(args.detection_delay) and args.detection_delay >= 0):
+        parser.error(f"--detection-delay must be a finite number of seconds >= 0; got {args.detection_delay}")
+    if not all(math.isfinite(w) for w in args.wind):
+        parser.error(f"--wind must be three finite numbers (m/s); got {list(args.wind)}")
+    if args.gusts is not None and not (math.isfinite(args.gusts) and args.gusts >= 0):
+        parser.error(f"--gusts must be a finite number >= 0 (m/s); got {args.gusts}")
+    w20, altitude = args.dryden
+    if not (math.isfinite(w20) and w20 >= 0):
+        parser.error(f"--dryden's W20 must be a finite number >= 0 (m/s); got {w20}")
+    if not (math.isfinite(altitude) and 0 < altitude <= 304.8):
+        parser.error(f"--dryden's ALTITUDE must be in (0, 304.8] m (the Dryden low-altitude model's range); got {altitude}")
+    if not 0 <= args.seed <= 2**32 - 1:
+        parser.error(f"--seed must be between 0 and 2**32 - 1 (a PRNG key's 32 bits); got {args.seed}")
     from quadjax.files import figure_path  # no JAX: refuse an unwritable output before any work
 
     try:
@@ -105,7 +120,7 @@ def main(argv=None) -> dict:
                                record_statistics=True)
         return out
 
-    fail = dict(time=args.time, detection_delay=args.delay)
+    fail = dict(time=args.time, detection_delay=args.detection_delay)
     hexa = fly(qj.HEXACOPTER, qj.NonlinearController(trajectory=reference, fault_tolerant=True, **HEX_GAINS),
                [None, Faults.rotor_out(qj.HEXACOPTER, args.rotor, **fail)])
     iris = fly(qj.IRIS, qj.NonlinearController(trajectory=reference, **IRIS_GAINS),
@@ -140,10 +155,10 @@ def main(argv=None) -> dict:
     ref_p = np.asarray(reference.p)
     ref_t = np.asarray(reference.t)
     fig, ax = plt.subplots(2, 3, figsize=(16, 9.5))
-    gusts = (f"Gauss-Markov gusts {args.gust:g} m/s" if args.gust is not None else
-             f"Dryden turbulence (W20 {args.w20:g} m/s at {args.altitude:g} m)")
+    gusts = (f"Gauss-Markov gusts {args.gusts:g} m/s" if args.gusts is not None else
+             f"Dryden turbulence (W20 {args.dryden[0]:g} m/s at {args.dryden[1]:g} m)")
     title = (f"Relay in wind ({args.wind[0]:g}, {args.wind[1]:g}, {args.wind[2]:g}) m/s + {gusts}; "
-             f"rotor {args.rotor} out at {args.time:g} s" + (f" (reported {args.delay:g} s later)" if args.delay else ""))
+             f"rotor {args.rotor} out at {args.time:g} s" + (f" (reported {args.detection_delay:g} s later)" if args.detection_delay else ""))
     fig.suptitle(title)
 
     a = ax[0, 0]

@@ -129,15 +129,31 @@ def test_sensors_estimation_example(tmp_path):
     assert (tmp_path / "est.png").stat().st_size > 20_000
 
 
-@pytest.mark.slow  # CI's 10-minute budget (opt in with -m slow)
-def test_faults_and_wind_example(tmp_path):
-    """examples/faults_and_wind.py --quick (4 s of the relay in gusts, rotor 0 out at 2 s): the
-    hexacopter holds it, the Iris tilts over and hits the ground; the figure is written once."""
+def _faults_and_wind_example():
     import importlib.util
 
     spec = importlib.util.spec_from_file_location("faults_and_wind", PROJECT_DIR / "examples" / "faults_and_wind.py")
     example = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(example)
+    return example
+
+
+@pytest.mark.parametrize("argv", [["--rotor-out", "4", "2"], ["--rotor-out", "0", "-1"], ["--detection-delay", "nan"],
+                                  ["--gusts", "1", "--dryden", "10", "10"], ["--dryden", "10", "400"],
+                                  ["--gusts", "-1"], ["--seed", str(2**32)], ["--rotor", "1"]])
+def test_faults_and_wind_example_refuses_bad_options_like_the_cli(argv, tmp_path, capsys):
+    # the example spells its options as `quadjax fly` does, and refuses bad ones before any work
+    with pytest.raises(SystemExit) as exc:
+        _faults_and_wind_example().main(argv + ["--plot", str(tmp_path / "f.png")])
+    assert exc.value.code == 2 and "error:" in capsys.readouterr().err
+    assert not (tmp_path / "f.png").exists()
+
+
+@pytest.mark.slow  # CI's 10-minute budget (opt in with -m slow)
+def test_faults_and_wind_example(tmp_path):
+    """examples/faults_and_wind.py --quick (4 s of the relay in gusts, rotor 0 out at 2 s): the
+    hexacopter holds it, the Iris tilts over and hits the ground; the figure is written once."""
+    example = _faults_and_wind_example()
     png = tmp_path / "faults.png"
     summary = example.main(["--quick", "--plot", str(png)])
     flights = summary["flights"]
