@@ -588,7 +588,7 @@ class Loop:
 
     ``carry_statistics=False`` leaves the backends' :class:`StepStatistics` out of the carry (each
     step's are still computed and seen by the metrics and the recording): a loop whose final state
-    nobody reads then writes ~20 fewer values per world and step. The final state's backend
+    nobody reads then writes 20 fewer values per world and step (a NonlinearController's). The final state's backend
     states then hold ``statistics=None``.
     """
 
