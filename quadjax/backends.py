@@ -43,6 +43,11 @@ class Backend:
     whose vectors are component tuples (:mod:`quadjax.linalg`) and then returns its output and
     state in that form (the fused loops run such backends as they are; others get array states
     there). Arrays in, arrays out, either way.
+
+    A state's ``statistics`` (a :class:`quadjax.StepStatistics`, as :func:`quadjax.NonlinearController`
+    keeps) are an output of the step: the loop's metrics and recordings read them after each
+    ``update``, and ``update`` must not read them back, since a loop that returns no final state
+    (Monte Carlo, tuning: ``rollout(final_state=False)``) does not carry them between steps.
     """
 
     init: Callable[[Any], Any]

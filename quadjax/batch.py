@@ -445,13 +445,14 @@ def rollout(
     steps_per_call: int | None = None,
     rows_sink: Any = None,
     **rollout_kwargs: Any,
-) -> tuple[sim.SimState, sim.Rollout]:
+) -> tuple[sim.SimState | None, sim.Rollout]:
     """Fly every world of ``worlds`` for ``num_steps`` steps; results have a leading batch axis.
 
     ``rollout_kwargs`` go to :func:`quadjax.sim.rollout` (``metrics``, ``record_states``,
     ``record_statistics``, ``record_every``, ``checkpoint``, ``unroll``, ``fused``, ``bounds``,
-    ``final_state``: ``False`` returns ``(None, Rollout)``, neither computing nor copying the final
-    states, and is faster: what :func:`quadjax.montecarlo.run` and tuning use).
+    ``final_state``: ``False`` returns ``(None, Rollout)`` without the final states, whose
+    backend statistics the loop then does not carry: faster, what :func:`quadjax.montecarlo.run`
+    and tuning use).
     ``reference``: the loop's own reference for every world (:func:`quadjax.sim.init`; one table,
     not copied per world), so that any backend's flight gets position errors. Unlike
     :func:`quadjax.sim.rollout`, nothing is recorded per step unless ``record_states`` /

@@ -2,7 +2,8 @@
 
 Backends are pure ``(init, update)`` pairs (:mod:`quadjax.backends`). The controller's state is
 its **parameters** (gains, its own vehicle model, the trajectory: :class:`ControllerParams`) apart
-from its **memory** (clock, trajectory row, integral, statistics: :class:`ControllerMemory`), so
+from its **memory** (clock, trajectory row, integral, and the step's statistics, an output:
+:class:`ControllerMemory`), so
 ``vmap`` batches the parameters and ``grad`` reaches them through one route
 (:func:`quadjax.backends.with_params`); there is no hidden Python state.
 
@@ -158,7 +159,9 @@ class ControllerParams:
 @pytree_dataclass
 class ControllerMemory:
     """What :func:`NonlinearController` evolves: its clock, the trajectory row, the integral of
-    the position error and the last step's statistics."""
+    the position error; and the last step's statistics, an output of the step that ``update``
+    writes and never reads (a loop that returns no final state does not carry them:
+    :class:`quadjax.sim.Loop`'s ``carry_statistics``)."""
 
     time: Array
     index: Array

@@ -33,7 +33,7 @@ from quadjax.metrics import Outcome
 from quadjax import wind as wind_process
 from quadjax._pytree import dtype_of, pytree_dataclass
 from quadjax.constants import DT, LANDING_HEIGHT
-from quadjax.controllers import Backend, StepStatistics
+from quadjax.controllers import Backend, NonlinearControllerState, PerVehicleState, StepStatistics
 from quadjax.engines import Engine, get_engine
 from quadjax.engines import base as engines_base
 from quadjax.scene import Scene
@@ -420,15 +420,41 @@ def _with_trajectories(ctrl: tuple, trajectories: tuple) -> tuple:
     return tuple(_with_trajectory(cs, t) for cs, t in zip(ctrl, trajectories))
 
 
+class NotCarried:
+    """What a backend state holds for its statistics in a loop that does not carry them
+    (:class:`Loop`'s ``carry_statistics=False``): a pytree without leaves, and reading any field
+    of it says why."""
+
+    def __getattr__(self, name: str):
+        if name.startswith("__"):
+            raise AttributeError(name)
+        raise AttributeError(
+            f"statistics.{name}: this loop does not carry a step's statistics to the next step "
+            "(rollout(final_state=False), as mc.run and tune fly): they are an output of update, "
+            "which must not read them back (quadjax.backends.Backend)")
+
+    def __repr__(self) -> str:
+        return "NotCarried()"
+
+
+jax.tree_util.register_pytree_node(NotCarried, lambda x: ((), None), lambda aux, children: NotCarried())
+
+
 def _without_statistics(cs: Any) -> Any:
-    """A backend state without the :class:`StepStatistics` it holds (a chain's stages too). A
-    step's statistics are written by its backend and read by the loop's metrics in that step; no
-    later step reads them, so a loop that returns no final state need not carry them."""
+    """A backend state without the :class:`StepStatistics` it holds (a chain's stages and each
+    vehicle's states too). A step's statistics are an output of its backend's ``update``, read by
+    the loop's metrics in that step; ``update`` never reads them back (the backend contract,
+    :class:`quadjax.backends.Backend`), so a loop that returns no final state need not carry them.
+    Only a ``statistics`` field is dropped: a state that computes its statistics from others
+    (:class:`quadjax.controllers.PerVehicleState`) is walked into instead."""
     stages = _stages(cs)
     if stages is not None:
         return cs.replace(stages=tuple(_without_statistics(s) for s in stages))
-    if _statistics(cs) is not None:
-        return cs.replace(statistics=None)
+    if isinstance(cs, PerVehicleState):
+        return cs.replace(states=tuple(tuple(_without_statistics(c) for c in v) for v in cs.states))
+    if _statistics(cs) is not None and (isinstance(cs, NonlinearControllerState) or (
+            dataclasses.is_dataclass(cs) and "statistics" in {f.name for f in dataclasses.fields(cs)})):
+        return cs.replace(statistics=NotCarried())
     return cs
 
 
@@ -538,7 +564,8 @@ def rollout(
     final_state:
         ``False``: return ``(None, Rollout)``, for callers that read only the rollout (Monte Carlo,
         tuning losses); the loop then does not carry the backends' per-step statistics
-        (:class:`Loop`'s ``carry_statistics``). Same ``Rollout``.
+        (:class:`Loop`'s ``carry_statistics``). Same ``Rollout`` to float32 rounding (XLA may fuse
+        the leaner loop differently).
     """
     if num_steps < 1:
         raise ValueError(f"num_steps must be at least 1; got {num_steps}")
@@ -588,8 +615,10 @@ class Loop:
 
     ``carry_statistics=False`` leaves the backends' :class:`StepStatistics` out of the carry (each
     step's are still computed and seen by the metrics and the recording): a loop whose final state
-    nobody reads then writes 20 fewer values per world and step (a NonlinearController's). The final state's backend
-    states then hold ``statistics=None``.
+    nobody reads then writes 20 fewer values per world and step for each NonlinearController. The
+    carried backend states then hold a :class:`NotCarried` for their statistics: a backend's
+    ``update`` must not read its previous step's statistics (:class:`quadjax.backends.Backend`),
+    and one that does is told so.
     """
 
     engine: Any

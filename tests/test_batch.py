@@ -292,8 +292,20 @@ def _carries_statistics(tree) -> bool:
     return any(isinstance(x, qj.StepStatistics) for x in leaves)
 
 
+def _spy_on_loops(monkeypatch):
+    """The ``carry_statistics`` of every loop started from now on."""
+    seen, start = [], sim.Loop.start
+
+    def spy(self, *args, **kwargs):
+        seen.append(self.carry_statistics)
+        return start(self, *args, **kwargs)
+
+    monkeypatch.setattr(sim.Loop, "start", spy)
+    return seen
+
+
 @pytest.mark.parametrize("path", ["arrays", "fused", "segments", "kernel"])
-def test_final_state_false_flies_the_same_rollout_without_carrying_statistics(path):
+def test_final_state_false_flies_the_same_rollout_without_carrying_statistics(path, monkeypatch):
     # what mc.run and tuning fly: no final state, so the loop's carry leaves the per-step
     # statistics out; every metric, flag and recorded statistic stays the same
     engine = qj.RigidEngine(qj.Scene())
@@ -310,8 +322,10 @@ def test_final_state_false_flies_the_same_rollout_without_carrying_statistics(pa
     if path != "kernel":
         kw.update(record_statistics=True, record_every=10)
     final, full = batch.rollout(engine, model, backends, worlds, steps, host=True, **kw)
+    seen = _spy_on_loops(monkeypatch)
     none, lean = batch.rollout(engine, model, backends, worlds, steps, host=True, final_state=False, **kw)
     assert none is None and _carries_statistics(final)
+    assert seen and not any(seen)  # every loop this path started left the statistics out
     flat_full, tree_full = jax.tree_util.tree_flatten(full)
     flat_lean, tree_lean = jax.tree_util.tree_flatten(lean)
     assert tree_full == tree_lean
@@ -324,3 +338,43 @@ def test_final_state_false_flies_the_same_rollout_without_carrying_statistics(pa
         carry, _, _ = sim.Loop(engine, backends, carry_statistics=False).start(m, s0, components)
         assert not _carries_statistics(carry)
         assert _carries_statistics(sim.Loop(engine, backends).start(m, s0, components)[0])
+
+
+def test_final_state_false_with_several_vehicles_and_observers(monkeypatch):
+    # a multi-vehicle world (PerVehicle computes its statistics from each vehicle's states) whose
+    # vehicles each run a controller and an observing second one
+    engine = qj.RigidEngine(qj.Scene(ground=False, vehicle_contacts=False))
+    model = engine.build([qj.IRIS, qj.IRIS])
+    b = qj.PerVehicle([[qj.backends.observe(qj.NonlinearController(), qj.NonlinearController(Kp=4.0))],
+                       [qj.NonlinearController(Kp=6.0)]])
+    start = batch.stack([qj.State.create((0.0, 0.0, 5.0)), qj.State.create((3.0, 0.0, 5.0))])
+    s0 = sim.init(engine, model, (b,), start)
+    run = lambda final_state: jax.jit(lambda s: sim.rollout(engine, model, (b,), s, 60, final_state=final_state))(s0)
+    final, full = run(True)
+    seen = _spy_on_loops(monkeypatch)
+    none, lean = run(False)
+    assert none is None and seen == [False] and _carries_statistics(final)
+    for a, c in zip(jax.tree_util.tree_leaves(full), jax.tree_util.tree_leaves(lean)):
+        np.testing.assert_allclose(c, a, rtol=1e-5, atol=1e-6)
+    assert full.statistics[0].ep.shape == (60, 2, 3)
+    carry, _, _ = sim.Loop(engine, (b,), carry_statistics=False).start(model, s0, False)
+    assert not _carries_statistics(carry)
+
+
+def test_a_backend_reading_its_last_statistics_is_told_why_in_a_lean_loop():
+    # the backend contract: statistics are an output of update; a loop without a final state
+    # does not carry them, and a backend that reads them back is told so (not a bare None)
+    engine = qj.RigidEngine(qj.Scene(ground=False))
+    model = engine.build(qj.IRIS)
+    nc = qj.NonlinearController()
+
+    def update(state, sensors, cs, dt):
+        last_error = cs.statistics.ep  # against the contract
+        del last_error
+        return nc.update(state, sensors, cs, dt)
+
+    reader = qj.backends.Backend(init=nc.init, update=update, name="reader")
+    s0 = sim.init(engine, model, (reader,), qj.State.create((0.0, 0.0, 2.0)))
+    sim.rollout(engine, model, (reader,), s0, 5)  # carried: allowed
+    with pytest.raises(AttributeError, match=r"statistics\.ep: this loop does not carry"):
+        sim.rollout(engine, model, (reader,), s0, 5, final_state=False)
