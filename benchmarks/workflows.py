@@ -11,6 +11,8 @@ Cases, each timed warm (best of ``--repeats``, compile reported apart), results 
 * ``batch.rollout``: the same worlds without wind, default arguments and outputs (final state and
   ``Rollout`` with every world's ``Outcome``), copied to the host;
 * ``batch-wind``: ``batch.rollout`` on the windy worlds (the cost of wind and gusts on the loop);
+* ``batch-lean``: ``batch.rollout(final_state=False)`` on the calm worlds (the ``Rollout`` only: the
+  loop carries no per-step statistics, as in ``mc.run``);
 * ``sensors``: ``batch.rollout`` on the calm worlds carrying all four sensors (IMU, GPS,
   barometer, magnetometer; the controller on the truth): the cost of the sensor stage;
 * ``ekf``: the same with the error-state EKF chained before the controller (it flies on the
@@ -163,7 +165,8 @@ def main(argv=None) -> int:
     parser.add_argument("--cpu-devices", type=int, default=None, help="qj.use_cpu_cores(N) first (CPU only)")
     parser.add_argument("--no-crazyflow", action="store_true")
     parser.add_argument("--cases", nargs="*", default=["mc", "batch", "hand", "crazyflow"],
-                        help="of: check (kernel vs fused loop), mc, mc-xla, batch, batch-wind, effects, sensors, ekf, hand, "
+                        help="of: check (kernel vs fused loop), mc, mc-xla, batch, batch-wind, batch-lean, effects, sensors, "
+                             "ekf, hand, "
                              "crazyflow")
     parser.add_argument("--json", default=None)
     args = parser.parse_args(argv)
@@ -250,6 +253,9 @@ def main(argv=None) -> int:
              lambda: mc.run(engine, model, backends, worlds, steps, progress=False, fused=True))
     if "batch" in args.cases:
         case("batch.rollout (no wind)", lambda: jax.device_get(batch.rollout(engine, model, backends, calm, steps)))
+    if "batch-lean" in args.cases:
+        case("batch.rollout (no wind, final_state=False)",
+             lambda: jax.device_get(batch.rollout(engine, model, backends, calm, steps, final_state=False)))
     if "batch-wind" in args.cases:
         case("batch.rollout (wind, gusts)", lambda: jax.device_get(batch.rollout(engine, model, backends, worlds, steps)))
     if effects is not None:
@@ -283,7 +289,9 @@ def main(argv=None) -> int:
                  ("batch.rollout (4 sensors)", "batch.rollout (no wind)"),
                  ("batch.rollout (every effect)", "batch.rollout (wind, gusts)"),
                  ("batch.rollout (4 sensors + EKF)", "batch.rollout (no wind)"),
+                 ("batch.rollout (no wind, final_state=False)", "batch.rollout (no wind)"),
                  ("batch.rollout (no wind)", "crazyflow " + CRAZYFLOW),
+                 ("batch.rollout (no wind, final_state=False)", "crazyflow " + CRAZYFLOW),
                  ("mc.run (wind, gusts)", "crazyflow " + CRAZYFLOW)):
         if a in c and b in c:
             record["ratios"][f"{a} / {b}"] = c[a] / c[b]
