@@ -518,9 +518,11 @@ def PerVehicle(backends: Sequence[Sequence[Backend]]) -> Backend:
 
     def update(state: State, sensors: Any, cs: PerVehicleState, dt: Array):
         refs, new = [], []
+        rotors = getattr(sensors, "rotors", None)  # the ESC telemetry of a world with faults: (vehicles, rotors)
         for i, g in enumerate(groups):
             s_i = take(state, i)
-            out = [b.update(s_i, sensors, c, dt) for b, c in zip(g, cs.states[i])]
+            sensors_i = sensors if rotors is None else sensors.replace(rotors=rotors[i])
+            out = [b.update(s_i, sensors_i, c, dt) for b, c in zip(g, cs.states[i])]
             refs.append(out[0][0])
             new.append(tuple(c for _, c in out))
         return jnp.stack(refs), PerVehicleState(tuple(new))

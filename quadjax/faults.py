@@ -253,9 +253,10 @@ def _vector(name: str, value: Any) -> np.ndarray:
     return np.array(arr)
 
 
-def check(faults: Faults, num_rotors: int) -> None:
+def check(faults: Faults, num_rotors: int, vehicles: int | None = None) -> None:
     """Refuse a schedule made for another rotor count than the vehicle's (concrete values only;
-    the loop's own check, :func:`quadjax.sim.init`)."""
+    the loop's own check, :func:`quadjax.sim.init`). ``vehicles``: a world of that many vehicles,
+    which takes one schedule per vehicle stacked along a leading axis (``batch.stack``)."""
     if not isinstance(faults, Faults):
         raise TypeError(f"faults must be a quadjax.faults.Faults; got {type(faults).__name__}")
     if all(getattr(faults, k) is None for names in GROUPS.values() for k in names):
@@ -266,10 +267,21 @@ def check(faults: Faults, num_rotors: int) -> None:
             missing = [k for k, h in zip(names, have) if not h]
             raise ValueError(f"faults: the {group} faults need every one of {names}; {missing} missing "
                              "(build them with Faults.create)")
+    lead = () if vehicles is None else (vehicles,)
     for k in ("failure_time", "efficiency", "stuck_time"):
         x = getattr(faults, k)
         if x is not None and jnp.shape(x)[-1:] != (num_rotors,):
             raise ValueError(f"faults.{k} has shape {jnp.shape(x)}, but the vehicle has {num_rotors} rotors")
+    for k in (k for names in GROUPS.values() for k in names):
+        x = getattr(faults, k)
+        single = {"failure_time": 1, "efficiency": 1, "stuck_time": 1, "impulse_force": 1, "impulse_torque": 1}.get(k, 0)
+        if x is not None and tuple(jnp.shape(x)[:jnp.ndim(x) - single]) != lead:
+            if vehicles is None:
+                raise ValueError(f"faults.{k} has shape {jnp.shape(x)}: a world of one vehicle takes one schedule "
+                                 "(Faults.create; batch.stack of one per world goes in Worlds.faults)")
+            raise ValueError(f"faults.{k} has shape {jnp.shape(x)}, but this world has {vehicles} vehicles: it takes one "
+                             f"schedule per vehicle, stacked (batch.stack of {vehicles} Faults of the same kinds; "
+                             "a vehicle that should not fail takes inf times)")
 
 
 def prepared(faults: Faults, dtype: Any) -> Faults:
@@ -281,7 +293,8 @@ def init(faults: Faults, num_rotors: int, dtype: Any) -> FaultState:
     """The stage's initial state (nothing stuck yet)."""
     if faults.stuck_time is None:
         return FaultState()
-    return FaultState(held=jnp.zeros((num_rotors,), dtype), stuck=jnp.zeros((num_rotors,), bool))
+    shape = jnp.shape(faults.stuck_time)[:-1] + (num_rotors,)  # a leading vehicle axis if it has one
+    return FaultState(held=jnp.zeros(shape, dtype), stuck=jnp.zeros(shape, bool))
 
 
 # -------------------------------------------------------------------------------- stages
@@ -368,7 +381,13 @@ def step(faults: Faults, fault_state: FaultState, t: Array, command) -> tuple:
 
 def describe(faults: Faults) -> list[str]:
     """The schedule in words, one line per fault (one world's, concrete values), e.g.
-    ``["rotor 1 out at 2.00 s (reported 0.10 s later)"]``."""
+    ``["rotor 1 out at 2.00 s (reported 0.10 s later)"]``; a world of several vehicles' (a leading
+    vehicle axis) line by line per vehicle, ``"vehicle 0: rotor 1 out at 2.00 s"``."""
+    scalar = next(getattr(faults, k) for k in ("detection_delay", "stuck_time", "impulse_time")
+                  if getattr(faults, k) is not None)
+    if np.ndim(scalar) > (1 if scalar is faults.stuck_time else 0):
+        one = lambda v: jax.tree_util.tree_map(lambda x: np.asarray(x)[v], faults)  # noqa: E731
+        return [f"vehicle {v}: {line}" for v in range(np.shape(scalar)[0]) for line in describe(one(v))]
     out = []
     if faults.failure_time is not None:
         times, eff = np.asarray(faults.failure_time), np.asarray(faults.efficiency)

@@ -146,11 +146,18 @@ def _view(engine: Engine, model: Any, backends: Sequence[Backend], sim_state: Si
         sensors, sensor_state = sensors_mod.step(sensor_state, state, dt)
     sensors = Sensors() if sensors is None else sensors
     faults = sim_state.faults
+    # several vehicles in one world (arrays only): the fault stage runs per vehicle
+    vehicles = faults is not None and not components and jnp.ndim(model.vehicle.mass) == 1
     if faults is not None:  # the step's start time, and what the ESCs report of the rotors
         t = sim_state.step.astype(jnp.result_type(dt)) * dt
-        report = faults_mod.telemetry(faults, t)
+        if vehicles:
+            report = None if faults.failure_time is None else jax.vmap(
+                lambda f: linalg.join(faults_mod.telemetry(f, t)))(faults)  # (vehicles, rotors)
+        else:
+            report = faults_mod.telemetry(faults, t)
+            report = report if (report is None or components) else linalg.join(report)
         if report is not None:
-            sensors = sensors.replace(rotors=report if components else linalg.join(report))
+            sensors = sensors.replace(rotors=report)
     ctrl, refs = [], []
     for i, (backend, cs) in enumerate(zip(backends, sim_state.ctrl)):
         on_arrays = components and not getattr(backend, "components", False)
@@ -171,8 +178,13 @@ def _view(engine: Engine, model: Any, backends: Sequence[Backend], sim_state: Si
     command, fault_state, faulty = refs[0], sim_state.fault_state, None
     kwargs = {}
     if faults is not None:
-        command, kwargs["external"], fault_state = faults_mod.step(faults, fault_state, t, command)
-        faulty = faults_mod.active(faults, t)
+        if vehicles:
+            command, kwargs["external"], fault_state = jax.vmap(
+                lambda f, fs, c: faults_mod.step(f, fs, t, c))(faults, fault_state, command)
+            faulty = jnp.any(jax.vmap(lambda f: faults_mod.active(f, t))(faults))  # any vehicle's
+        else:
+            command, kwargs["external"], fault_state = faults_mod.step(faults, fault_state, t, command)
+            faulty = faults_mod.active(faults, t)
     if wind is None:
         physics = engine.step(model, sim_state.physics, command, **kwargs)
     else:
@@ -296,15 +308,15 @@ def init(engine: Engine, model: Any, backends: Sequence[Backend], state: State,
     records :class:`StepStatistics` (none: no position error is measured).
 
     ``faults``: the world's fault schedule (:class:`quadjax.faults.Faults`: rotor failures and
-    losses of efficiency, stuck commands, an external impulse; ``docs/faults.md``). None
-    (default): no fault stage at all.
+    losses of efficiency, stuck commands, an external impulse; ``docs/faults.md``); a world of
+    several vehicles takes one per vehicle, stacked (``batch.stack``), and its ``fault`` health
+    event is any vehicle's. None (default): no fault stage at all.
     """
     vehicle = model.vehicle
     fault_state = None
     if faults is not None:
-        if jnp.ndim(vehicle.mass) != 0:
-            raise ValueError("faults: a fault schedule is for one vehicle per world (this world has several)")
-        faults_mod.check(faults, vehicle.rotor_positions.shape[-2])
+        vehicles = int(jnp.shape(vehicle.mass)[0]) if jnp.ndim(vehicle.mass) else None
+        faults_mod.check(faults, vehicle.rotor_positions.shape[-2], vehicles)
         faults = faults_mod.prepared(faults, model.dt.dtype)
         fault_state = faults_mod.init(faults, vehicle.rotor_positions.shape[-2], model.dt.dtype)
     _check_start(engine, model, state)

@@ -376,3 +376,48 @@ def test_bad_input_is_refused_naming_the_field():
         sim.init(engine, model, backends, _relay_start(), faults=Faults.rotor_out(qj.HEXACOPTER, 1, 2.0))
     with pytest.raises(ValueError, match="failed_rotor"):
         mc.sample(jax.random.PRNGKey(0), 4, qj.IRIS, _relay_start(), mc.Sweep(failure_probability=1.0, failed_rotor=5))
+
+
+def test_several_vehicles_fail_each_by_its_own_schedule():
+    # two hexacopters in one world: vehicle 0 loses rotor 1 (reported 0.1 s later, the
+    # fault-tolerant controller reads its own telemetry), then rotor 3 sticks, and it is pushed;
+    # vehicle 1 is pushed later only. Each flies exactly as it does alone with its schedule.
+    engine = qj.RigidEngine(qj.Scene(ground=False, vehicle_contacts=False))
+    hexa, steps = qj.HEXACOPTER, 250
+    never = dict(failure_time=math.inf, stuck_time=math.inf)
+    schedules = [
+        Faults.combine(Faults.create(hexa, failure_time={1: 0.4}, efficiency={1: 0.0}, detection_delay=0.1,
+                                     stuck_time={3: 0.7}),
+                       Faults.impulse(force=(1.5, 0.0, 0.0), time=0.2, duration=0.1)),
+        Faults.combine(Faults.create(hexa, **never), Faults.impulse(force=(0.0, -2.0, 0.0), torque=(0.0, 0.0, 0.05),
+                                                                    time=0.5, duration=0.2)),
+    ]
+    controllers = [qj.NonlinearController(fault_tolerant=True, **HEX_GAINS),
+                   qj.NonlinearController(fault_tolerant=True, **{**HEX_GAINS, "Kp": 12.0})]
+    starts = [qj.State.create((0.0, 0.0, 2.0)), qj.State.create((3.0, 0.0, 2.0))]
+    model = engine.build([hexa, hexa], DT)
+    world = qj.PerVehicle([[controllers[0]], [controllers[1]]])
+    s0 = sim.init(engine, model, (world,), batch.stack(starts), faults=batch.stack(schedules))
+    _, out = jax.jit(lambda s: sim.rollout(engine, model, (world,), s, steps))(s0)
+    alone_model = engine.build(hexa, DT)
+    fault_steps = []
+    for i in range(2):
+        s_i = sim.init(engine, alone_model, (controllers[i],), starts[i], faults=schedules[i])
+        _, alone = jax.jit(lambda s: sim.rollout(engine, alone_model, (controllers[i],), s, steps))(s_i)
+        np.testing.assert_allclose(out.states.position[:, i], alone.states.position, atol=1e-5)
+        # (a speed near 0 is the square root of a rounding: 0.5 rad/s of 1,100)
+        np.testing.assert_allclose(out.rotor_ref[:, i], alone.rotor_ref, rtol=1e-5, atol=0.5)
+        fault_steps.append(int(alone.health.fault))
+    assert fault_steps == [50, 125]  # the first push at 0.2 s, vehicle 1's at 0.5 s
+    assert int(out.health.fault) == min(fault_steps)  # the world's fault event: any vehicle's
+    # vehicle 0 really lost rotor 1 (its command re-allocated) and vehicle 1 did not
+    # vehicle 0's own telemetry reached its controller: rotor 1 (and its opposite) off once reported
+    # at 0.5 s; vehicle 1 flies on every rotor
+    ref = np.asarray(out.rotor_ref)
+    assert ref[100, 0, 1] > 300.0 and np.all(ref[126:, 0, [1, 4]] < 1.0) and ref[126:, 1].min() > 100.0
+    assert faults_mod.describe(jax.tree_util.tree_map(np.asarray, batch.stack(schedules)))[:2] == [
+        "vehicle 0: rotor 1 out at 0.40 s (reported 0.10 s later)", "vehicle 0: rotor 3 stuck from 0.70 s"]
+    with pytest.raises(ValueError, match="this world has 2 vehicles: it takes one schedule per vehicle"):
+        sim.init(engine, model, (world,), batch.stack(starts), faults=schedules[0])
+    with pytest.raises(ValueError, match="a world of one vehicle takes one schedule"):
+        sim.init(engine, alone_model, (controllers[0],), starts[0], faults=batch.stack(schedules))
