@@ -99,9 +99,24 @@ class Worlds:
 
 
 def stack(items: Sequence[Any]) -> Any:
-    """Stack a list of identical pytrees (states, vehicles, gains, ...) along a new batch axis."""
+    """Stack a list of identical pytrees (states, vehicles, gains, ...) along a new batch axis.
+
+    Items of different structures are refused naming the first that differs (for fault schedules:
+    the kinds it lacks or adds; every item needs the same kinds, with ``inf`` times for never)."""
     if not items:
         raise ValueError("cannot stack an empty list")
+    first = jax.tree_util.tree_structure(items[0])
+    for i, item in enumerate(items[1:], 1):
+        if jax.tree_util.tree_structure(item) != first:
+            from quadjax.faults import GROUPS, Faults
+
+            hint = ""
+            if isinstance(items[0], Faults) and isinstance(item, Faults):
+                kinds = lambda f: {g for g, names in GROUPS.items() if getattr(f, names[0]) is not None}  # noqa: E731
+                hint = (f": item 0 has the {sorted(kinds(items[0]))} faults, item {i} the {sorted(kinds(item))}; give "
+                        "every schedule the same kinds (inf times for a failure or a stuck rotor that never "
+                        "happens, Faults.impulse() for no push)")
+            raise ValueError(f"stack: item {i} differs in structure from item 0 ({type(item).__name__}){hint}")
     return jax.tree_util.tree_map(lambda *xs: jnp.stack([jnp.asarray(x) for x in xs]), *items)
 
 

@@ -2,8 +2,10 @@
 
 A fault schedule (:class:`Faults`) is data in the world, a pytree like the vehicle or the wind:
 one per world (``sim.init(..., faults=)``, ``batch.Worlds(faults=)``), so a Monte Carlo sweep
-draws it (:class:`quadjax.montecarlo.Sweep`'s ``failure_*`` fields) and gradients reach it. What
-it holds, each part optional (None: that kind of fault is not in the world at all):
+draws it (:class:`quadjax.montecarlo.Sweep`'s ``failure_*`` fields) and gradients reach it; a
+world of several vehicles takes one per vehicle, stacked along a leading vehicle axis
+(``batch.stack``; ``docs/faults.md``). What it holds, each part optional (None: that kind of fault
+is not in the world at all):
 
 * **rotor failures**: per rotor a failure time (s, ``inf`` = never) and the efficiency after it
   (0 = the rotor is out, ``0 < e < 1`` a loss of efficiency: a damaged propeller, a weak motor).
@@ -58,7 +60,8 @@ class Faults:
     :meth:`create` or a convenience (:meth:`rotor_out`, :meth:`loss_of_efficiency`,
     :meth:`stuck`, :meth:`impulse`; :meth:`combine` joins them), which check every value.
 
-    Attributes (None where the world has no fault of that kind)
+    Attributes (None where the world has no fault of that kind; the shapes of one vehicle's
+    schedule: a world of several vehicles stacks one per vehicle, a batch one per world)
     ----------
     failure_time: (n,) s from the start of the flight, ``inf`` = never.
     efficiency: (n,) each rotor's efficiency after its failure time, in [0, 1] (0: out).
@@ -281,7 +284,8 @@ def check(faults: Faults, num_rotors: int, vehicles: int | None = None) -> None:
                                  "(Faults.create; batch.stack of one per world goes in Worlds.faults)")
             raise ValueError(f"faults.{k} has shape {jnp.shape(x)}, but this world has {vehicles} vehicles: it takes one "
                              f"schedule per vehicle, stacked (batch.stack of {vehicles} Faults of the same kinds; "
-                             "a vehicle that should not fail takes inf times)")
+                             "a vehicle that should not fail takes inf times, one without a push "
+                             "Faults.impulse(), of no duration)")
 
 
 def prepared(faults: Faults, dtype: Any) -> Faults:
@@ -382,9 +386,13 @@ def step(faults: Faults, fault_state: FaultState, t: Array, command) -> tuple:
 def describe(faults: Faults) -> list[str]:
     """The schedule in words, one line per fault (one world's, concrete values), e.g.
     ``["rotor 1 out at 2.00 s (reported 0.10 s later)"]``; a world of several vehicles' (a leading
-    vehicle axis) line by line per vehicle, ``"vehicle 0: rotor 1 out at 2.00 s"``."""
-    scalar = next(getattr(faults, k) for k in ("detection_delay", "stuck_time", "impulse_time")
-                  if getattr(faults, k) is not None)
+    vehicle axis) line by line per vehicle, ``"vehicle 0: rotor 1 out at 2.00 s"``. Give it one
+    world's schedule: a leading axis is read as the world's vehicles (index a batch's
+    ``Worlds.faults`` first)."""
+    scalar = next((getattr(faults, k) for k in ("detection_delay", "stuck_time", "impulse_time")
+                   if getattr(faults, k) is not None), None)
+    if scalar is None:
+        return []
     if np.ndim(scalar) > (1 if scalar is faults.stuck_time else 0):
         one = lambda v: jax.tree_util.tree_map(lambda x: np.asarray(x)[v], faults)  # noqa: E731
         return [f"vehicle {v}: {line}" for v in range(np.shape(scalar)[0]) for line in describe(one(v))]

@@ -1001,6 +1001,10 @@ def run(
     n = worlds.size
     if n < 1:
         raise ValueError("worlds is empty")
+    if worlds.faults is not None and jnp.ndim(worlds.state.position) == 3:
+        raise ValueError("mc.run summarises the faults of one vehicle per world; these worlds have several vehicles "
+                         "with fault schedules: fly them with batch.rollout (its Rollout.health.fault is any "
+                         "vehicle's)")
     if int(num_steps) < 1:
         raise ValueError(f"num_steps must be at least 1; got {num_steps}")
     num_steps = int(num_steps)

@@ -920,9 +920,11 @@ class World:
         self._rollout = jax.jit(
             lambda model, s, n: rollout(self.engine, model, (self.backend,), s, n), static_argnums=2)
 
-    def start(self, state: State | None = None) -> SimState:
-        """Initial simulation state of all vehicles (``state`` stacked over vehicles)."""
-        return init(self.engine, self.model, (self.backend,), self.initial_state if state is None else state)
+    def start(self, state: State | None = None, faults: faults_mod.Faults | None = None) -> SimState:
+        """Initial simulation state of all vehicles (``state`` stacked over vehicles); ``faults``:
+        one schedule per vehicle, stacked (``batch.stack``; ``docs/faults.md``)."""
+        return init(self.engine, self.model, (self.backend,), self.initial_state if state is None else state,
+                    faults=faults)
 
     def run(self, sim_state: SimState | None = None, duration: float = 10.0) -> tuple[SimState, Rollout]:
         """Fly every vehicle for ``duration`` seconds; warns if the simulation diverged."""

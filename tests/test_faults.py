@@ -421,3 +421,24 @@ def test_several_vehicles_fail_each_by_its_own_schedule():
         sim.init(engine, model, (world,), batch.stack(starts), faults=schedules[0])
     with pytest.raises(ValueError, match="a world of one vehicle takes one schedule"):
         sim.init(engine, alone_model, (controllers[0],), starts[0], faults=batch.stack(schedules))
+
+
+def test_several_vehicles_faults_refusals_and_words():
+    hexa = qj.HEXACOPTER
+    with pytest.raises(ValueError, match=r"item 1 the \['impulse'\]; give every schedule the same kinds"):
+        batch.stack([Faults.rotor_out(hexa, 1, 0.4), Faults.impulse(force=(1.0, 0.0, 0.0), time=0.1, duration=0.1)])
+    assert faults_mod.describe(Faults()) == []
+    engine = qj.RigidEngine(qj.Scene(ground=False, vehicle_contacts=False))
+    model = engine.build([hexa, hexa], DT)
+    world = qj.PerVehicle([[qj.NonlinearController()], [qj.NonlinearController()]])
+    starts = batch.stack([qj.State.create((0.0, 0.0, 2.0)), qj.State.create((3.0, 0.0, 2.0))])
+    schedules = batch.stack([Faults.rotor_out(hexa, 1, 0.4), Faults.create(hexa, failure_time=math.inf)])
+    worlds = batch.Worlds(state=batch.broadcast(starts, 3), faults=batch.broadcast(schedules, 3))
+    with pytest.raises(ValueError, match="mc.run summarises the faults of one vehicle per world"):
+        mc.run(engine, model, (world,), worlds, 10, progress=False)
+    # sim.World takes the stacked schedule too
+    w = sim.World([qj.Multirotor(f"/World/q{i}", qj.ROBOTS["Hexacopter"], i, [3.0 * i, 0.0, 2.0], [0, 0, 0, 1.0],
+                                 config=qj.MultirotorConfig(backends=[qj.NonlinearController()], engine="rigid"))
+                   for i in range(2)], engine=engine)
+    s = w.start(faults=schedules)
+    assert s.faults.failure_time.shape == (2, 6)
