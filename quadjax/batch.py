@@ -108,12 +108,11 @@ def stack(items: Sequence[Any]) -> Any:
     first = jax.tree_util.tree_structure(items[0])
     for i, item in enumerate(items[1:], 1):
         if jax.tree_util.tree_structure(item) != first:
-            from quadjax.faults import GROUPS, Faults
+            from quadjax.faults import Faults
 
             hint = ""
             if isinstance(items[0], Faults) and isinstance(item, Faults):
-                kinds = lambda f: {g for g, names in GROUPS.items() if getattr(f, names[0]) is not None}  # noqa: E731
-                hint = (f": item 0 has the {sorted(kinds(items[0]))} faults, item {i} the {sorted(kinds(item))}; give "
+                hint = (f": item 0 has the {sorted(items[0].kinds)} faults, item {i} the {sorted(item.kinds)}; give "
                         "every schedule the same kinds (inf times for a failure or a stuck rotor that never "
                         "happens, Faults.impulse() for no push)")
             raise ValueError(f"stack: item {i} differs in structure from item 0 ({type(item).__name__}){hint}")

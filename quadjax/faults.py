@@ -53,6 +53,10 @@ GROUPS = {
     "impulse": ("impulse_time", "impulse_duration", "impulse_force", "impulse_torque"),
 }
 
+#: The rank of each field in one vehicle's schedule (per rotor or a 3-vector: 1; else a scalar):
+#: what is in front of it is a leading axis (a world's vehicles, a batch's worlds).
+_RANK = {"failure_time": 1, "efficiency": 1, "stuck_time": 1, "impulse_force": 1, "impulse_torque": 1}
+
 
 @pytree_dataclass
 class Faults:
@@ -80,6 +84,21 @@ class Faults:
     impulse_duration: Array | None = None
     impulse_force: Array | None = None
     impulse_torque: Array | None = None
+
+    @property
+    def kinds(self) -> tuple[str, ...]:
+        """The kinds of fault the schedule holds (of :data:`GROUPS`: ``failure``, ``stuck``, ``impulse``)."""
+        return tuple(g for g, names in GROUPS.items() if getattr(self, names[0]) is not None)
+
+    @property
+    def leading_shape(self) -> tuple[int, ...]:
+        """The axes in front of one vehicle's schedule: ``()`` for one, ``(vehicles,)`` for a world of
+        several, ``(worlds, ...)`` for a batch (from its first field)."""
+        for k in (k for names in GROUPS.values() for k in names):
+            x = getattr(self, k)
+            if x is not None:
+                return tuple(jnp.shape(x)[:jnp.ndim(x) - _RANK.get(k, 0)])
+        return ()
 
     @property
     def num_rotors(self) -> int | None:
@@ -277,8 +296,7 @@ def check(faults: Faults, num_rotors: int, vehicles: int | None = None) -> None:
             raise ValueError(f"faults.{k} has shape {jnp.shape(x)}, but the vehicle has {num_rotors} rotors")
     for k in (k for names in GROUPS.values() for k in names):
         x = getattr(faults, k)
-        single = {"failure_time": 1, "efficiency": 1, "stuck_time": 1, "impulse_force": 1, "impulse_torque": 1}.get(k, 0)
-        if x is not None and tuple(jnp.shape(x)[:jnp.ndim(x) - single]) != lead:
+        if x is not None and tuple(jnp.shape(x)[:jnp.ndim(x) - _RANK.get(k, 0)]) != lead:
             if vehicles is None:
                 raise ValueError(f"faults.{k} has shape {jnp.shape(x)}: a world of one vehicle takes one schedule "
                                  "(Faults.create; batch.stack of one per world goes in Worlds.faults)")
@@ -389,13 +407,10 @@ def describe(faults: Faults) -> list[str]:
     vehicle axis) line by line per vehicle, ``"vehicle 0: rotor 1 out at 2.00 s"``. Give it one
     world's schedule: a leading axis is read as the world's vehicles (index a batch's
     ``Worlds.faults`` first)."""
-    scalar = next((getattr(faults, k) for k in ("detection_delay", "stuck_time", "impulse_time")
-                   if getattr(faults, k) is not None), None)
-    if scalar is None:
-        return []
-    if np.ndim(scalar) > (1 if scalar is faults.stuck_time else 0):
+    lead = faults.leading_shape
+    if lead:
         one = lambda v: jax.tree_util.tree_map(lambda x: np.asarray(x)[v], faults)  # noqa: E731
-        return [f"vehicle {v}: {line}" for v in range(np.shape(scalar)[0]) for line in describe(one(v))]
+        return [f"vehicle {v}: {line}" for v in range(lead[0]) for line in describe(one(v))]
     out = []
     if faults.failure_time is not None:
         times, eff = np.asarray(faults.failure_time), np.asarray(faults.efficiency)
