@@ -21,6 +21,11 @@ own PRNG key). :func:`rollout` vmaps :func:`quadjax.sim.rollout` over it.
   CPU processes over gloo: ``jax.config.update("jax_cpu_collectives_implementation", "gloo")``
   before ``jax.distributed.initialize``). On one CPU, :func:`quadjax.use_cpu_cores` makes each
   core a device.
+* Lanes (``lanes="auto"``, default): on a CPU with one JAX device, each chunk is split into
+  calls of equal size (:data:`CPU_CALL_WORLDS` worlds at most) flown one per core at the same
+  time (:func:`default_lanes`), each from its own host thread. XLA runs one call on about one
+  core, so this is how one device uses the whole processor without
+  :func:`quadjax.use_cpu_cores`; the worlds are independent, so the values are those of one call.
 """
 
 from __future__ import annotations
@@ -28,7 +33,9 @@ from __future__ import annotations
 import functools
 import math
 import os
+import threading
 import time
+from concurrent.futures import ThreadPoolExecutor
 from typing import Any, Sequence
 
 import jax
@@ -40,6 +47,7 @@ from quadjax import backends as backends_mod
 from quadjax import compile_options, sim
 from quadjax._pytree import pytree_dataclass
 from quadjax.controllers import Backend
+from quadjax.devices import available_cores
 from quadjax.engines import WORLD_AXIS, Engine
 from quadjax.state import State
 from quadjax.trajectories import Trajectory, pad
@@ -201,6 +209,22 @@ MAX_STEPS = 2**31 - 2
 #: From this many worlds per device, ``rollout(fused="auto")`` on a GPU flies the fused closed loop
 #: as one Pallas kernel (:mod:`quadjax.kernels`: every step of a block of worlds in one launch).
 KERNEL_MIN_WORLDS = 4096
+
+#: ``rollout(lanes="auto")`` gives each lane at least this many worlds: below it a chunk is
+#: flown as one call (a second lane's thread and padding cost more than its core gains).
+LANE_MIN_WORLDS = 128
+
+#: On a CPU, a rollout's compiled calls fly at most this many worlds each (a chunk is split into
+#: as many calls, a multiple of the lanes): a call's working set, a few hundred arrays of one
+#: value per world, then stays in a core's caches (larger calls are slower per world).
+CPU_CALL_WORLDS = 4096
+
+#: On a CPU, each device's share of a call is a multiple of this many worlds (the call padded
+#: with copies of its last world): two 512-bit vectors of float32 (four of float64), so every
+#: world is computed by the same vector code, never by a loop's scalar remainder (nor by the
+#: straight-line code LLVM emits for a loop of one vector), and a world's values do not depend on
+#: how the batch is split into chunks, lanes and devices or on its place in it (tested).
+CPU_VECTOR_WORLDS = 32
 
 #: The options of ``rollout(fused="kernel")``: :func:`quadjax.kernels.loop`'s tuning.
 KERNEL_OPTIONS = ("block", "num_warps", "interpret", "backward", "checkpoint_every")
@@ -365,9 +389,10 @@ def _without_trajectories(final: sim.SimState) -> sim.SimState:
 
 
 def default_chunk(worlds: Worlds, num_steps: int, rows_per_world: int = 0) -> int:
-    """Worlds per compiled call: on a GPU as many as half its free memory holds, at an estimated
-    64 times one world's inputs plus its recorded rows (the loop's carry, its temporaries and the
-    outputs), rounded down to a power of two; on the CPU 16,384 (cache-sized chunks)."""
+    """Worlds per chunk: on a GPU (one compiled call) as many as half its free memory holds, at an
+    estimated 64 times one world's inputs plus its recorded rows (the loop's carry, its temporaries
+    and the outputs), rounded down to a power of two; on the CPU 16,384 (flown as calls of at most
+    :data:`CPU_CALL_WORLDS` worlds, :func:`rollout`'s ``lanes`` at a time)."""
     del num_steps
     n = worlds.size
     device = jax.devices()[0]
@@ -379,6 +404,23 @@ def default_chunk(worlds: Worlds, num_steps: int, rows_per_world: int = 0) -> in
     free = stats.get("bytes_limit", 16 << 30) - stats.get("bytes_in_use", 0)
     fit = max(1024, int(free // 2 // max(per_world, 1)))
     return min(n, 1 << (fit.bit_length() - 1))
+
+
+def default_lanes(chunk: int, devices: int = 1) -> int:
+    """``lanes="auto"``: pieces of a chunk flown at once. On a CPU with one JAX device, one per
+    core this process may run on (:func:`quadjax.devices.available_cores`), each of at least
+    :data:`LANE_MIN_WORLDS` worlds; otherwise 1 (several devices are sharded over instead, and a
+    GPU runs one call on the whole device)."""
+    if devices > 1 or jax.devices()[0].platform != "cpu":
+        return 1
+    return max(1, min(available_cores(), int(chunk) // LANE_MIN_WORLDS))
+
+
+def _check_lanes(lanes: Any) -> None:
+    if lanes == "auto":
+        return
+    if isinstance(lanes, bool) or not isinstance(lanes, (int, np.integer)) or lanes < 1:
+        raise ValueError(f"lanes must be 'auto' or a positive whole number of pieces flown at once; got {lanes!r}")
 
 
 def on_gpu() -> bool:
@@ -424,6 +466,17 @@ def _first(x: Any, keep: int) -> Any:
     return x if np.shape(x)[0] == keep else x[:keep]
 
 
+def _take(x: Any, idx: np.ndarray) -> Any:
+    """``x[idx]`` along the world axis: on the host for a numpy or CPU array (numpy indexing
+    takes microseconds, an eager gather about a millisecond a leaf), on its device otherwise."""
+    if isinstance(x, np.ndarray):
+        return x[idx]
+    if (isinstance(x, jax.Array) and not jax.dtypes.issubdtype(x.dtype, jax.dtypes.extended)
+            and all(d.platform == "cpu" for d in x.devices())):
+        return np.asarray(x)[idx]
+    return jnp.asarray(x)[idx]
+
+
 def _by_batch(carry: Any, mesh: Mesh | None) -> Any:
     """The loop's carry (device arrays, a leading world axis) split over ``mesh``'s batch axis, as
     the compiled segment expects it: XLA may return a leaf that is the same in every world (a
@@ -461,6 +514,7 @@ def rollout(
     reference: Any = None,
     steps_per_call: int | None = None,
     rows_sink: Any = None,
+    lanes: int | str = "auto",
     **rollout_kwargs: Any,
 ) -> tuple[sim.SimState | None, sim.Rollout]:
     """Fly every world of ``worlds`` for ``num_steps`` steps; results have a leading batch axis.
@@ -493,6 +547,14 @@ def rollout(
     keeping them (e.g. :class:`quadjax.recording.NpyRecorder`, which streams them to disk); the
     result's recorded fields are then None. The Pallas kernel flies whole flights only.
     With ``progress``, compiling shows as its own phase before the steps.
+
+    ``lanes``: how many compiled calls are flown at the same time, each from its own host thread
+    (``"auto"``: :func:`default_lanes`, one per core on a CPU with one JAX device, else 1). Each
+    chunk is flown as calls of equal size (the last padded): ``lanes`` of them, and on a CPU as
+    many more, in multiples of ``lanes``, as keep each call within :data:`CPU_CALL_WORLDS`
+    worlds. The worlds are independent, so the values are those of one call; on a CPU the lanes
+    use the cores that one call leaves idle. ``rows_sink`` is then called from those threads,
+    one call at a time.
     """
     backends = tuple(backends)
     if not isinstance(worlds, Worlds):
@@ -513,7 +575,14 @@ def rollout(
     if chunk < 1:
         raise ValueError(f"chunk_size must be positive; got {chunk_size}")
     chunk = min(chunk, n)
-    chunk = math.ceil(chunk / devices) * devices  # every device gets the same number of worlds
+    _check_lanes(lanes)
+    lanes = default_lanes(chunk, devices) if lanes == "auto" else min(int(lanes), chunk)
+    calls, multiple = lanes, 1  # compiled calls per chunk (a multiple of the lanes); worlds per device
+    if jax.devices()[0].platform == "cpu":
+        calls = lanes * math.ceil(chunk / (lanes * devices * CPU_CALL_WORLDS))
+        multiple = CPU_VECTOR_WORLDS
+    # from here ``chunk`` is the worlds of one compiled call, the same number on every device
+    chunk = math.ceil(chunk / (calls * devices * multiple)) * multiple * devices
     if fused not in (True, False, "auto", "kernel"):
         raise ValueError(f"fused must be True, False, 'auto' or 'kernel'; got {fused!r}")
     num_steps = int(num_steps)
@@ -552,34 +621,38 @@ def rollout(
         if reference is not None:
             reference = _replicate(reference, mesh)
     starts = range(0, n, chunk)
+    lanes = min(lanes, len(starts))
     segments = 1 if steps_per_call is None else num_steps // steps_per_call
     bar = None
     if progress:
         from tqdm.auto import tqdm
 
-        bar = tqdm(total=len(starts) * num_steps, desc="worlds", unit="step", unit_scale=True,
-                   postfix=f"{len(starts)} chunk(s) of {chunk} worlds")
+        postfix = f"{len(starts)} call(s) of {chunk} worlds" + (f", {lanes} at a time" if lanes > 1 else "")
+        bar = tqdm(total=len(starts) * num_steps, desc="worlds", unit="step", unit_scale=True, postfix=postfix)
     if steps_per_call is None:
         pieces = (_compiled(engine, backends, num_steps, options, devices > 1),)
     else:
         pieces = _segmented(engine, backends, num_steps, steps_per_call, options)
-    compiled = None
-    outs = []
-    for start in starts:
+    to_host = host or chunk_size is not None or jax.process_count() > 1
+    lock = threading.Lock()  # the progress bar and rows_sink, one lane at a time
+
+    def part_at(start):
+        if start == 0 and chunk == n:
+            return worlds  # the worlds as they are (no gather to compile per leaf)
         idx = np.minimum(np.arange(start, start + chunk), n - 1)  # pad with copies of the last world
-        # one chunk of every world: the worlds as they are (no gather to compile per leaf)
-        part = worlds if (start == 0 and chunk == n) else jax.tree_util.tree_map(lambda x: jnp.asarray(x)[idx], worlds)
-        if mesh is not None:
-            part = _place(part, mesh)
-        if compiled is None:  # compiling is its own phase, timed apart from the flight
-            compiled = _compile(pieces, (model, part, reference), len(starts), segments, rows_sink is not None, bar,
-                                mesh)
+        part = jax.tree_util.tree_map(lambda x: _take(x, idx), worlds)
+        return part if mesh is None else _place(part, mesh)
+
+    def advance(steps):
+        if bar is not None:
+            with lock:
+                bar.update(steps)
+
+    def fly(start, part, compiled):
         keep = min(chunk, n - start)
-        to_host = host or chunk_size is not None or jax.process_count() > 1
         if steps_per_call is None:
             out = compiled[0](model, part, reference)
-            if bar is not None:
-                bar.update(num_steps)
+            advance(num_steps)
         else:
             begin, segment, finish = compiled
             carry = _by_batch(begin(model, part, reference), mesh)
@@ -590,21 +663,38 @@ def rollout(
                 if seg_rows is not None:
                     seg_rows = jax.tree_util.tree_map(lambda x: np.asarray(_to_host(_first(x, keep))), seg_rows)
                     if rows_sink is not None:
-                        rows_sink(start, k * (steps_per_call // record_every), seg_rows)
+                        with lock:
+                            rows_sink(start, k * (steps_per_call // record_every), seg_rows)
                     else:
                         rows.append(seg_rows)
-                if bar is not None:
-                    bar.update(steps_per_call)
+                advance(steps_per_call)
             final, o = finish(model, part, reference, carry)
             if rows:
                 rows = jax.tree_util.tree_map(lambda *xs: np.concatenate(xs, axis=1), *rows)
             o = _rows_into(o, rows or None, bool(rollout_kwargs.get("record_states")),
                            bool(rollout_kwargs.get("record_statistics")))
-            out = jax.tree_util.tree_map(lambda x: _first(x, keep), (final, o))
-            outs.append(_to_host(out) if to_host else out)
-            continue
-        out = jax.tree_util.tree_map(lambda x: _first(x, keep), out)
-        outs.append(_to_host(out) if to_host else out)
+            out = (final, o)
+        if to_host:  # the padding cut on the host: a slice of a device array is a call of its own
+            return jax.tree_util.tree_map(lambda x: _first(x, keep), _to_host(out))
+        # waited for here: a lane's thread holds its call until the call is done
+        return jax.block_until_ready(jax.tree_util.tree_map(lambda x: _first(x, keep), out))
+
+    first = part_at(0)
+    # compiling is its own phase, timed apart from the flight
+    compiled = _compile(pieces, (model, first, reference), len(starts), segments, rows_sink is not None, bar, mesh)
+    if lanes == 1:
+        outs = [fly(start, first if start == 0 else part_at(start), compiled) for start in starts]
+    else:
+        parts = [first] + [part_at(start) for start in starts[1:]]
+        jax.block_until_ready(parts)
+        pool = ThreadPoolExecutor(lanes, thread_name_prefix="quadjax-lane")
+        try:
+            futures = [pool.submit(fly, start, part, compiled) for start, part in zip(starts, parts)]
+            outs = [f.result() for f in futures]
+        except BaseException:
+            pool.shutdown(wait=False, cancel_futures=True)  # an error or Ctrl-C: no new pieces
+            raise
+        pool.shutdown()
     if bar is not None:
         bar.close()
     if len(outs) == 1:

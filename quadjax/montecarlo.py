@@ -970,8 +970,11 @@ def _first_statistics_of(engine: Engine, model: Any, backends: tuple, worlds: Wo
 
     # shapes only: slicing the first world of every leaf eagerly would compile a program per leaf
     first = jax.tree_util.tree_map(lambda x: jax.ShapeDtypeStruct(np.shape(x)[1:], jnp.result_type(x)), worlds)
-    _, s0 = jax.eval_shape(lambda w: batch.init_world(engine, model, backends, w), first)
+    _, s0 = _init_world.eval_shape(engine, model, backends, first)  # traced once per engine, backends, shapes
     return sim._first_statistics(s0.ctrl) is not None
+
+
+_init_world = jax.jit(batch.init_world, static_argnums=(0, 2))
 
 
 def run(
@@ -997,13 +1000,16 @@ def run(
     bounds: health.Bounds | None = None,
     steps_per_call: int | str | None = "auto",
     resume_dir: str | os.PathLike | None = None,
+    lanes: int | str = "auto",
 ) -> MonteCarloResult:
     """Fly every world, flag each one and summarise.
 
     Parameters
     ----------
-    chunk_size: worlds per compiled call (the last chunk is padded); None flies all at once;
-        ``"auto"`` (default): :func:`quadjax.batch.default_chunk` (on a GPU from its free memory).
+    chunk_size: worlds per chunk (:func:`quadjax.batch.rollout`'s: the last chunk is padded, and
+        on a CPU each chunk flies as calls of at most :data:`quadjax.batch.CPU_CALL_WORLDS`
+        worlds); None flies all at once; ``"auto"`` (default): :func:`quadjax.batch.default_chunk`
+        (on a GPU from its free memory).
     record_every, record_paths: keep the position every ``record_every`` steps for the first
         ``record_paths`` worlds (default 200; for :func:`plot`'s spaghetti plot); without
         ``record_every`` nothing is recorded (``record_paths`` alone is refused: it would record
@@ -1029,6 +1035,8 @@ def run(
     progress: a tqdm progress bar over the worlds (one update per chunk; the first includes the
         compile).
     shard: split each chunk over all of ``jax.devices()`` (no effect with one device).
+    lanes: :func:`quadjax.batch.rollout`'s (calls flown at once, one host thread each;
+        ``"auto"``: one per core on a CPU with one JAX device).
     unroll: ``lax.scan`` unroll of the time loop.
     fused: :func:`quadjax.batch.rollout`'s ``fused`` (``"auto"``: the fused loop, or on a GPU the
         Pallas kernel, wherever it applies).
@@ -1084,7 +1092,7 @@ def run(
                                progress=progress, record_states=False, record_statistics=False,
                                record_every=every, unroll=int(unroll), metrics=wanted or None, host=True,
                                fused=fused, reference=reference, bounds=bounds, steps_per_call=steps_per_call,
-                               final_state=False)
+                               final_state=False, lanes=lanes)
         paths = np.asarray(out.rows["positions"])[:record_paths] if record else None
         return out.outcome, out.health, paths
 

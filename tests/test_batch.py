@@ -401,3 +401,78 @@ def test_batched_like_batches_a_leaf_under_vmap_and_changes_no_value():
     same = jax.jit(batched_like)(values, ref)
     np.testing.assert_array_equal(np.asarray(same).view(np.uint32), np.asarray(values).view(np.uint32))
     assert batched_like(zeros, {"i": jnp.asarray(1)}) is zeros  # no floating reference: nothing to do
+
+
+@pytest.fixture(scope="module")
+def windy_rigid():
+    """60 windy worlds of the rigid engine (the fused loop): mass, drag, start, mean wind, gusts."""
+    traj = qj.load_csv(PROJECT_DIR / "quadjax" / "data" / "trajectories" / "relay_90deg.csv")
+    engine = qj.RigidEngine(qj.Scene())
+    backends = (qj.NonlinearController(trajectory=traj, model=qj.IRIS, Ki=0.5, Kr=2.0),)
+    sweep = mc.Sweep(mass=mc.Uniform(0.8, 1.2), drag=mc.Uniform(0.5, 1.5), position=mc.Normal(0.0, 0.1),
+                     wind_speed=mc.Uniform(0.0, 4.0), gust_std=mc.Uniform(0.0, 1.0))
+    worlds = mc.sample(jax.random.PRNGKey(3), 70, qj.IRIS, qj.State.create(np.asarray(traj.p[0])), sweep)
+    return engine, engine.build(qj.IRIS), backends, worlds
+
+
+def _assert_same_tree(a, b):
+    flat_a, tree_a = jax.tree_util.tree_flatten_with_path(a)
+    flat_b, tree_b = jax.tree_util.tree_flatten_with_path(b)
+    assert tree_a == tree_b
+    for (path, x), (_, y) in zip(flat_a, flat_b):
+        np.testing.assert_array_equal(np.asarray(x), np.asarray(y), err_msg=jax.tree_util.keystr(path))
+
+
+def test_lanes_and_chunks_change_no_value_to_the_bit(windy_rigid):
+    """Lanes (calls flown at once from host threads) and chunks split the batch into calls of
+    other sizes; each call is padded to whole vectors of worlds, so every world's values are those
+    of one call to the bit (without the padding, the worlds computed by a loop's scalar remainder
+    differ by an ulp)."""
+    engine, model, backends, worlds = windy_rigid
+    kw = dict(host=True, record_states=True, record_every=20)
+    whole = batch.rollout(engine, model, backends, worlds, 200, lanes=1, **kw)
+    for options in (dict(lanes=2), dict(lanes=3), dict(lanes=2, chunk_size=50), dict(lanes=1, chunk_size=15)):
+        _assert_same_tree(batch.rollout(engine, model, backends, worlds, 200, **options, **kw), whole)
+    one, three = (mc.run(engine, model, backends, worlds, 200, progress=False, lanes=k) for k in (1, 3))
+    for key, values in one.outcome.items():
+        np.testing.assert_array_equal(three.outcome[key], values, err_msg=key)
+
+
+def test_lanes_fly_in_threads_and_hand_rows_over_one_call_at_a_time(windy_rigid):
+    """With steps_per_call, every call's rows reach rows_sink with its first world, from the lane
+    threads, never two at once; the streamed rows are those kept by one lane."""
+    import threading
+    import time
+
+    engine, model, backends, worlds = windy_rigid
+    kw = dict(host=True, record_states=True, record_every=20)
+    _, whole = batch.rollout(engine, model, backends, worlds, 200, lanes=1, steps_per_call=100, **kw)
+    got, threads, inside = {}, set(), []
+
+    def sink(first_world, first_row, rows):
+        inside.append(1)
+        assert len(inside) == 1, "rows_sink entered by two lanes at once"
+        threads.add(threading.current_thread().name)
+        time.sleep(0.01)  # long enough for another lane to arrive
+        got[(first_world, first_row)] = rows["_recording"][1].position
+        inside.pop()
+
+    _, out = batch.rollout(engine, model, backends, worlds, 200, lanes=3, steps_per_call=100, rows_sink=sink, **kw)
+    assert out.states is None
+    assert all(name.startswith("quadjax-lane") for name in threads) and len(threads) >= 2
+    firsts = sorted({w for w, _ in got})
+    assert firsts[0] == 0 and len(firsts) == 3  # three calls of 32 worlds (70 padded to 96)
+    position = np.concatenate([np.concatenate([got[(w, r)] for r in (0, 5)], axis=1) for w in firsts])
+    np.testing.assert_array_equal(position, whole.states.position)
+
+
+def test_lanes_are_validated_and_follow_the_cores(monkeypatch, windy_rigid):
+    engine, model, backends, worlds = windy_rigid
+    for bad in (0, -1, True, 1.5, "all"):
+        with pytest.raises(ValueError, match="lanes must be 'auto' or a positive whole number"):
+            batch.rollout(engine, model, backends, worlds, 10, lanes=bad)
+    monkeypatch.setattr(batch, "available_cores", lambda: 4)
+    assert batch.default_lanes(4096) == 4
+    assert batch.default_lanes(300) == 2  # at least LANE_MIN_WORLDS worlds a lane
+    assert batch.default_lanes(100) == 1
+    assert batch.default_lanes(4096, devices=2) == 1  # several devices: sharded instead
