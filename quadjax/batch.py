@@ -217,7 +217,7 @@ LANE_MIN_WORLDS = 128
 #: On a CPU, a rollout's compiled calls fly at most this many worlds each (a chunk is split into
 #: as many calls, a multiple of the lanes): a call's working set, a few hundred arrays of one
 #: value per world, then stays in a core's caches (larger calls are slower per world).
-CPU_CALL_WORLDS = 4096
+CPU_CALL_WORLDS = 2048
 
 #: On a CPU, each device's share of a call is a multiple of this many worlds (the call padded
 #: with copies of its last world): two 512-bit vectors of float32 (four of float64), so every
@@ -466,9 +466,10 @@ def _first(x: Any, keep: int) -> Any:
     return x if np.shape(x)[0] == keep else x[:keep]
 
 
-def _take(x: Any, idx: np.ndarray) -> Any:
+def _take(x: Any, idx: slice | np.ndarray) -> Any:
     """``x[idx]`` along the world axis: on the host for a numpy or CPU array (numpy indexing
-    takes microseconds, an eager gather about a millisecond a leaf), on its device otherwise."""
+    takes microseconds, an eager gather or slice about a millisecond a leaf), on its device
+    otherwise."""
     if isinstance(x, np.ndarray):
         return x[idx]
     if (isinstance(x, jax.Array) and not jax.dtypes.issubdtype(x.dtype, jax.dtypes.extended)
@@ -639,7 +640,8 @@ def rollout(
     def part_at(start):
         if start == 0 and chunk == n:
             return worlds  # the worlds as they are (no gather to compile per leaf)
-        idx = np.minimum(np.arange(start, start + chunk), n - 1)  # pad with copies of the last world
+        # a slice, or with the last call's padding (copies of the last world) an index
+        idx = slice(start, start + chunk) if start + chunk <= n else np.minimum(np.arange(start, start + chunk), n - 1)
         part = jax.tree_util.tree_map(lambda x: _take(x, idx), worlds)
         return part if mesh is None else _place(part, mesh)
 

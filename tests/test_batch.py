@@ -242,7 +242,8 @@ def test_segmented_flight_over_two_devices(tmp_path):
     the one-call results (a regression: the second segment refused the first's carry)."""
     r, _ = _cpu_cores_child(tmp_path, "segments.py", SEGMENTS_SCRIPT)
     assert r["devices"] == 2
-    np.testing.assert_array_equal(r["parts"], r["whole"])
+    # within an ulp or two: the segments are a program of their own, compiled apart from the one call
+    np.testing.assert_allclose(r["parts"], r["whole"], rtol=1e-6)
     np.testing.assert_allclose(r["mc"], r["whole"], rtol=1e-6)
 
 
