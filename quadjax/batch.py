@@ -639,10 +639,10 @@ def rollout(
 
     def part_at(start):
         if start == 0 and chunk == n:
-            return worlds  # the worlds as they are (no gather to compile per leaf)
-        # a slice, or with the last call's padding (copies of the last world) an index
-        idx = slice(start, start + chunk) if start + chunk <= n else np.minimum(np.arange(start, start + chunk), n - 1)
-        part = jax.tree_util.tree_map(lambda x: _take(x, idx), worlds)
+            part = worlds  # the worlds as they are (no gather to compile per leaf)
+        else:  # a slice, or with the last call's padding (copies of the last world) an index
+            idx = slice(start, start + chunk) if start + chunk <= n else np.minimum(np.arange(start, start + chunk), n - 1)
+            part = jax.tree_util.tree_map(lambda x: _take(x, idx), worlds)
         return part if mesh is None else _place(part, mesh)
 
     def advance(steps):

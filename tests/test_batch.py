@@ -230,7 +230,12 @@ SEGMENTS_SCRIPT = textwrap.dedent("""
     _, whole = batch.rollout(engine, model, backends, worlds, 200, **kw)
     _, parts = batch.rollout(engine, model, backends, worlds, 200, steps_per_call=50, **kw)
     result = mc.run(engine, model, backends, worlds, 200, progress=True)
+    # 64 worlds fill one call exactly (no padding, the worlds as given): still split over the devices
+    worlds64 = mc.sample(jax.random.PRNGKey(2), 64, qj.IRIS, qj.State.create(np.asarray(traj.p[0])),
+                         mc.Sweep(mass=mc.Uniform(0.8, 1.2)))
+    _, exact = batch.rollout(engine, model, backends, worlds64, 20, **kw)
     print(json.dumps({"devices": len(jax.devices()),
+                      "shards": [s.data.shape[0] for s in exact.outcome.rms_position_error.addressable_shards],
                       "whole": np.asarray(whole.outcome.rms_position_error).tolist(),
                       "parts": np.asarray(parts.outcome.rms_position_error).tolist(),
                       "mc": np.asarray(result.outcome["rms_position_error"]).tolist()}))
@@ -241,7 +246,7 @@ def test_segmented_flight_over_two_devices(tmp_path):
     """Flights in segments (``steps_per_call``; ``mc.run``'s progress bar) over two CPU devices give
     the one-call results (a regression: the second segment refused the first's carry)."""
     r, _ = _cpu_cores_child(tmp_path, "segments.py", SEGMENTS_SCRIPT)
-    assert r["devices"] == 2
+    assert r["devices"] == 2 and r["shards"] == [32, 32]  # split, not replicated
     # within an ulp or two: the segments are a program of their own, compiled apart from the one call
     np.testing.assert_allclose(r["parts"], r["whole"], rtol=1e-6)
     np.testing.assert_allclose(r["mc"], r["whole"], rtol=1e-6)
