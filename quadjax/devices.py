@@ -1,10 +1,12 @@
 """Every CPU core as a JAX device, so that batched rollouts use the whole processor.
 
 XLA's CPU backend gives a process one device. A vmapped closed loop over a few thousand worlds
-is a long chain of small elementwise kernels, and one device runs them on about one core (the
-measured gain of splitting is in ``docs/monte_carlo.md`` and the README). :func:`quadjax.batch.rollout` already splits a
-batch over every device in ``jax.devices()`` (``shard=True``, the default), so making each core a
-device is all it takes, with no change to the rollout call.
+is a long chain of small elementwise kernels, and one device runs one call of them on about one
+core. :func:`quadjax.batch.rollout` uses the other cores in either of two ways: on one device it
+flies several calls at once from host threads (its ``lanes``, the default), and with several
+devices it splits each call over every device in ``jax.devices()`` (``shard=True``, the default),
+so making each core a device is the other way, with no change to the rollout call (the measured
+gains are in ``docs/monte_carlo.md`` and the README).
 
 JAX fixes its device count when it creates its backends, at the first computation (not at
 ``import jax`` or ``import quadjax``). :func:`use_cpu_cores` is therefore an explicit,
