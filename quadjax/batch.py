@@ -10,9 +10,10 @@ own PRNG key). :func:`rollout` vmaps :func:`quadjax.sim.rollout` over it.
                                chunk_size=4096, record_states=False)
     out.outcome.rms_position_error      # (B,)
 
-* Chunking (``chunk_size``): the batch is flown in chunks of that many worlds (the last one padded),
-  each chunk's results copied to host memory, so batches larger than device memory work and give
-  the same numbers as one big call.
+* Chunking (``chunk_size``): at most that many worlds are in flight at once (calls of about equal
+  size, the last one padded, :func:`quadjax.calls.plan`), each call's results copied to host
+  memory, so batches larger than device memory work and give the numbers of one big call (to
+  rounding: a call of other shapes is vectorised differently at its edges).
 * Sharding (``shard=True``, default): every chunk is split over all devices in
   ``jax.devices()`` along the batch axis (a 1-D ``Mesh`` named ``"batch"``); worlds never talk to
   each other, so XLA partitions the computation without communication. With
@@ -21,21 +22,18 @@ own PRNG key). :func:`rollout` vmaps :func:`quadjax.sim.rollout` over it.
   CPU processes over gloo: ``jax.config.update("jax_cpu_collectives_implementation", "gloo")``
   before ``jax.distributed.initialize``). On one CPU, :func:`quadjax.use_cpu_cores` makes each
   core a device.
-* Lanes (``lanes="auto"``, default): on a CPU with one JAX device, each chunk is split into
-  calls of equal size (:data:`CPU_CALL_WORLDS` worlds at most) flown one per core at the same
-  time (:func:`default_lanes`), each from its own host thread. XLA runs one call on about one
-  core, so this is how one device uses the whole processor without
-  :func:`quadjax.use_cpu_cores`; the worlds are independent, so the values are those of one call.
+* Lanes (``lanes="auto"``, default; :mod:`quadjax.calls`): on a CPU with one JAX device, the
+  calls are flown one per core at the same time, each from its own host thread, and each is at
+  most :data:`quadjax.calls.CPU_CALL_WORLDS` worlds. XLA runs one call on about one core, so this
+  is how one device uses the whole processor without :func:`quadjax.use_cpu_cores`.
 """
 
 from __future__ import annotations
 
 import functools
-import math
 import os
 import threading
 import time
-from concurrent.futures import ThreadPoolExecutor
 from typing import Any, Sequence
 
 import jax
@@ -44,10 +42,9 @@ import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
 from quadjax import backends as backends_mod
-from quadjax import compile_options, sim
+from quadjax import calls, compile_options, sim
 from quadjax._pytree import pytree_dataclass
 from quadjax.controllers import Backend
-from quadjax.devices import available_cores
 from quadjax.engines import WORLD_AXIS, Engine
 from quadjax.state import State
 from quadjax.trajectories import Trajectory, pad
@@ -209,22 +206,6 @@ MAX_STEPS = 2**31 - 2
 #: From this many worlds per device, ``rollout(fused="auto")`` on a GPU flies the fused closed loop
 #: as one Pallas kernel (:mod:`quadjax.kernels`: every step of a block of worlds in one launch).
 KERNEL_MIN_WORLDS = 4096
-
-#: ``rollout(lanes="auto")`` gives each lane at least this many worlds: below it a chunk is
-#: flown as one call (a second lane's thread and padding cost more than its core gains).
-LANE_MIN_WORLDS = 128
-
-#: On a CPU, a rollout's compiled calls fly at most this many worlds each (a chunk is split into
-#: as many calls, a multiple of the lanes): a call's working set, a few hundred arrays of one
-#: value per world, then stays in a core's caches (larger calls are slower per world).
-CPU_CALL_WORLDS = 2048
-
-#: On a CPU, each device's share of a call is a multiple of this many worlds (the call padded
-#: with copies of its last world): two 512-bit vectors of float32 (four of float64), so every
-#: world is computed by the same vector code, never by a loop's scalar remainder (nor by the
-#: straight-line code LLVM emits for a loop of one vector), and a world's values do not depend on
-#: how the batch is split into chunks, lanes and devices or on its place in it (tested).
-CPU_VECTOR_WORLDS = 32
 
 #: The options of ``rollout(fused="kernel")``: :func:`quadjax.kernels.loop`'s tuning.
 KERNEL_OPTIONS = ("block", "num_warps", "interpret", "backward", "checkpoint_every")
@@ -389,10 +370,11 @@ def _without_trajectories(final: sim.SimState) -> sim.SimState:
 
 
 def default_chunk(worlds: Worlds, num_steps: int, rows_per_world: int = 0) -> int:
-    """Worlds per chunk: on a GPU (one compiled call) as many as half its free memory holds, at an
-    estimated 64 times one world's inputs plus its recorded rows (the loop's carry, its temporaries
-    and the outputs), rounded down to a power of two; on the CPU 16,384 (flown as calls of at most
-    :data:`CPU_CALL_WORLDS` worlds, :func:`rollout`'s ``lanes`` at a time)."""
+    """The most worlds in flight at once (:func:`rollout`'s ``chunk_size``): on a GPU (one compiled
+    call) as many as half its free memory holds, at an estimated 64 times one world's inputs plus
+    its recorded rows (the loop's carry, its temporaries and the outputs), rounded down to a power
+    of two; on the CPU 16,384 (flown as calls of at most :data:`quadjax.calls.CPU_CALL_WORLDS`
+    worlds a device, :func:`rollout`'s ``lanes`` at a time)."""
     del num_steps
     n = worlds.size
     device = jax.devices()[0]
@@ -404,23 +386,6 @@ def default_chunk(worlds: Worlds, num_steps: int, rows_per_world: int = 0) -> in
     free = stats.get("bytes_limit", 16 << 30) - stats.get("bytes_in_use", 0)
     fit = max(1024, int(free // 2 // max(per_world, 1)))
     return min(n, 1 << (fit.bit_length() - 1))
-
-
-def default_lanes(chunk: int, devices: int = 1) -> int:
-    """``lanes="auto"``: pieces of a chunk flown at once. On a CPU with one JAX device, one per
-    core this process may run on (:func:`quadjax.devices.available_cores`), each of at least
-    :data:`LANE_MIN_WORLDS` worlds; otherwise 1 (several devices are sharded over instead, and a
-    GPU runs one call on the whole device)."""
-    if devices > 1 or jax.devices()[0].platform != "cpu":
-        return 1
-    return max(1, min(available_cores(), int(chunk) // LANE_MIN_WORLDS))
-
-
-def _check_lanes(lanes: Any) -> None:
-    if lanes == "auto":
-        return
-    if isinstance(lanes, bool) or not isinstance(lanes, (int, np.integer)) or lanes < 1:
-        raise ValueError(f"lanes must be 'auto' or a positive whole number of pieces flown at once; got {lanes!r}")
 
 
 def on_gpu() -> bool:
@@ -464,18 +429,6 @@ def _first(x: Any, keep: int) -> Any:
     """The first ``keep`` worlds of ``x``: ``x`` itself when it has no padding (a slice of a
     device array compiles a program of its own per shape)."""
     return x if np.shape(x)[0] == keep else x[:keep]
-
-
-def _take(x: Any, idx: slice | np.ndarray) -> Any:
-    """``x[idx]`` along the world axis: on the host for a numpy or CPU array (numpy indexing
-    takes microseconds, an eager gather or slice about a millisecond a leaf), on its device
-    otherwise."""
-    if isinstance(x, np.ndarray):
-        return x[idx]
-    if (isinstance(x, jax.Array) and not jax.dtypes.issubdtype(x.dtype, jax.dtypes.extended)
-            and all(d.platform == "cpu" for d in x.devices())):
-        return np.asarray(x)[idx]
-    return jnp.asarray(x)[idx]
 
 
 def _by_batch(carry: Any, mesh: Mesh | None) -> Any:
@@ -549,13 +502,15 @@ def rollout(
     result's recorded fields are then None. The Pallas kernel flies whole flights only.
     With ``progress``, compiling shows as its own phase before the steps.
 
-    ``lanes``: how many compiled calls are flown at the same time, each from its own host thread
-    (``"auto"``: :func:`default_lanes`, one per core on a CPU with one JAX device, else 1). Each
-    chunk is flown as calls of equal size (the last padded): ``lanes`` of them, and on a CPU as
-    many more, in multiples of ``lanes``, as keep each call within :data:`CPU_CALL_WORLDS`
-    worlds. The worlds are independent, so the values are those of one call; on a CPU the lanes
-    use the cores that one call leaves idle. ``rows_sink`` is then called from those threads,
-    one call at a time.
+    ``chunk_size``: the most worlds in flight at once (None: all of them); the worlds are flown as
+    calls of about equal size (:func:`quadjax.calls.plan`: on a CPU at most
+    :data:`quadjax.calls.CPU_CALL_WORLDS` worlds a device), the last padded with copies of the last
+    world. ``lanes``: how many calls are flown at the same time, each from its own host thread
+    (``"auto"``: :func:`quadjax.calls.default_lanes`, one per core on a CPU with one JAX device,
+    else 1; only 1 with several processes). ``rows_sink`` is then called from those threads, one
+    call at a time, in no particular order of worlds. At the first error no further call starts,
+    the other lanes stop at their next segment (nothing more reaches ``rows_sink``), and the error
+    is raised once they have.
     """
     backends = tuple(backends)
     if not isinstance(worlds, Worlds):
@@ -575,15 +530,11 @@ def rollout(
     chunk = n if chunk_size is None else int(chunk_size)
     if chunk < 1:
         raise ValueError(f"chunk_size must be positive; got {chunk_size}")
-    chunk = min(chunk, n)
-    _check_lanes(lanes)
-    lanes = default_lanes(chunk, devices) if lanes == "auto" else min(int(lanes), chunk)
-    calls, multiple = lanes, 1  # compiled calls per chunk (a multiple of the lanes); worlds per device
-    if jax.devices()[0].platform == "cpu":
-        calls = lanes * math.ceil(chunk / (lanes * devices * CPU_CALL_WORLDS))
-        multiple = CPU_VECTOR_WORLDS
+    if lanes not in ("auto", 1) and jax.process_count() > 1:
+        raise ValueError(f"lanes={lanes!r}: with several processes every process gathers each call's results in "
+                         "the same order, which lanes would not keep; use lanes=1 (or 'auto')")
     # from here ``chunk`` is the worlds of one compiled call, the same number on every device
-    chunk = math.ceil(chunk / (calls * devices * multiple)) * multiple * devices
+    lanes, chunk = calls.plan(n, chunk, lanes, devices)
     if fused not in (True, False, "auto", "kernel"):
         raise ValueError(f"fused must be True, False, 'auto' or 'kernel'; got {fused!r}")
     num_steps = int(num_steps)
@@ -638,11 +589,7 @@ def rollout(
     lock = threading.Lock()  # the progress bar and rows_sink, one lane at a time
 
     def part_at(start):
-        if start == 0 and chunk == n:
-            part = worlds  # the worlds as they are (no gather to compile per leaf)
-        else:  # a slice, or with the last call's padding (copies of the last world) an index
-            idx = slice(start, start + chunk) if start + chunk <= n else np.minimum(np.arange(start, start + chunk), n - 1)
-            part = jax.tree_util.tree_map(lambda x: _take(x, idx), worlds)
+        part = calls.take(worlds, start, chunk)
         return part if mesh is None else _place(part, mesh)
 
     def advance(steps):
@@ -650,7 +597,10 @@ def rollout(
             with lock:
                 bar.update(steps)
 
-    def fly(start, part, compiled):
+    stop = threading.Event()  # set by calls.run at the first error: the other lanes stop between segments
+
+    def fly(start):
+        part = parts[start] if start in parts else part_at(start)
         keep = min(chunk, n - start)
         if steps_per_call is None:
             out = compiled[0](model, part, reference)
@@ -660,12 +610,16 @@ def rollout(
             carry = _by_batch(begin(model, part, reference), mesh)
             rows = []
             for k in range(segments):
+                if stop.is_set():
+                    return None  # another lane failed: its error is raised
                 carry, seg_rows = segment(model, part, reference, carry)
                 carry = _by_batch(carry, mesh)
                 if seg_rows is not None:
                     seg_rows = jax.tree_util.tree_map(lambda x: np.asarray(_to_host(_first(x, keep))), seg_rows)
                     if rows_sink is not None:
                         with lock:
+                            if stop.is_set():  # another lane failed: nothing more reaches the sink
+                                return None
                             rows_sink(start, k * (steps_per_call // record_every), seg_rows)
                     else:
                         rows.append(seg_rows)
@@ -681,24 +635,17 @@ def rollout(
         # waited for here: a lane's thread holds its call until the call is done
         return jax.block_until_ready(jax.tree_util.tree_map(lambda x: _first(x, keep), out))
 
-    first = part_at(0)
-    # compiling is its own phase, timed apart from the flight
-    compiled = _compile(pieces, (model, first, reference), len(starts), segments, rows_sink is not None, bar, mesh)
-    if lanes == 1:
-        outs = [fly(start, first if start == 0 else part_at(start), compiled) for start in starts]
-    else:
-        parts = [first] + [part_at(start) for start in starts[1:]]
-        jax.block_until_ready(parts)
-        pool = ThreadPoolExecutor(lanes, thread_name_prefix="quadjax-lane")
-        try:
-            futures = [pool.submit(fly, start, part, compiled) for start, part in zip(starts, parts)]
-            outs = [f.result() for f in futures]
-        except BaseException:
-            pool.shutdown(wait=False, cancel_futures=True)  # an error or Ctrl-C: no new pieces
-            raise
-        pool.shutdown()
-    if bar is not None:
-        bar.close()
+    try:
+        # with lanes, every call's worlds are cut here, before any flies (on a CPU, views of the
+        # host arrays): a lane reading a CPU array while another lane's call runs waits for it
+        parts = {start: part_at(start) for start in (starts if lanes > 1 else starts[:1])}
+        # compiling is its own phase, timed apart from the flight
+        compiled = _compile(pieces, (model, parts[0], reference), len(starts), segments, rows_sink is not None,
+                            bar, mesh)
+        outs = calls.run(fly, starts, lanes, stop)
+    finally:
+        if bar is not None:
+            bar.close()
     if len(outs) == 1:
         return outs[0]
     cat = np.concatenate if (host or chunk_size is not None) else jnp.concatenate

@@ -75,6 +75,7 @@ floats of device memory per chunk.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import json
 import math
 import os
@@ -970,11 +971,13 @@ def _first_statistics_of(engine: Engine, model: Any, backends: tuple, worlds: Wo
 
     # shapes only: slicing the first world of every leaf eagerly would compile a program per leaf
     first = jax.tree_util.tree_map(lambda x: jax.ShapeDtypeStruct(np.shape(x)[1:], jnp.result_type(x)), worlds)
-    _, s0 = _init_world.eval_shape(engine, model, backends, first)  # traced once per engine, backends, shapes
+    _, s0 = jax.eval_shape(_init_world(engine, backends), model, first)  # traced once per engine, backends, shapes
     return sim._first_statistics(s0.ctrl) is not None
 
 
-_init_world = jax.jit(batch.init_world, static_argnums=(0, 2))
+@functools.lru_cache(maxsize=32)  # bounded, as batch's compiled flights: it holds the backends
+def _init_world(engine: Engine, backends: tuple):
+    return jax.jit(lambda model, world: batch.init_world(engine, model, backends, world))
 
 
 def run(
@@ -1006,10 +1009,10 @@ def run(
 
     Parameters
     ----------
-    chunk_size: worlds per chunk (:func:`quadjax.batch.rollout`'s: the last chunk is padded, and
-        on a CPU each chunk flies as calls of at most :data:`quadjax.batch.CPU_CALL_WORLDS`
-        worlds); None flies all at once; ``"auto"`` (default): :func:`quadjax.batch.default_chunk`
-        (on a GPU from its free memory).
+    chunk_size: the most worlds in flight at once (:func:`quadjax.batch.rollout`'s: calls of about
+        equal size, the last padded, on a CPU at most :data:`quadjax.calls.CPU_CALL_WORLDS` worlds
+        a device; with ``resume_dir`` also the worlds of each file); None flies all at once;
+        ``"auto"`` (default): :func:`quadjax.batch.default_chunk` (on a GPU from its free memory).
     record_every, record_paths: keep the position every ``record_every`` steps for the first
         ``record_paths`` worlds (default 200; for :func:`plot`'s spaghetti plot); without
         ``record_every`` nothing is recorded (``record_paths`` alone is refused: it would record
@@ -1032,9 +1035,9 @@ def run(
     bounds: the :class:`quadjax.health.Bounds` outside which a world is ``out_of_bounds``
         (default ``Bounds()``; its ``ground_margin`` and ``airborne_clearance`` are the
         arguments above).
-    progress: a tqdm progress bar over the worlds (one update per chunk; the first includes the
-        compile).
-    shard: split each chunk over all of ``jax.devices()`` (no effect with one device).
+    progress: a tqdm progress bar over the worlds (compiling is its own phase, then one update per
+        call, or per ``steps_per_call`` segment of a call).
+    shard: split each call over all of ``jax.devices()`` (no effect with one device).
     lanes: :func:`quadjax.batch.rollout`'s (calls flown at once, one host thread each;
         ``"auto"``: one per core on a CPU with one JAX device).
     unroll: ``lax.scan`` unroll of the time loop.

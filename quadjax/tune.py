@@ -83,7 +83,7 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
-from quadjax import batch, compile_options, remat, sim, trajectories as traj_mod
+from quadjax import batch, calls, compile_options, remat, sim, trajectories as traj_mod
 from quadjax import metrics as metrics_mod
 from quadjax._pytree import dtype_of, pytree_dataclass, static_field
 from quadjax.batch import Worlds
@@ -522,16 +522,27 @@ def _world_weights(value: Array, problem: Problem, weights: LossWeights) -> Arra
     return w + tail
 
 
-def _value_and_grad_impl(engine, model, backends, weights, checkpoint, kernel=None):
-    if kernel is not None:
-        return _kernel_value_and_grad(engine, model, backends, weights, dict(kernel))
+def _world_values_and_grads(engine, model, backends, weights, checkpoint):
+    """``f(log_gains, problem) -> (value, metrics, grad)``, each per world (leading axis): one
+    batched reverse pass of every world's own loss, before :func:`_masked` combines them."""
     per_world = make_loss(engine, model, backends, weights, checkpoint=checkpoint).per_world
 
-    def value_and_grad(log_gains, problem):
+    def each(log_gains, problem):
         vg = jax.value_and_grad(functools.partial(per_world, num_steps=problem.num_steps), has_aux=True)
         (value, m), g = jax.vmap(vg, in_axes=(None, 0, 0), axis_name=WORLD_AXIS)(
             log_gains, problem.worlds, problem.steps)
-        return _masked(value, m, g, problem, weights)
+        return value, m, g
+
+    return each
+
+
+def _value_and_grad_impl(engine, model, backends, weights, checkpoint, kernel=None):
+    if kernel is not None:
+        return _kernel_value_and_grad(engine, model, backends, weights, dict(kernel))
+    each = _world_values_and_grads(engine, model, backends, weights, checkpoint)
+
+    def value_and_grad(log_gains, problem):
+        return _masked(*each(log_gains, problem), problem, weights)
 
     return value_and_grad
 
@@ -564,6 +575,30 @@ def _masked(value, m, g, problem, weights):
     w = _world_weights(value, problem, weights)
     grad = jax.tree_util.tree_map(lambda x: jnp.sum(jnp.where(bad[:, None], 0.0, w[:, None] * x), axis=0), g)
     return (jnp.sum(w * value), {**m, "loss": value, "diverged": bad}), grad
+
+
+_masked_compiled = jax.jit(_masked, static_argnames=("weights",))
+
+
+def _calls(problem: Problem, lanes: Any) -> tuple[int, list[Problem] | None]:
+    """``(lanes, parts)``: the problem's worlds as :func:`quadjax.calls.plan`'s calls, each part a
+    :class:`Problem` of one call's worlds (the last padded with copies of the last world; its
+    ``num_trajectories``/``samples`` then do not describe it: only its worlds and steps are flown);
+    ``parts`` is None when one call flies them all."""
+    lanes, size = calls.plan(problem.size, problem.size, lanes)
+    if size >= problem.size:
+        return lanes, None
+    return lanes, [problem.replace(worlds=calls.take(problem.worlds, start, size),
+                                   steps=calls.take(problem.steps, start, size),
+                                   trajectory_index=calls.take(problem.trajectory_index, start, size))
+                   for start in range(0, problem.size, size)]
+
+
+def _flown(fn: Callable[[Problem], Any], parts: list[Problem], lanes: int, n: int) -> Any:
+    """``fn(part)`` of every part (:func:`quadjax.calls.run`, ``lanes`` at a time), copied to the
+    host and joined along the world axis, the padding cut: the per-world results of one call."""
+    outs = calls.run(lambda part: jax.device_get(fn(part)), parts, lanes)
+    return jax.tree_util.tree_map(lambda *xs: np.concatenate(xs)[:n], *outs)
 
 
 def make_value_and_grad(
@@ -634,6 +669,9 @@ def _compiled(kind: str, engine: Any, vehicle: _ByValue, weights: LossWeights, c
     if kind == "value_and_grad":
         return jax.jit(lambda lg, problem, model: _value_and_grad_impl(
             engine, model, backends, weights, checkpoint, kernel)(lg, problem), compiler_options=options)
+    if kind == "world_values_and_grads":  # one call's worlds, before _masked combines every call's
+        return jax.jit(lambda lg, problem, model: _world_values_and_grads(
+            engine, model, backends, weights, checkpoint)(lg, problem), compiler_options=options)
 
     if kernel is not None:
         def through_kernel(gains, problem, model):
@@ -868,6 +906,7 @@ def tune(
     feedforward_floor: float = 0.0,
     kernel: bool | str = "auto",
     backward: str = "xla",
+    lanes: int | str = "auto",
 ) -> TuneResult:
     """Tune the geometric controller's gains by gradient descent on :func:`make_loss`.
 
@@ -947,10 +986,15 @@ def tune(
         loop's own gradient, so ``kernel="auto"`` keeps the gradient there) or ``"kernel"`` (the
         backward Pallas kernel, which recomputes the forward from stored carries;
         ``docs/tuning.md``, "Tuning through the kernel").
+    lanes: on the generic path, each iteration's worlds are flown as the calls of
+        :func:`quadjax.calls.plan` (on a CPU at most :data:`quadjax.calls.CPU_CALL_WORLDS` worlds
+        each), ``lanes`` at a time from host threads (``"auto"``: one per core on a CPU with one
+        JAX device), and their per-world losses and gradients are combined as one call's.
     """
     t_start = time.perf_counter()
     check_feedforward_floor(feedforward_floor)
     kernel = _check_kernel(kernel, backward)
+    calls.check_lanes(lanes)
     if int(iterations) < 0:
         raise ValueError(f"iterations must be >= 0; got {iterations}")
     if int(patience) < 1:
@@ -989,16 +1033,26 @@ def tune(
     controller = _controller(vehicle, sampling, sensors, floor)
     # "auto" keeps a gradient through the EKF off the kernel: that combination is untested (docs/tuning.md)
     grad_kernel = False if kernel == "auto" and sensors is not None else kernel
-    compiled = _compiled("value_and_grad", engine, _ByValue(vehicle), weights, _checkpoint(engine, checkpoint),
-                         sampling, suite, floor,
-                         _kernel_options(grad_kernel, backward, engine, model, controller, (problem,)))
+    grad_options = _kernel_options(grad_kernel, backward, engine, model, controller, (problem,))
+    forward_options = _kernel_options(kernel, None, engine, model, controller, (validation,))
+    # the generic path flies the worlds as quadjax.calls.plan's calls, ``lanes`` at a time (one
+    # call where that is all of them: then _masked is compiled into the call)
+    grad_lanes, grad_parts = (1, None) if grad_options is not None else _calls(problem, lanes)
+    val_lanes, val_parts = (1, None) if validation is None or forward_options is not None else _calls(validation, lanes)
+    compiled = _compiled("value_and_grad" if grad_parts is None else "world_values_and_grads", engine,
+                         _ByValue(vehicle), weights, _checkpoint(engine, checkpoint), sampling, suite, floor,
+                         grad_options)
     forward = _compiled("metrics", engine, _ByValue(vehicle), _forward_weights(weights), False, sampling, suite,
-                        floor, _kernel_options(kernel, None, engine, model, controller, (validation,)))
+                        floor, forward_options)
 
     percentile = _percentile(validation_statistic)
 
     def validation_loss(log_gains):
-        m = jax.device_get(forward(from_log(log_gains), validation, model))
+        gains = from_log(log_gains)
+        if val_parts is None:
+            m = jax.device_get(forward(gains, validation, model))
+        else:
+            m = _flown(lambda part: forward(gains, part, model), val_parts, val_lanes, validation.size)
         loss = np.asarray(_combine(m, weights))
         bad = np.asarray(m["diverged"]) | ~np.isfinite(loss)
         loss = np.where(bad, weights.diverged, loss).reshape(validation.num_trajectories, validation.samples)
@@ -1006,7 +1060,10 @@ def tune(
         return float(per_traj.mean()), int(bad.sum())
 
     def value_and_grad(log_gains, problem):
-        return compiled(log_gains, problem, model)  # positional: one jit cache entry per shape
+        if grad_parts is None:
+            return compiled(log_gains, problem, model)  # positional: one jit cache entry per shape
+        value, m, g = _flown(lambda part: compiled(log_gains, part, model), grad_parts, grad_lanes, problem.size)
+        return _masked_compiled(value, m, g, problem, weights=weights)
 
     groups = int(idx.max()) + 1
 
@@ -1029,10 +1086,11 @@ def tune(
     bar = tqdm(total=int(iterations) + 1, desc="tune: compiling", unit="it", disable=not progress)
     # compiling is its own phase (ahead of time), so the bar's rate and times are the iterations'
     t_compile = time.perf_counter()
-    lowered = compiled.lower(untie(params, share), problem, model).compile()
+    lowered = compiled.lower(untie(params, share), problem if grad_parts is None else grad_parts[0], model).compile()
     compiled = lambda lg, problem, model: lowered(lg, problem, model)  # noqa: E731
     if validation is not None:
-        forward_c = forward.lower(from_log(untie(params, share)), validation, model).compile()
+        forward_c = forward.lower(from_log(untie(params, share)), validation if val_parts is None else val_parts[0],
+                                  model).compile()
         forward = lambda g, problem, model: forward_c(g, problem, model)  # noqa: E731
     bar.reset(total=int(iterations) + 1)
     bar.set_description(f"tune (compiled in {time.perf_counter() - t_compile:.0f} s)")
@@ -1143,14 +1201,17 @@ def evaluate(
     weights: LossWeights = LossWeights(),
     feedforward_floor: float = 0.0,
     kernel: bool | str = "auto",
+    lanes: int | str = "auto",
 ) -> Evaluation:
     """Fly ``gains`` on every (trajectory, sample) world with the tuning's own machinery
     (:func:`world_metrics`, or :func:`kernel_metrics` through the kernel; forward only). Give ``trajectories`` (and ``key``, ``samples``,
     ``sweep``) or a ready ``problem``; use another ``key`` than the tuning's for held-out samples.
     ``feedforward_floor``: the controller's (:func:`tune`); evaluate tuned gains with the value
-    they were tuned with. ``kernel``: fly the worlds in the Pallas kernel (:func:`tune`)."""
+    they were tuned with. ``kernel``: fly the worlds in the Pallas kernel (:func:`tune`).
+    ``lanes``: :func:`tune`'s (the generic path's calls flown at once)."""
     check_feedforward_floor(feedforward_floor)
     kernel = _check_kernel(kernel, "xla")
+    calls.check_lanes(lanes)
     dtype = dtype_of(vehicle.mass)
     gains = as_gains(gains, dtype)
     if problem is None:
@@ -1163,7 +1224,11 @@ def evaluate(
     fast = _kernel_options(kernel, None, engine, model, _controller(vehicle, sampling, None, floor), (problem,))
     run = _compiled("metrics", engine, _ByValue(vehicle), _forward_weights(weights, margin=True), False, sampling,
                     None, floor, fast)
-    m = jax.device_get(run(gains, problem, model))
+    lanes, parts = (1, None) if fast is not None else _calls(problem, lanes)
+    if parts is None:
+        m = jax.device_get(run(gains, problem, model))
+    else:
+        m = _flown(lambda part: run(gains, part, model), parts, lanes, problem.size)
     loss = np.asarray(_combine(m, weights))
     bad = np.asarray(m["diverged"]) | ~np.isfinite(loss)
     loss = np.where(bad, weights.diverged, loss)

@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 
 import quadjax as qj
-from quadjax import batch, montecarlo as mc, sim
+from quadjax import batch, calls, montecarlo as mc, sim
 
 from conftest import PROJECT_DIR
 
@@ -421,27 +421,35 @@ def windy_rigid():
     return engine, engine.build(qj.IRIS), backends, worlds
 
 
-def _assert_same_tree(a, b):
+def _assert_close_tree(a, b):
+    """The same tree; integer and boolean leaves equal, floating ones to float32 rounding."""
     flat_a, tree_a = jax.tree_util.tree_flatten_with_path(a)
     flat_b, tree_b = jax.tree_util.tree_flatten_with_path(b)
     assert tree_a == tree_b
     for (path, x), (_, y) in zip(flat_a, flat_b):
-        np.testing.assert_array_equal(np.asarray(x), np.asarray(y), err_msg=jax.tree_util.keystr(path))
+        x, y, name = np.asarray(x), np.asarray(y), jax.tree_util.keystr(path)
+        if np.issubdtype(x.dtype, np.floating):
+            atol = 1e-3 if "acceleration" in name else 1e-5
+            np.testing.assert_allclose(x, y, rtol=1e-5, atol=atol, err_msg=name)
+        else:
+            np.testing.assert_array_equal(x, y, err_msg=name)
 
 
-def test_lanes_and_chunks_change_no_value_to_the_bit(windy_rigid):
+def test_lanes_and_chunks_give_one_calls_values(windy_rigid):
     """Lanes (calls flown at once from host threads) and chunks split the batch into calls of
-    other sizes; each call is padded to whole vectors of worlds, so every world's values are those
-    of one call to the bit (without the padding, the worlds computed by a loop's scalar remainder
-    differ by an ulp)."""
+    other sizes: every world's results are those of one call (to rounding: a call of other shapes
+    is vectorised differently at its edges), in the order of the worlds."""
     engine, model, backends, worlds = windy_rigid
     kw = dict(host=True, record_states=True, record_every=20)
     whole = batch.rollout(engine, model, backends, worlds, 200, lanes=1, **kw)
     for options in (dict(lanes=2), dict(lanes=3), dict(lanes=2, chunk_size=50), dict(lanes=1, chunk_size=15)):
-        _assert_same_tree(batch.rollout(engine, model, backends, worlds, 200, **options, **kw), whole)
+        _assert_close_tree(batch.rollout(engine, model, backends, worlds, 200, **options, **kw), whole)
     one, three = (mc.run(engine, model, backends, worlds, 200, progress=False, lanes=k) for k in (1, 3))
     for key, values in one.outcome.items():
-        np.testing.assert_array_equal(three.outcome[key], values, err_msg=key)
+        if np.issubdtype(np.asarray(values).dtype, np.floating):
+            np.testing.assert_allclose(three.outcome[key], values, rtol=1e-5, atol=1e-6, err_msg=key)
+        else:
+            np.testing.assert_array_equal(three.outcome[key], values, err_msg=key)
 
 
 def test_lanes_fly_in_threads_and_hand_rows_over_one_call_at_a_time(windy_rigid):
@@ -467,7 +475,7 @@ def test_lanes_fly_in_threads_and_hand_rows_over_one_call_at_a_time(windy_rigid)
     assert out.states is None
     assert all(name.startswith("quadjax-lane") for name in threads) and len(threads) >= 2
     firsts = sorted({w for w, _ in got})
-    assert firsts[0] == 0 and len(firsts) == 3  # three calls of 32 worlds (70 padded to 96)
+    assert firsts == [0, 24, 48]  # three calls of 24 worlds (70 padded to 72)
     position = np.concatenate([np.concatenate([got[(w, r)] for r in (0, 5)], axis=1) for w in firsts])
     np.testing.assert_array_equal(position, whole.states.position)
 
@@ -477,8 +485,41 @@ def test_lanes_are_validated_and_follow_the_cores(monkeypatch, windy_rigid):
     for bad in (0, -1, True, 1.5, "all"):
         with pytest.raises(ValueError, match="lanes must be 'auto' or a positive whole number"):
             batch.rollout(engine, model, backends, worlds, 10, lanes=bad)
-    monkeypatch.setattr(batch, "available_cores", lambda: 4)
-    assert batch.default_lanes(4096) == 4
-    assert batch.default_lanes(300) == 2  # at least LANE_MIN_WORLDS worlds a lane
-    assert batch.default_lanes(100) == 1
-    assert batch.default_lanes(4096, devices=2) == 1  # several devices: sharded instead
+    monkeypatch.setattr(calls, "available_cores", lambda: 4)
+    assert calls.default_lanes(4096) == 4
+    assert calls.default_lanes(300) == 2  # at least LANE_MIN_WORLDS worlds a lane
+    assert calls.default_lanes(100) == 1
+    assert calls.default_lanes(4096, devices=2) == 1  # several devices: sharded instead
+    # calls of equal size, a multiple of the lanes, at most CPU_CALL_WORLDS, whole vectors a device
+    assert calls.plan(4096, 4096, 2) == (2, 2048)
+    assert calls.plan(10_000, 10_000, 2) == (2, 1696)  # 6 calls of at most CPU_CALL_WORLDS, whole vectors
+    assert calls.plan(10_000, 10_000, 1, devices=2) == (1, 3392)  # 3 calls, 1,696 worlds a device
+    assert calls.plan(17_000, 16_384, 2) == (2, 1728)  # 10 calls, none mostly padding
+    assert calls.plan(300, 100, 2) == (2, 50)  # at most chunk_size worlds in flight
+    assert calls.plan(70, 70, 3) == (3, 24)
+    assert calls.plan(70, 70, 1, devices=2) == (1, 70)  # one call, 35 worlds a device
+    assert calls.plan(5, 5, "auto") == (1, 5)
+    monkeypatch.setattr(jax, "process_count", lambda: 2)
+    with pytest.raises(ValueError, match="several processes"):
+        batch.rollout(engine, model, backends, worlds, 10, lanes=2)
+
+
+def test_a_failing_lane_stops_the_others_before_the_error_is_raised(windy_rigid):
+    """At the first error no further call starts and the running lanes stop at their next segment:
+    once rollout raises, nothing of it is still working (rows_sink is never called again)."""
+    import time
+
+    engine, model, backends, worlds = windy_rigid
+    seen = []
+
+    def sink(first_world, first_row, rows):
+        seen.append((first_world, first_row))
+        if first_world == 0:
+            raise RuntimeError("disk full")
+
+    with pytest.raises(RuntimeError, match="disk full"):
+        batch.rollout(engine, model, backends, worlds, 200, lanes=3, steps_per_call=20, record_states=True,
+                      record_every=20, rows_sink=sink, host=True)
+    after = len(seen)
+    time.sleep(0.5)
+    assert len(seen) == after and after < 3 * 10  # far fewer than the 30 segments of three calls

@@ -279,6 +279,25 @@ def test_evaluate_reproduces_the_tuning_loss(tuned, pieces):
     assert ev.per_trajectory("position", "p95").shape == (2,)
 
 
+def test_lanes_give_the_one_call_tuning(tuned, pieces):
+    """Every iteration's worlds flown as two calls at once (lanes, each from its own thread), the
+    per-world losses and gradients combined after: the same run as one call, validation and
+    evaluate included (to float32 rounding)."""
+    kw = dict(samples=2, iterations=2, settle=0.0, learning_rate=0.1, progress=False, validation=2)
+    one, two = (qt.tune(pieces, lanes=k, **kw) for k in (1, 2))
+    np.testing.assert_allclose(two.loss_history, one.loss_history, rtol=1e-5)
+    np.testing.assert_allclose(two.loss_history, tuned.loss_history[:3], rtol=1e-5)
+    np.testing.assert_allclose(two.validation_history, one.validation_history, rtol=1e-5)
+    for a, b in zip(one.info, two.info):
+        assert a["diverged"] == b["diverged"]
+        np.testing.assert_allclose(b["grad_norm"], a["grad_norm"], rtol=1e-4)
+    problem = qt.make_problem(pieces, jax.random.PRNGKey(0), samples=2, settle=0.0, stratified=True)
+    e1, e2 = (qt.evaluate(two.gains, problem=problem, lanes=k) for k in (1, 2))
+    np.testing.assert_allclose(e2.loss, e1.loss, rtol=1e-5)
+    with pytest.raises(ValueError, match="lanes must be"):
+        qt.tune(pieces, lanes=0, **kw)
+
+
 def test_early_stopping(pieces):
     # no improvement can reach min_delta: stops after `patience` iterations, keeps the start
     r = qt.tune(pieces, samples=2, iterations=8, settle=0.0, min_delta=1e9, patience=2, progress=False)

@@ -1,0 +1,158 @@
+"""A batch's compiled calls: how many worlds each flies, their worlds, and lanes that fly several
+at once.
+
+Worlds never talk to each other, so a batch can be flown as any number of compiled calls over
+slices of it. XLA's CPU backend runs one call on about one core, while two calls made from two
+host threads run at the same time on the same CPU device. So on a CPU with one JAX device a batch
+is flown in *lanes*: calls of equal size, one host thread each, as many at once as the process
+has cores (:func:`default_lanes`).
+
+* :func:`plan` sizes the calls: about equal, a multiple of the lanes, at most ``chunk`` worlds in
+  flight at once and, on a CPU, at most :data:`CPU_CALL_WORLDS` worlds a device (cache-sized) in
+  whole vectors (:data:`CPU_VECTOR_WORLDS`);
+* :func:`take` cuts one call's worlds out of a batch (the last call padded with copies of the
+  last world);
+* :func:`run` makes the calls, ``lanes`` at a time, and returns their results in order.
+
+A call of other worlds is a program of other shapes, vectorised differently at its edges, so the
+values of a world flown in another split agree to rounding (an ulp or so), not to the bit.
+:func:`quadjax.batch.rollout` (and so :func:`quadjax.montecarlo.run`) and :func:`quadjax.tune.tune`
+fly their worlds through these.
+"""
+
+from __future__ import annotations
+
+import math
+import threading
+from concurrent.futures import FIRST_EXCEPTION, ThreadPoolExecutor, wait
+from typing import Any, Callable, Iterable
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from quadjax.devices import available_cores
+
+#: ``lanes="auto"`` gives each lane at least this many worlds: below it a batch is flown as one
+#: call (a second lane's thread and padding cost more than its core gains).
+LANE_MIN_WORLDS = 128
+
+#: On a CPU a compiled call flies at most this many worlds (a chunk is split into as many calls,
+#: a multiple of the lanes): a call's working set, a few hundred arrays of one value per world,
+#: then stays in a core's caches (larger calls are slower per world; docs/monte_carlo.md).
+CPU_CALL_WORLDS = 2048
+
+#: On a CPU each device's share of a call of at least ``8 * CPU_VECTOR_WORLDS`` worlds is padded to
+#: a multiple of this many (copies of its last world; at most an eighth more): whole 512-bit
+#: vectors of float32, and when XLA splits a kernel over two threads (lanes or devices run at
+#: the same time) each half is whole cache lines. Unpadded, 1,667 worlds a device on two devices
+#: flew 3.5 times slower than 1,696 (docs/monte_carlo.md).
+CPU_VECTOR_WORLDS = 32
+
+
+def check_lanes(lanes: Any) -> None:
+    """Refuse a ``lanes`` that is neither ``"auto"`` nor a positive whole number."""
+    if isinstance(lanes, str) and lanes == "auto":
+        return
+    if isinstance(lanes, bool) or not isinstance(lanes, (int, np.integer)) or lanes < 1:
+        raise ValueError(f"lanes must be 'auto' or a positive whole number of calls flown at once; got {lanes!r}")
+
+
+def default_lanes(worlds: int, devices: int = 1) -> int:
+    """``lanes="auto"``: calls flown at once. On a CPU with one JAX device, one per core this
+    process may run on (:func:`quadjax.devices.available_cores`), each of at least
+    :data:`LANE_MIN_WORLDS` of the ``worlds``; otherwise 1 (several devices are sharded over
+    instead, and a GPU runs one call on the whole device)."""
+    if devices > 1 or jax.devices()[0].platform != "cpu":
+        return 1
+    return max(1, min(available_cores(), int(worlds) // LANE_MIN_WORLDS))
+
+
+def plan(n: int, chunk: int, lanes: Any = "auto", devices: int = 1) -> tuple[int, int]:
+    """``(lanes, worlds per call)`` for ``n`` worlds, at most ``chunk`` of them in flight at once,
+    each call split over ``devices``.
+
+    The worlds are flown as calls of about equal size (the last padded), their number a multiple
+    of ``lanes`` (``"auto"``: :func:`default_lanes`; never more than ``chunk`` worlds), each at
+    most ``chunk / lanes`` worlds and, on a CPU, at most :data:`CPU_CALL_WORLDS` worlds a device
+    (a larger share then padded to a multiple of :data:`CPU_VECTOR_WORLDS`); a call's worlds are
+    a multiple of ``devices``.
+    """
+    check_lanes(lanes)
+    n, chunk = int(n), min(int(chunk), int(n))
+    lanes = default_lanes(chunk, devices) if isinstance(lanes, str) else min(int(lanes), chunk)
+    cpu = jax.devices()[0].platform == "cpu"
+    most = math.ceil(chunk / lanes)  # worlds a call
+    if cpu:
+        most = min(most, CPU_CALL_WORLDS * devices)
+    calls = lanes * math.ceil(n / (lanes * most))
+    share = math.ceil(n / (calls * devices))  # worlds a device
+    if cpu and share >= 8 * CPU_VECTOR_WORLDS:
+        share = math.ceil(share / CPU_VECTOR_WORLDS) * CPU_VECTOR_WORLDS
+    return lanes, share * devices
+
+
+def _take_leaf(x: Any, idx: slice | np.ndarray) -> Any:
+    """``x[idx]`` along the world axis: on the host for a numpy or CPU array (numpy indexing
+    takes microseconds, an eager gather or slice about a millisecond a leaf), on its device
+    otherwise."""
+    if isinstance(x, np.ndarray):
+        return x[idx]
+    if (isinstance(x, jax.Array) and not jax.dtypes.issubdtype(x.dtype, jax.dtypes.extended)
+            and all(d.platform == "cpu" for d in x.devices())):
+        return np.asarray(x)[idx]
+    return jnp.asarray(x)[idx]
+
+
+def take(tree: Any, start: int, size: int) -> Any:
+    """Worlds ``start`` to ``start + size`` of every leaf of ``tree`` (a leading world axis);
+    past its last world, copies of the last (a padded call). ``tree`` itself when that is all
+    of it."""
+    n = int(np.shape(jax.tree_util.tree_leaves(tree)[0])[0])
+    if start == 0 and size == n:
+        return tree
+    idx = slice(start, start + size) if start + size <= n else np.minimum(np.arange(start, start + size), n - 1)
+    return jax.tree_util.tree_map(lambda x: _take_leaf(x, idx), tree)
+
+
+def run(fn: Callable[[Any], Any], items: Iterable[Any], lanes: int, stop: threading.Event | None = None) -> list:
+    """``[fn(item) for item in items]``, ``lanes`` calls at a time, one host thread each
+    (``lanes == 1``: in this thread). ``fn`` should wait for its results (e.g. copy them to the
+    host or ``jax.block_until_ready``), so that a lane holds its call until it is done.
+
+    The first error (or an interrupt) sets ``stop`` (an event of the caller's, which ``fn`` may
+    check between the steps of a long item; one is made if none is given) and starts no further
+    item; it is raised once the running items have returned, so nothing of this run is still
+    working when it raises.
+    """
+    items = list(items)
+    stop = threading.Event() if stop is None else stop
+
+    def one(item):
+        if stop.is_set():
+            raise _Stopped
+        return fn(item)
+
+    if lanes <= 1 or len(items) <= 1:
+        try:
+            return [one(item) for item in items]
+        except BaseException:
+            stop.set()
+            raise
+    pool = ThreadPoolExecutor(min(lanes, len(items)), thread_name_prefix="quadjax-lane")
+    futures = [pool.submit(one, item) for item in items]
+    try:
+        wait(futures, return_when=FIRST_EXCEPTION)
+        for f in futures:  # the first error in item order; others are a consequence of ``stop``
+            if f.done() and f.exception() is not None and not isinstance(f.exception(), _Stopped):
+                raise f.exception()
+        return [f.result() for f in futures]
+    except BaseException:
+        stop.set()
+        raise
+    finally:
+        pool.shutdown(wait=True, cancel_futures=True)
+
+
+class _Stopped(Exception):
+    """An item not started because an earlier one failed (:func:`run`)."""
