@@ -515,6 +515,11 @@ def rollout(
     backends = tuple(backends)
     if not isinstance(worlds, Worlds):
         raise TypeError(f"worlds must be a quadjax.batch.Worlds; got {type(worlds).__name__}")
+    if any(isinstance(x, jax.core.Tracer) for x in jax.tree_util.tree_leaves((worlds, model, reference))):
+        raise TypeError("batch.rollout compiles and flies its calls itself, so it cannot run under jax.jit, vmap or "
+                        "grad (its worlds, model or reference are traced here); call it outside, or vmap "
+                        "quadjax.sim.rollout over the worlds inside your own transformation (batch.init_world "
+                        "builds each world's model and state)")
     worlds.check()
     n = worlds.size
     if worlds.sensors is not None and not isinstance(model.dt, jax.core.Tracer):

@@ -502,6 +502,9 @@ def test_lanes_are_validated_and_follow_the_cores(monkeypatch, windy_rigid):
     monkeypatch.setattr(jax, "process_count", lambda: 2)
     with pytest.raises(ValueError, match="several processes"):
         batch.rollout(engine, model, backends, worlds, 10, lanes=2)
+    monkeypatch.undo()
+    with pytest.raises(TypeError, match="cannot run under jax.jit"):  # not XLA's "lowered and compiled"
+        jax.jit(lambda w: batch.rollout(engine, model, backends, w, 10)[1].outcome.rms_position_error)(worlds)
 
 
 def test_a_failing_lane_stops_the_others_before_the_error_is_raised(windy_rigid):
