@@ -625,7 +625,11 @@ def rollout(
                         with lock:
                             if stop.is_set():  # another lane failed: nothing more reaches the sink
                                 return None
-                            rows_sink(start, k * (steps_per_call // record_every), seg_rows)
+                            try:
+                                rows_sink(start, k * (steps_per_call // record_every), seg_rows)
+                            except BaseException:
+                                stop.set()  # before the lock is released: no lane waiting on it calls again
+                                raise
                     else:
                         rows.append(seg_rows)
                 advance(steps_per_call)
@@ -647,6 +651,8 @@ def rollout(
         # compiling is its own phase, timed apart from the flight
         compiled = _compile(pieces, (model, parts[0], reference), len(starts), segments, rows_sink is not None,
                             bar, mesh)
+        if lanes > 1 and not calls.concurrent_safe(*compiled):
+            lanes = 1  # a custom kernel (LAPACK) in the flight: one call at a time (calls.concurrent_safe)
         outs = calls.run(fly, starts, lanes, stop)
     finally:
         if bar is not None:

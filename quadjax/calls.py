@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import math
 import threading
+import weakref
 from concurrent.futures import FIRST_EXCEPTION, ThreadPoolExecutor, wait
 from typing import Any, Callable, Iterable
 
@@ -72,13 +73,16 @@ def plan(n: int, chunk: int, lanes: Any = "auto", devices: int = 1) -> tuple[int
     """``(lanes, worlds per call)`` for ``n`` worlds, at most ``chunk`` of them in flight at once,
     each call split over ``devices``.
 
-    The worlds are flown as calls of about equal size (the last padded), their number a multiple
-    of ``lanes`` (``"auto"``: :func:`default_lanes`; never more than ``chunk`` worlds), each at
-    most ``chunk / lanes`` worlds and, on a CPU, at most :data:`CPU_CALL_WORLDS` worlds a device
-    (a larger share then padded to a multiple of :data:`CPU_VECTOR_WORLDS`); a call's worlds are
-    a multiple of ``devices``.
+    The worlds are flown as calls of about equal size (the last padded) for ``lanes`` at a time
+    (``"auto"``: :func:`default_lanes`; at most ``chunk``): each call about ``chunk / lanes``
+    worlds at most (rounded up), on a CPU also at most :data:`CPU_CALL_WORLDS` worlds a device,
+    and on a CPU a device's share of 256 worlds or more padded to a multiple of
+    :data:`CPU_VECTOR_WORLDS` (up to an eighth more), so that ``lanes`` calls in flight hold about
+    ``chunk`` worlds. A call's worlds are a multiple of ``devices``; no call is all padding.
     """
     check_lanes(lanes)
+    if int(n) < 1 or int(chunk) < 1:
+        raise ValueError(f"calls.plan needs at least one world and a positive chunk; got n={n}, chunk={chunk}")
     n, chunk = int(n), min(int(chunk), int(n))
     lanes = default_lanes(chunk, devices) if isinstance(lanes, str) else min(int(lanes), chunk)
     cpu = jax.devices()[0].platform == "cpu"
@@ -115,6 +119,30 @@ def take(tree: Any, start: int, size: int) -> Any:
     return jax.tree_util.tree_map(lambda x: _take_leaf(x, idx), tree)
 
 
+def concurrent_safe(*compiled: Any) -> bool:
+    """Whether these compiled programs (``jax.stages.Compiled``) may run in several lanes at once:
+    none of them calls a custom kernel. jaxlib's CPU LAPACK kernels (an SVD in a per-world
+    ``pinv``, MJX's solves, an EKF's factorisations) split their batch over the same thread pool
+    the calls run on, and two of them at once deadlock there, each waiting for work queued behind
+    the other (seen: two lanes of a per-world allocation's SVD). Read from the optimised HLO once
+    per executable."""
+    for c in compiled:
+        key = getattr(c, "_executable", None)
+        known = _SAFE.get(key) if key is not None else None
+        if known is None:
+            text = c.as_text() or ""
+            known = "custom-call(" not in text and "custom_call_target" not in text
+            if key is not None:
+                _SAFE[key] = known
+        if not known:
+            return False
+    return True
+
+
+#: :func:`concurrent_safe`'s answers, by executable (weakly: gone with the executable).
+_SAFE: "weakref.WeakKeyDictionary[Any, bool]" = weakref.WeakKeyDictionary()
+
+
 def run(fn: Callable[[Any], Any], items: Iterable[Any], lanes: int, stop: threading.Event | None = None) -> list:
     """``[fn(item) for item in items]``, ``lanes`` calls at a time, one host thread each
     (``lanes == 1``: in this thread). ``fn`` should wait for its results (e.g. copy them to the
@@ -131,19 +159,23 @@ def run(fn: Callable[[Any], Any], items: Iterable[Any], lanes: int, stop: thread
     def one(item):
         if stop.is_set():
             raise _Stopped
-        return fn(item)
+        try:
+            return fn(item)
+        except BaseException:
+            stop.set()  # at once, from this lane: the pool may hand it the next item before run wakes
+            raise
 
     if lanes <= 1 or len(items) <= 1:
-        try:
-            return [one(item) for item in items]
-        except BaseException:
-            stop.set()
-            raise
+        return [fn(item) for item in items]
+    if stop.is_set():
+        raise RuntimeError("calls.run: its stop event was set before any item ran")
     pool = ThreadPoolExecutor(min(lanes, len(items)), thread_name_prefix="quadjax-lane")
     futures = [pool.submit(one, item) for item in items]
     try:
         wait(futures, return_when=FIRST_EXCEPTION)
-        for f in futures:  # the first error in item order; others are a consequence of ``stop``
+        # a failed item's error (of those failed, the first in item order); the items that did
+        # not start because of it raised _Stopped
+        for f in futures:
             if f.done() and f.exception() is not None and not isinstance(f.exception(), _Stopped):
                 raise f.exception()
         return [f.result() for f in futures]

@@ -582,9 +582,12 @@ _masked_compiled = jax.jit(_masked, static_argnames=("weights",))
 
 def _calls(problem: Problem, lanes: Any) -> tuple[int, list[Problem] | None]:
     """``(lanes, parts)``: the problem's worlds as :func:`quadjax.calls.plan`'s calls, each part a
-    :class:`Problem` of one call's worlds (the last padded with copies of the last world; its
-    ``num_trajectories``/``samples`` then do not describe it: only its worlds and steps are flown);
-    ``parts`` is None when one call flies them all."""
+    :class:`Problem` of one call's worlds (the last padded with copies of the last world). Every
+    part keeps the whole problem's static fields (``num_trajectories``, ``samples``,
+    ``horizons``), which do not describe it: parts are for the generic path, which reads only
+    their ``worlds``, ``steps`` and ``num_steps`` (never the kernel's, which reads the horizons).
+    ``parts`` is None when one call flies them all. Tuning runs on one device, so the lanes are
+    planned for one (also after :func:`quadjax.use_cpu_cores`)."""
     lanes, size = calls.plan(problem.size, problem.size, lanes)
     if size >= problem.size:
         return lanes, None
@@ -1063,7 +1066,7 @@ def tune(
         if grad_parts is None:
             return compiled(log_gains, problem, model)  # positional: one jit cache entry per shape
         value, m, g = _flown(lambda part: compiled(log_gains, part, model), grad_parts, grad_lanes, problem.size)
-        return _masked_compiled(value, m, g, problem, weights=weights)
+        return _masked_here(value, m, g, problem, weights)
 
     groups = int(idx.max()) + 1
 
@@ -1086,11 +1089,21 @@ def tune(
     bar = tqdm(total=int(iterations) + 1, desc="tune: compiling", unit="it", disable=not progress)
     # compiling is its own phase (ahead of time), so the bar's rate and times are the iterations'
     t_compile = time.perf_counter()
-    lowered = compiled.lower(untie(params, share), problem if grad_parts is None else grad_parts[0], model).compile()
+    lowered = compiled.lower(untie(params, share), problem if grad_parts is None else grad_parts[0], model)
+    if grad_parts is not None:  # the combination of every call's per-world results, compiled here too
+        whole = jax.tree_util.tree_map(lambda x: jax.ShapeDtypeStruct((problem.size,) + x.shape[1:], x.dtype),
+                                       lowered.out_info)
+        masked = _masked_compiled.lower(*whole, problem, weights=weights).compile()
+        _masked_here = lambda value, m, g, problem, weights: masked(value, m, g, problem)  # noqa: E731
+    lowered = lowered.compile()
+    if grad_lanes > 1 and not calls.concurrent_safe(lowered):
+        grad_lanes = 1  # a custom kernel (LAPACK, e.g. the EKF's) in the gradient: one call at a time
     compiled = lambda lg, problem, model: lowered(lg, problem, model)  # noqa: E731
     if validation is not None:
         forward_c = forward.lower(from_log(untie(params, share)), validation if val_parts is None else val_parts[0],
                                   model).compile()
+        if val_lanes > 1 and not calls.concurrent_safe(forward_c):
+            val_lanes = 1
         forward = lambda g, problem, model: forward_c(g, problem, model)  # noqa: E731
     bar.reset(total=int(iterations) + 1)
     bar.set_description(f"tune (compiled in {time.perf_counter() - t_compile:.0f} s)")
@@ -1228,7 +1241,9 @@ def evaluate(
     if parts is None:
         m = jax.device_get(run(gains, problem, model))
     else:
-        m = _flown(lambda part: run(gains, part, model), parts, lanes, problem.size)
+        one = run.lower(gains, parts[0], model).compile()
+        lanes = lanes if calls.concurrent_safe(one) else 1  # a custom kernel: one call at a time
+        m = _flown(lambda part: one(gains, part, model), parts, lanes, problem.size)
     loss = np.asarray(_combine(m, weights))
     bad = np.asarray(m["diverged"]) | ~np.isfinite(loss)
     loss = np.where(bad, weights.diverged, loss)

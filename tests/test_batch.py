@@ -517,12 +517,44 @@ def test_a_failing_lane_stops_the_others_before_the_error_is_raised(windy_rigid)
 
     def sink(first_world, first_row, rows):
         seen.append((first_world, first_row))
-        if first_world == 0:
+        if (first_world, first_row) == (24, 2):  # the middle call's third segment: the others mid-flight
             raise RuntimeError("disk full")
 
     with pytest.raises(RuntimeError, match="disk full"):
         batch.rollout(engine, model, backends, worlds, 200, lanes=3, steps_per_call=20, record_states=True,
                       record_every=20, rows_sink=sink, host=True)
-    after = len(seen)
+    after = list(seen)
     time.sleep(0.5)
-    assert len(seen) == after and after < 3 * 10  # far fewer than the 30 segments of three calls
+    assert seen == after  # nothing still running once the error is raised
+    assert after[-1] == (24, 2) and len(after) < 3 * 10  # nothing reached the sink after the failed call
+
+
+def test_lanes_fly_one_call_at_a_time_where_a_custom_kernel_runs(windy_rigid):
+    """A controller whose model follows each world's vehicle takes a pinv (LAPACK's SVD) of each
+    world's allocation inside the flight; two such calls at once deadlocked in jaxlib's thread pool
+    (found by tests/test_health.py's planted sweep). calls.concurrent_safe reads the custom call
+    from the compiled program, and rollout then flies one call at a time (here within a timeout:
+    without the check this flight hangs)."""
+    import threading
+
+    engine, model, _, _ = windy_rigid
+    traj = qj.load_csv(PROJECT_DIR / "quadjax" / "data" / "trajectories" / "relay_90deg.csv")
+    worlds = mc.sample(jax.random.PRNGKey(4), 640, qj.IRIS, qj.State.create(np.asarray(traj.p[0])),
+                       mc.Sweep(mass=mc.Uniform(0.9, 1.1)))  # two lanes of 320 deadlocked
+    per_world = (qj.NonlinearController(trajectory=traj),)  # the model of each world's own vehicle
+    nominal = (qj.NonlinearController(trajectory=traj, model=qj.IRIS),)
+    kw = tuple(sorted(dict(record_states=False, record_statistics=False, fused=True, final_state=False).items()))
+    part = calls.take(worlds, 0, 32)
+    lowered = {name: batch._compiled(engine, b, 50, kw, False).lower(model, part, None).compile()
+               for name, b in (("per_world", per_world), ("nominal", nominal))}
+    assert not calls.concurrent_safe(lowered["per_world"])
+    assert calls.concurrent_safe(lowered["nominal"])
+    done = []
+    flight = threading.Thread(target=lambda: done.append(
+        batch.rollout(engine, model, per_world, worlds, 50, lanes=2, final_state=False, host=True)), daemon=True)
+    flight.start()
+    flight.join(timeout=300)
+    assert done, "two lanes of LAPACK calls did not finish"
+    _, one = batch.rollout(engine, model, per_world, worlds, 50, lanes=1, final_state=False, host=True)
+    np.testing.assert_allclose(done[0][1].outcome.rms_position_error, one.outcome.rms_position_error, rtol=1e-5,
+                               atol=1e-8)

@@ -279,21 +279,24 @@ def test_evaluate_reproduces_the_tuning_loss(tuned, pieces):
     assert ev.per_trajectory("position", "p95").shape == (2,)
 
 
-def test_lanes_give_the_one_call_tuning(tuned, pieces):
-    """Every iteration's worlds flown as two calls at once (lanes, each from its own thread), the
-    per-world losses and gradients combined after: the same run as one call, validation and
-    evaluate included (to float32 rounding)."""
-    kw = dict(samples=2, iterations=2, settle=0.0, learning_rate=0.1, progress=False, validation=2)
-    one, two = (qt.tune(pieces, lanes=k, **kw) for k in (1, 2))
-    np.testing.assert_allclose(two.loss_history, one.loss_history, rtol=1e-5)
-    np.testing.assert_allclose(two.loss_history, tuned.loss_history[:3], rtol=1e-5)
-    np.testing.assert_allclose(two.validation_history, one.validation_history, rtol=1e-5)
-    for a, b in zip(one.info, two.info):
+def test_lanes_give_the_one_call_tuning(pieces):
+    """Every iteration's worlds flown as three calls at once (lanes, each from its own thread; 10
+    worlds as 4 + 4 + 2, the last call padded and the calls crossing the trajectories), the
+    per-world losses and gradients combined after, tail term included: the same run as one call,
+    validation and evaluate included (to float32 rounding)."""
+    weights = qt.LossWeights(tail=2.0, tail_fraction=0.4)
+    kw = dict(samples=5, iterations=2, settle=0.0, learning_rate=0.1, progress=False, validation=3, weights=weights)
+    problem = qt.make_problem(pieces, jax.random.PRNGKey(0), samples=5, settle=0.0, stratified=True)
+    lanes, parts = qt._calls(problem, 3)
+    assert lanes == 3 and [int(p.steps.shape[0]) for p in parts] == [4, 4, 4]  # the split path is taken
+    one, three = (qt.tune(pieces, lanes=k, **kw) for k in (1, 3))
+    np.testing.assert_allclose(three.loss_history, one.loss_history, rtol=1e-5)
+    np.testing.assert_allclose(three.validation_history, one.validation_history, rtol=1e-5)
+    for a, b in zip(one.info, three.info):
         assert a["diverged"] == b["diverged"]
         np.testing.assert_allclose(b["grad_norm"], a["grad_norm"], rtol=1e-4)
-    problem = qt.make_problem(pieces, jax.random.PRNGKey(0), samples=2, settle=0.0, stratified=True)
-    e1, e2 = (qt.evaluate(two.gains, problem=problem, lanes=k) for k in (1, 2))
-    np.testing.assert_allclose(e2.loss, e1.loss, rtol=1e-5)
+    e1, e3 = (qt.evaluate(three.gains, problem=problem, lanes=k, weights=weights) for k in (1, 3))
+    np.testing.assert_allclose(e3.loss, e1.loss, rtol=1e-5)
     with pytest.raises(ValueError, match="lanes must be"):
         qt.tune(pieces, lanes=0, **kw)
 
