@@ -22,7 +22,9 @@ same exhausted thread pool (``--xla_cpu_multi_thread_eigen=false`` did not help)
 rollouts (what :func:`quadjax.batch.rollout` and the Monte Carlo runner do), the rigid engine's
 gradients and everything on one device were not affected. ``quadjax.tune`` and
 ``quadjax.gradients`` differentiate on one device and are safe; do not shard an MJX gradient over
-CPU devices yourself.
+CPU devices yourself. The same kernels deadlock when two calls run at once on one device, so
+:func:`quadjax.batch.rollout`'s lanes fly a program with a custom call one call at a time
+(:func:`quadjax.calls.concurrent_safe`).
 """
 
 from __future__ import annotations
