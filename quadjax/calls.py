@@ -12,7 +12,9 @@ has cores (:func:`default_lanes`).
   whole vectors (:data:`CPU_VECTOR_WORLDS`);
 * :func:`take` cuts one call's worlds out of a batch (the last call padded with copies of the
   last world);
-* :func:`run` makes the calls, ``lanes`` at a time, and returns their results in order.
+* :func:`run` makes the calls, ``lanes`` at a time, and returns their results in order;
+* :func:`concurrent_safe` tells whether a compiled program may run in several lanes at once (not
+  one that calls a custom kernel such as LAPACK's).
 
 A call of other worlds is a program of other shapes, vectorised differently at its edges, so the
 values of a world flown in another split agree to rounding (an ulp or so), not to the bit.
@@ -46,8 +48,8 @@ CPU_CALL_WORLDS = 2048
 #: On a CPU each device's share of a call of at least ``8 * CPU_VECTOR_WORLDS`` worlds is padded to
 #: a multiple of this many (copies of its last world; at most an eighth more): whole 512-bit
 #: vectors of float32, and when XLA splits a kernel over two threads (lanes or devices run at
-#: the same time) each half is whole cache lines. Unpadded, 1,667 worlds a device on two devices
-#: flew 3.5 times slower than 1,696 (docs/monte_carlo.md).
+#: the same time) each half is whole cache lines (unpadded shares ran several times slower:
+#: docs/monte_carlo.md, "Measured in session 15").
 CPU_VECTOR_WORLDS = 32
 
 
@@ -123,9 +125,8 @@ def concurrent_safe(*compiled: Any) -> bool:
     """Whether these compiled programs (``jax.stages.Compiled``) may run in several lanes at once:
     none of them calls a custom kernel. jaxlib's CPU LAPACK kernels (an SVD in a per-world
     ``pinv``, MJX's solves, an EKF's factorisations) split their batch over the same thread pool
-    the calls run on, and two of them at once deadlock there, each waiting for work queued behind
-    the other (seen: two lanes of a per-world allocation's SVD). Read from the optimised HLO once
-    per executable."""
+    the calls run on, and two of them at once can deadlock there, each waiting for work queued
+    behind the other. Read from the optimised HLO once per executable."""
     for c in compiled:
         key = getattr(c, "_executable", None)
         known = _SAFE.get(key) if key is not None else None
