@@ -645,8 +645,8 @@ def rollout(
         return jax.block_until_ready(jax.tree_util.tree_map(lambda x: _first(x, keep), out))
 
     try:
-        # with lanes, every call's worlds are cut here, before any flies (on a CPU, views of the
-        # host arrays): a lane reading a CPU array while another lane's call runs waits for it
+        # with lanes, every call's worlds are cut here before any flies (on a CPU, views of the
+        # host arrays), so that the lanes only fly; one lane cuts each call's as it goes
         parts = {start: part_at(start) for start in (starts if lanes > 1 else starts[:1])}
         # compiling is its own phase, timed apart from the flight
         compiled = _compile(pieces, (model, parts[0], reference), len(starts), segments, rows_sink is not None,
