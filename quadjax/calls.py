@@ -123,8 +123,8 @@ def take(tree: Any, start: int, size: int) -> Any:
 
 def concurrent_safe(*compiled: Any) -> bool:
     """Whether these compiled programs (``jax.stages.Compiled``) may run in several lanes at once:
-    none of them calls a custom kernel. jaxlib's CPU LAPACK kernels (an SVD in a per-world
-    ``pinv``, MJX's solves, an EKF's factorisations) split their batch over the same thread pool
+    none of them calls a custom kernel. jaxlib's CPU LAPACK kernels (MJX's solves, or a user
+    backend's ``jnp.linalg`` factorisations) split their batch over the same thread pool
     the calls run on, and two of them at once can deadlock there, each waiting for work queued
     behind the other. Read from the optimised HLO once per executable."""
     for c in compiled:

@@ -18,12 +18,15 @@ Plain JAX code keeps running on the first device; only code that shards over ``j
 Known limitation (jaxlib 0.10; ``docs/gradients.md``): a *gradient* of the MJX engine sharded over several CPU
 devices hung at 4,096 worlds (256 worked): every XLA worker thread sat in jaxlib's LAPACK
 triangular-solve kernel (MJX's mass-matrix solves), each waiting for batch work queued on the
-same exhausted thread pool (``--xla_cpu_multi_thread_eigen=false`` did not help). Forward
-rollouts (what :func:`quadjax.batch.rollout` and the Monte Carlo runner do), the rigid engine's
-gradients and everything on one device were not affected. ``quadjax.tune`` and
-``quadjax.gradients`` differentiate on one device and are safe; do not shard an MJX gradient over
-CPU devices yourself. The same kernels deadlock when two calls run at once on one device, so
-:func:`quadjax.batch.rollout`'s lanes fly a program with a custom call one call at a time
+same exhausted thread pool (``--xla_cpu_multi_thread_eigen=false`` did not help). jaxlib's LAPACK
+SVD did the same in *forward* flights over two devices from 1,024 worlds, wherever a controller
+modelled each world's own vehicle (``NonlinearController(trajectory=...)`` without ``model=``: a
+pseudo-inverse of every world's allocation); those now take :func:`quadjax.linalg.pinv`, which
+calls no LAPACK kernel. MJX's forward flights (Cholesky and triangular solves) were not seen to
+hang; ``quadjax.tune`` and ``quadjax.gradients`` differentiate on one device and are safe; do not
+shard an MJX gradient, or a backend of your own that calls ``jnp.linalg``'s factorisations, over
+CPU devices yourself (``shard=False``). Two calls at once on one device can deadlock the same way,
+so :func:`quadjax.batch.rollout`'s lanes fly a program with a custom call one call at a time
 (:func:`quadjax.calls.concurrent_safe`).
 """
 

@@ -350,3 +350,80 @@ def quat_integrate(q, w, dt):
     s = jnp.where(nonzero, sin / n, 0.5 * dt)  # sin(dt |w| / 2) / |w|
     c = jnp.where(nonzero, cos, 1.0)
     return unit(quat_multiply(q, (s * w[0], s * w[1], s * w[2], c)))
+
+
+def _orthonormalize(X: Array, rtol: Array) -> tuple[Array, Array, Array]:
+    """Gram–Schmidt of the columns of ``X`` (k x m), each projected twice (classical Gram–Schmidt
+    with re-orthogonalisation: orthonormal to the working precision): ``X = Q R`` with ``R`` (m x
+    m) upper triangular. A column whose remainder is at most ``rtol`` times the largest column
+    norm is dependent on those before it: its column of ``Q`` and row of ``R`` are zero and
+    ``kept`` (m,) False there."""
+    m = X.shape[1]
+    scale = jnp.max(jnp.sqrt(jnp.sum(X * X, axis=0)))
+    q, r_rows, kept = [], [], []
+    for j in range(m):
+        v = X[:, j]
+        coef = [jnp.zeros((), X.dtype) for _ in range(m)]
+        for _ in range(2):  # twice is enough (Giraud et al. 2005)
+            for i in range(j):
+                c = jnp.sum(q[i] * v)
+                coef[i] = coef[i] + c
+                v = v - c * q[i]
+        length = jnp.sqrt(jnp.sum(v * v))
+        keep = length > rtol * scale
+        safe = jnp.where(keep, length, 1.0)  # the untaken branch's gradient stays finite
+        q.append(jnp.where(keep, v / safe, 0.0))
+        kept.append(keep)
+        coef[j] = jnp.where(keep, length, 0.0)
+        r_rows.append(coef)
+    Q = jnp.stack(q, axis=1)
+    # R[i, j] = coef of column j on q_i; a dropped q_i contributes nothing to later columns
+    R = jnp.stack([jnp.stack([r_rows[j][i] * kept[i] for j in range(m)]) for i in range(m)])
+    return Q, R, jnp.stack(kept)
+
+
+def _inverse_upper(R: Array, kept: Array) -> Array:
+    """The inverse of the upper triangular ``R`` (m x m) on its ``kept`` rows and columns, zero on
+    the others (back substitution, written out for a small static ``m``)."""
+    m = R.shape[0]
+    diag = jnp.where(kept, jnp.diagonal(R), 1.0)
+    inv = [[None] * m for _ in range(m)]
+    for i in reversed(range(m)):
+        for j in range(m):
+            if j < i:
+                inv[i][j] = jnp.zeros((), R.dtype)
+                continue
+            s = (1.0 if i == j else 0.0) - sum((R[i, k] * inv[k][j] for k in range(i + 1, j + 1)),
+                                                jnp.zeros((), R.dtype))
+            inv[i][j] = jnp.where(kept[i] & kept[j], s / diag[i], 0.0)
+    return jnp.stack([jnp.stack(row) for row in inv])
+
+
+def pinv(A: Array, rtol: float | None = None) -> Array:
+    """The Moore–Penrose pseudo-inverse of a small matrix ``A`` (m x n, static sizes of a few),
+    without a factorisation library: no LAPACK or cuSOLVER call, so a program that takes one per
+    world (a controller model of each world's vehicle) has no custom kernel and fuses like the
+    rest of the step.
+
+    A complete orthogonal decomposition by Gram–Schmidt: ``A^T = Q1 R1`` (columns of ``A^T``
+    within ``rtol`` of those before them are dropped: the rank), ``R1^T = Q2 R2``, and
+    ``pinv(A) = Q1 R2^-1 Q2^T``. Exact for any rank in exact arithmetic; in floating point within
+    a few ulp times ``cond(A)`` of ``jnp.linalg.pinv`` wherever the rank is clear (singular
+    values either zero or well above ``rtol`` times the largest). ``rtol`` (default ``10 max(m, n)
+    eps``) is relative to the largest column norm of ``A^T``. Differentiable (gradients finite
+    at a rank-deficient ``A`` too; exact where the rank does not change).
+    """
+    A = jnp.asarray(A)
+    if A.ndim != 2:
+        raise ValueError(f"pinv takes a matrix; got shape {A.shape}")
+    if max(A.shape) > MAX_UNROLL:
+        raise ValueError(f"pinv is for small matrices (at most {MAX_UNROLL} on a side); got shape {A.shape}: "
+                         "use jnp.linalg.pinv")
+    m, n = A.shape
+    tol = 10.0 * max(m, n) * jnp.finfo(A.dtype).eps if rtol is None else rtol
+    big = jnp.max(jnp.abs(A))
+    s = jnp.where(big > 0, big, 1.0)  # pinv(A / s) / s: the same, in a safe range
+    Q1, R1, kept1 = _orthonormalize(A.T / s, tol)
+    Q2, R2, kept2 = _orthonormalize(R1.T, tol)
+    inner = _inverse_upper(R2, kept2)
+    return (Q1 @ inner @ Q2.T) / s

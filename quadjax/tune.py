@@ -1097,7 +1097,7 @@ def tune(
         _masked_here = lambda value, m, g, problem, weights: masked(value, m, g, problem)  # noqa: E731
     lowered = lowered.compile()
     if grad_lanes > 1 and not calls.concurrent_safe(lowered):
-        grad_lanes = 1  # a custom kernel (LAPACK, e.g. the EKF's) in the gradient: one call at a time
+        grad_lanes = 1  # a custom kernel (LAPACK, e.g. MJX's solves) in the gradient: one call at a time
     compiled = lambda lg, problem, model: lowered(lg, problem, model)  # noqa: E731
     if validation is not None:
         forward_c = forward.lower(from_log(untie(params, share)), validation if val_parts is None else val_parts[0],

@@ -478,7 +478,8 @@ class Allocation:
         For concrete (untraced) parameters the pseudo-inverse is computed in float64 numpy and
         kept exact: a float32 ``pinv`` leaves a torque imbalance of ~1e-6 N m that tips an
         open-loop hover over within seconds. Traced parameters (vmapped, differentiated) use
-        ``jnp.linalg.pinv`` in the working precision.
+        :func:`quadjax.linalg.pinv` in the working precision (no LAPACK or cuSOLVER call: a
+        flight that builds each world's allocation has no custom kernel).
 
         ``fault_tolerant``: also precompute the allocation with each single rotor out
         (:func:`fault_table`), which :func:`allocate_components` uses when it is told of a failed
@@ -496,7 +497,7 @@ class Allocation:
                 table = tuple(to_jax(x, dtype) for x in fault_table(
                     np.asarray(allocation_matrix(rotors), np.float64), np))
         else:
-            pinv = jnp.linalg.pinv(allocation_matrix(vehicle))
+            pinv = linalg.pinv(allocation_matrix(vehicle))
             if fault_tolerant:
                 table = fault_table(allocation_matrix(vehicle), jnp)
         fault_pinv, yaw_bound, yaw_sign = (None, None, None) if table is None else table
@@ -547,7 +548,7 @@ def fault_table(A: Any, xp: Any = np) -> tuple:
     pinvs, bounds, signs = [], [], []
     for k in range(n):
         Ak = A * (1.0 - eye[k])[None, :]
-        P = xp.linalg.pinv(Ak * weight[:, None]) * weight[None, :] * (1.0 - eye[k])[:, None]  # (n, 4), row k zero
+        P = _pinv_of(xp)(Ak * weight[:, None]) * weight[None, :] * (1.0 - eye[k])[:, None]  # (n, 4), row k zero
         free = 1.0 - xp.diagonal(P @ Ak)  # diagonal of the null-space projector I - P A_k
         hover = P[:, 0] / xp.max(xp.abs(P[:, 0]))
         fixed = (xp.abs(free) < 1e-4) & (xp.arange(n) != k)
@@ -563,6 +564,11 @@ def fault_table(A: Any, xp: Any = np) -> tuple:
     # the pseudo-inverses as a tuple of (n, 4) tables, each small enough to ride the fused loops
     # carry as components (quadjax.sim.split_tree)
     return tuple(pinvs), xp.stack(bounds), xp.stack(signs)
+
+
+def _pinv_of(xp: Any):
+    """numpy's pseudo-inverse (the float64 reference) or, traced, :func:`quadjax.linalg.pinv`."""
+    return np.linalg.pinv if xp is np else linalg.pinv
 
 
 def _as_float64(x: Any) -> np.ndarray:

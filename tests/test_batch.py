@@ -188,7 +188,7 @@ CORES_SCRIPT = textwrap.dedent("""
 """)
 
 
-def _cpu_cores_child(tmp_path, name: str, source: str) -> tuple[dict, dict]:
+def _cpu_cores_child(tmp_path, name: str, source: str, timeout: float = 600) -> tuple[dict, dict]:
     """Run ``source`` (a script that calls ``qj.use_cpu_cores``) in a fresh CPU-only interpreter
     on the ellipse, without the parent's XLA_FLAGS; its last stdout line as JSON, and the env."""
     script = tmp_path / name
@@ -198,7 +198,7 @@ def _cpu_cores_child(tmp_path, name: str, source: str) -> tuple[dict, dict]:
     # this checkout's quadjax, not whatever the interpreter has installed
     env["PYTHONPATH"] = os.pathsep.join([str(PROJECT_DIR)] + [p for p in [env.get("PYTHONPATH")] if p])
     args = [sys.executable, str(script), str(PROJECT_DIR / "quadjax" / "data" / "trajectories" / "ellipse.csv")]
-    proc = subprocess.run(args, capture_output=True, text=True, env=env, timeout=600)
+    proc = subprocess.run(args, capture_output=True, text=True, env=env, timeout=timeout)
     assert proc.returncode == 0, proc.stderr[-3000:]
     return json.loads(proc.stdout.strip().splitlines()[-1]), env
 
@@ -250,6 +250,34 @@ def test_segmented_flight_over_two_devices(tmp_path):
     # within an ulp or two: the segments are a program of their own, compiled apart from the one call
     np.testing.assert_allclose(r["parts"], r["whole"], rtol=1e-6)
     np.testing.assert_allclose(r["mc"], r["whole"], rtol=1e-6)
+
+
+PER_WORLD_SCRIPT = textwrap.dedent("""
+    import json, sys
+    import jax, numpy as np
+    import quadjax as qj
+    from quadjax import montecarlo as mc
+    qj.use_cpu_cores(2)
+    engine = qj.RigidEngine(qj.Scene(ground=True))
+    model = engine.build(qj.IRIS)
+    traj = qj.load_csv(sys.argv[1])
+    backends = (qj.NonlinearController(trajectory=traj),)  # each world's own vehicle as its model
+    worlds = mc.sample(jax.random.PRNGKey(5), 1024, qj.IRIS, qj.State.create(np.asarray(traj.p[0])),
+                       mc.Sweep(mass=mc.Uniform(0.8, 1.2), thrust_coefficient=mc.Uniform(0.9, 1.1)))
+    both = mc.run(engine, model, backends, worlds, 50, progress=False)
+    one = mc.run(engine, model, backends, worlds, 50, progress=False, shard=False)
+    print(json.dumps({"devices": len(jax.devices()), "both": both.outcome["rms_position_error"].tolist(),
+                      "one": one.outcome["rms_position_error"].tolist()}))
+""")
+
+
+def test_per_world_controller_models_over_two_devices(tmp_path):
+    """A sweep whose controller models each world's own vehicle, over two CPU devices (a
+    regression: 1,024 such worlds deadlocked in jaxlib's LAPACK SVD, each device's half waiting on
+    the same thread pool; quadjax.linalg.pinv has no LAPACK call). The timeout is the test."""
+    r, _ = _cpu_cores_child(tmp_path, "per_world.py", PER_WORLD_SCRIPT, timeout=180)
+    assert r["devices"] == 2
+    np.testing.assert_allclose(r["both"], r["one"], rtol=1e-5, atol=1e-8)  # m
 
 
 HOSTS_SCRIPT = textwrap.dedent("""
@@ -529,14 +557,20 @@ def test_a_failing_lane_stops_the_others_before_the_error_is_raised(windy_rigid)
     assert after[-1] == (24, 2) and len(after) < 3 * 10  # nothing reached the sink after the failed call
 
 
-def test_lanes_fly_one_call_at_a_time_where_a_custom_kernel_runs(windy_rigid):
-    """A controller whose model follows each world's vehicle takes a pinv (LAPACK's SVD) of each
-    world's allocation inside the flight; two such calls at once deadlocked in jaxlib's thread pool
-    (found by tests/test_health.py's planted sweep). calls.concurrent_safe reads the custom call
-    from the compiled program, and rollout then flies one call at a time (here within a timeout:
-    without the check this flight hangs)."""
+def test_lanes_fly_one_call_at_a_time_where_a_custom_kernel_runs(windy_rigid, monkeypatch, request):
+    """A flight that calls LAPACK (here a controller model of each world's vehicle whose
+    allocation is taken by ``jnp.linalg.pinv``, an SVD, as quadjax did before linalg.pinv) splits
+    each batch over jaxlib's thread pool; two such calls at once deadlocked there (found by
+    tests/test_health.py's planted sweep). calls.concurrent_safe reads the custom call from the
+    compiled program, and rollout then flies one call at a time (here within a timeout: without
+    the check this flight hangs)."""
     import threading
 
+    from quadjax import linalg
+
+    monkeypatch.setattr(linalg, "pinv", jnp.linalg.pinv)  # the SVD back in every world's allocation
+    batch._compiled.cache_clear()  # programs compiled before the patch have no SVD...
+    request.addfinalizer(batch._compiled.cache_clear)  # ...and none compiled with it outlives the test
     engine, model, _, _ = windy_rigid
     traj = qj.load_csv(PROJECT_DIR / "quadjax" / "data" / "trajectories" / "relay_90deg.csv")
     worlds = mc.sample(jax.random.PRNGKey(4), 640, qj.IRIS, qj.State.create(np.asarray(traj.p[0])),
@@ -558,3 +592,18 @@ def test_lanes_fly_one_call_at_a_time_where_a_custom_kernel_runs(windy_rigid):
     _, one = batch.rollout(engine, model, per_world, worlds, 50, lanes=1, final_state=False, host=True)
     np.testing.assert_allclose(done[0][1].outcome.rms_position_error, one.outcome.rms_position_error, rtol=1e-5,
                                atol=1e-8)
+
+
+def test_per_world_controller_models_have_no_custom_kernel(windy_rigid):
+    """A controller without ``model=`` builds each world's allocation from its own vehicle inside
+    the flight: quadjax.linalg.pinv, no LAPACK call, so such flights run in several lanes and over
+    several devices (the LAPACK SVD deadlocked there)."""
+    engine, model, _, _ = windy_rigid
+    traj = qj.load_csv(PROJECT_DIR / "quadjax" / "data" / "trajectories" / "relay_90deg.csv")
+    worlds = mc.sample(jax.random.PRNGKey(4), 32, qj.IRIS, qj.State.create(np.asarray(traj.p[0])),
+                       mc.Sweep(mass=mc.Uniform(0.9, 1.1), thrust_coefficient=mc.Uniform(0.9, 1.1)))
+    per_world = (qj.NonlinearController(trajectory=traj),)
+    for fused in (False, True):
+        kw = tuple(sorted(dict(record_states=False, record_statistics=False, fused=fused, final_state=False).items()))
+        compiled = batch._compiled(engine, per_world, 50, kw, False).lower(model, worlds, None).compile()
+        assert calls.concurrent_safe(compiled), f"fused={fused}: a custom call in the flight"

@@ -88,7 +88,7 @@ def _compiled(n: int, what: str):
     del n  # one compiled function per rotor count (the shapes differ)
     if what == "allocate":
         return jax.jit(jax.vmap(allocate, in_axes=(None, 0, 0)))
-    if what == "traced":  # the allocation of traced parameters: jnp.linalg.pinv in the working precision
+    if what == "traced":  # the allocation of traced parameters: quadjax.linalg.pinv in the working precision
         return jax.jit(jax.vmap(lambda v, f, t: allocate(Allocation.from_vehicle(v), f, t), in_axes=(None, 0, 0)))
     return jax.jit(jax.vmap(body_wrench, in_axes=(None, 0, 0)))
 
@@ -198,9 +198,10 @@ def test_allocation_then_forward_map_reproduces_an_achievable_wrench(v, rng):
         np.testing.assert_allclose(omega**2, sq, rtol=1e-8 * _cond(v))
 
 
-@given(v=airframes(min_rotors=3, max_rotors=6), rng=units)  # an SVD compile per rotor count
+@given(v=airframes(), rng=units)
 def test_traced_parameters_allocate_as_concrete_ones(v, rng):
-    """A vehicle traced through jit (pinv in JAX, float64) allocates as the float64 numpy pinv."""
+    """A vehicle traced through jit (quadjax.linalg.pinv, float64) allocates as the float64 numpy pinv, for
+    any rotor count and layout, degenerate ones included."""
     assume(_cond(v) < 1e6)
     n = v.num_rotors
     wrench = _wrenches_of(v, rng.uniform(0.0, 1.2, (BATCH, n)))
