@@ -352,34 +352,67 @@ def quat_integrate(q, w, dt):
     return unit(quat_multiply(q, (s * w[0], s * w[1], s * w[2], c)))
 
 
-def _orthonormalize(X: Array, rtol: Array) -> tuple[Array, Array, Array]:
-    """Gram–Schmidt of the columns of ``X`` (k x m), each projected twice (classical Gram–Schmidt
-    with re-orthogonalisation: orthonormal to the working precision): ``X = Q R`` with ``R`` (m x
-    m) upper triangular. A column whose remainder is at most ``rtol`` times the largest column
-    norm is dependent on those before it: its column of ``Q`` and row of ``R`` are zero and
-    ``kept`` (m,) False there."""
+
+#: The largest side :func:`pinv` takes (written out per element, a larger matrix compiles slowly:
+#: tens of seconds at 32 x 32).
+PINV_MAX = 16
+
+
+def _length(v: Array) -> Array:
+    """``|v|`` whose gradient is 0, not NaN, at ``v = 0``."""
+    return safe_sqrt(jnp.sum(v * v))
+
+
+def _project_out(v: Array, qs: list) -> Array:
+    """``v`` less its components along the orthonormal (or zero) ``qs``, projected twice
+    (classical Gram–Schmidt with re-orthogonalisation: orthogonal to the working precision)."""
+    for _ in range(2):
+        for q in qs:
+            v = v - jnp.sum(q * v) * q
+    return v
+
+
+def _unit_or_zero(v: Array, keep: Array) -> Array:
+    length = _length(v)
+    return jnp.where(keep, v / jnp.where(keep, length, 1.0), 0.0)
+
+
+def _pivoted_qr(X: Array, rtol: Array) -> tuple[Array, Array, Array]:
+    """Rank-revealing Gram–Schmidt of the columns of ``X`` (k x m): ``X E = Q R``, each step taking
+    the column whose remainder is largest (``E`` (m x m), column ``t`` the one-hot of the column
+    taken at step ``t``). The rank ends at the first remainder of at most ``rtol`` times the
+    largest column norm: ``kept`` (m,) is True for the first ``r`` steps, ``Q``'s later columns
+    and ``R``'s later rows are zero."""
     m = X.shape[1]
-    scale = jnp.max(jnp.sqrt(jnp.sum(X * X, axis=0)))
-    q, r_rows, kept = [], [], []
-    for j in range(m):
-        v = X[:, j]
-        coef = [jnp.zeros((), X.dtype) for _ in range(m)]
-        for _ in range(2):  # twice is enough (Giraud et al. 2005)
-            for i in range(j):
-                c = jnp.sum(q[i] * v)
-                coef[i] = coef[i] + c
-                v = v - c * q[i]
-        length = jnp.sqrt(jnp.sum(v * v))
-        keep = length > rtol * scale
-        safe = jnp.where(keep, length, 1.0)  # the untaken branch's gradient stays finite
-        q.append(jnp.where(keep, v / safe, 0.0))
-        kept.append(keep)
-        coef[j] = jnp.where(keep, length, 0.0)
-        r_rows.append(coef)
-    Q = jnp.stack(q, axis=1)
-    # R[i, j] = coef of column j on q_i; a dropped q_i contributes nothing to later columns
-    R = jnp.stack([jnp.stack([r_rows[j][i] * kept[i] for j in range(m)]) for i in range(m)])
-    return Q, R, jnp.stack(kept)
+    limit = jax.lax.stop_gradient(rtol * rtol * jnp.max(jnp.sum(X * X, axis=0)))
+    qs, picks, kept = [], [], []
+    taken = jnp.zeros(m, bool)
+    alive = jnp.asarray(True)
+    for _ in range(m):
+        rest = jnp.stack([jnp.sum(_project_out(X[:, j], qs) ** 2) for j in range(m)])
+        j = jnp.argmax(jax.lax.stop_gradient(jnp.where(taken, -1.0, rest)))
+        e = (jnp.arange(m) == j).astype(X.dtype)
+        v = _project_out(X @ e, qs)
+        alive = alive & (jnp.sum(v * v) > limit)
+        qs.append(_unit_or_zero(v, alive))
+        picks.append(e)
+        kept.append(alive)
+        taken = taken | (e > 0)
+    Q, E = jnp.stack(qs, axis=1), jnp.stack(picks, axis=1)
+    R = jnp.triu(Q.T @ (X @ E))  # below the diagonal: rounding of exact zeros
+    return Q, R, E, jnp.stack(kept)
+
+
+def _qr_of_kept(X: Array, kept: Array) -> tuple[Array, Array]:
+    """Gram–Schmidt of the ``kept`` columns of ``X`` (m x m; the others zero): ``Q`` and upper
+    triangular ``R``, zero outside the kept rows and columns."""
+    m = X.shape[1]
+    qs = []
+    for t in range(m):
+        qs.append(_unit_or_zero(_project_out(X[:, t], qs), kept[t]))
+    Q = jnp.stack(qs, axis=1)
+    both = kept[:, None] & kept[None, :]
+    return Q, jnp.where(both, jnp.triu(Q.T @ X), 0.0)
 
 
 def _inverse_upper(R: Array, kept: Array) -> Array:
@@ -400,30 +433,35 @@ def _inverse_upper(R: Array, kept: Array) -> Array:
 
 
 def pinv(A: Array, rtol: float | None = None) -> Array:
-    """The Moore–Penrose pseudo-inverse of a small matrix ``A`` (m x n, static sizes of a few),
-    without a factorisation library: no LAPACK or cuSOLVER call, so a program that takes one per
-    world (a controller model of each world's vehicle) has no custom kernel and fuses like the
-    rest of the step.
+    """The Moore–Penrose pseudo-inverse of a small matrix ``A`` (m x n, each side at most
+    :data:`PINV_MAX`), without a factorisation library: no LAPACK or cuSOLVER call, so a program
+    that takes one per world (a controller model of each world's vehicle) has no custom kernel.
 
-    A complete orthogonal decomposition by Gram–Schmidt: ``A^T = Q1 R1`` (columns of ``A^T``
-    within ``rtol`` of those before them are dropped: the rank), ``R1^T = Q2 R2``, and
-    ``pinv(A) = Q1 R2^-1 Q2^T``. Exact for any rank in exact arithmetic; in floating point within
-    a few ulp times ``cond(A)`` of ``jnp.linalg.pinv`` wherever the rank is clear (singular
-    values either zero or well above ``rtol`` times the largest). ``rtol`` (default ``10 max(m, n)
-    eps``) is relative to the largest column norm of ``A^T``. Differentiable (gradients finite
-    at a rank-deficient ``A`` too; exact where the rank does not change).
+    A complete orthogonal decomposition by Gram–Schmidt: ``A^T E = Q1 R1`` with column pivoting
+    (rank-revealing: the rank ends where the largest remainder is at most ``rtol`` times the
+    largest row norm of ``A``; default ``10 max(m, n) eps``), then ``R1^T = Q2 R2`` on the kept
+    rows, and ``pinv(A) = Q1 R2^-1 Q2^T E^T``. Exact for any rank in exact arithmetic. Against
+    numpy's float64 SVD pseudo-inverse (``tests/test_linalg.py``): to 1e-12 of its largest entry
+    for every shape and rank at condition number 10 (float64); in float32 no less accurate than
+    ``jnp.linalg.pinv`` on random and allocation matrices. It can differ from the SVD's where a
+    singular value lies within a decade or so of the rank threshold (they draw the line
+    differently). Gradients are finite everywhere (at a rank-deficient ``A`` too: those of the
+    rank it has) and exact where the rank does not change. A non-finite entry gives NaN
+    everywhere.
     """
     A = jnp.asarray(A)
     if A.ndim != 2:
         raise ValueError(f"pinv takes a matrix; got shape {A.shape}")
-    if max(A.shape) > MAX_UNROLL:
-        raise ValueError(f"pinv is for small matrices (at most {MAX_UNROLL} on a side); got shape {A.shape}: "
+    if max(A.shape) > PINV_MAX:
+        raise ValueError(f"pinv is for small matrices (at most {PINV_MAX} on a side); got shape {A.shape}: "
                          "use jnp.linalg.pinv")
     m, n = A.shape
+    if A.size == 0:
+        return jnp.zeros((n, m), A.dtype)
     tol = 10.0 * max(m, n) * jnp.finfo(A.dtype).eps if rtol is None else rtol
-    big = jnp.max(jnp.abs(A))
+    big = jax.lax.stop_gradient(jnp.max(jnp.abs(A)))
     s = jnp.where(big > 0, big, 1.0)  # pinv(A / s) / s: the same, in a safe range
-    Q1, R1, kept1 = _orthonormalize(A.T / s, tol)
-    Q2, R2, kept2 = _orthonormalize(R1.T, tol)
-    inner = _inverse_upper(R2, kept2)
-    return (Q1 @ inner @ Q2.T) / s
+    Q1, R1, E, kept = _pivoted_qr(A.T / s, tol)
+    Q2, R2 = _qr_of_kept(R1.T, kept)
+    P = (Q1 @ _inverse_upper(R2, kept) @ Q2.T @ E.T) / s
+    return jnp.where(jnp.all(jnp.isfinite(A)), P, jnp.nan)

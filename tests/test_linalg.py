@@ -58,28 +58,101 @@ def test_pinv_dtype_follows_its_input():
         assert linalg.pinv(jnp.ones((4, 4), jnp.float64)).dtype == jnp.float64
 
 
+def _central(f, A, dA, h=1e-6):
+    return (f(jnp.asarray(A + h * dA)) - f(jnp.asarray(A - h * dA))) / (2 * h)
+
+
 def test_pinv_gradient_is_the_finite_difference():
-    """Where the rank holds, d/dA of a scalar of pinv(A) is its central difference (float64); at
-    a rank-deficient A (a zero column, as a rotor-out allocation has) the gradient is finite."""
+    """Where the rank holds, d/dA of a scalar of pinv(A) is its central difference (float64) and
+    the SVD pseudo-inverse's gradient."""
     rng = np.random.default_rng(1)
     W = rng.normal(size=(6, 4))
     with jax.enable_x64(True):
         f = lambda A: jnp.sum(W * linalg.pinv(A)) + jnp.sum(linalg.pinv(A) ** 2)  # noqa: E731
+        f_svd = lambda A: jnp.sum(W * jnp.linalg.pinv(A)) + jnp.sum(jnp.linalg.pinv(A) ** 2)  # noqa: E731
         A = rng.normal(size=(4, 6))
         g = np.asarray(jax.grad(f)(jnp.asarray(A)))
-        h = 1e-6
         fd = np.zeros_like(A)
         for idx in np.ndindex(*A.shape):
             e = np.zeros_like(A)
-            e[idx] = h
-            fd[idx] = (f(jnp.asarray(A + e)) - f(jnp.asarray(A - e))) / (2 * h)
+            e[idx] = 1.0
+            fd[idx] = _central(f, A, e)
         np.testing.assert_allclose(g, fd, rtol=1e-6, atol=1e-8)
-        np.testing.assert_allclose(g, np.asarray(jax.grad(lambda A: jnp.sum(W * jnp.linalg.pinv(A))
-                                                          + jnp.sum(jnp.linalg.pinv(A) ** 2))(jnp.asarray(A))),
-                                   rtol=1e-8, atol=1e-10)
-        A[:, 2] = 0.0  # rank 3 of 4 rows: the rotor-out case
+        np.testing.assert_allclose(g, np.asarray(jax.grad(f_svd)(jnp.asarray(A))), rtol=1e-8, atol=1e-10)
+
+
+@pytest.mark.parametrize("case", ["rank 3 of 4x6", "zero column of 4x4", "duplicate rows", "zero matrix", "tall 6x4 rank 2"])
+def test_pinv_gradient_at_a_rank_deficient_matrix(case):
+    """At a rank-deficient A (a rotor-out allocation: a zero column) the gradient is finite, and
+    along a direction that keeps the rank (A = U V moved by dU V + U dV) it is the central
+    difference (float64)."""
+    rng = np.random.default_rng(2)
+    shape, rank = {"rank 3 of 4x6": ((4, 6), 3), "zero column of 4x4": ((4, 4), 3), "duplicate rows": ((4, 6), 3),
+                   "zero matrix": ((4, 6), 0), "tall 6x4 rank 2": ((6, 4), 2)}[case]
+    U, V = rng.normal(size=(shape[0], rank)), rng.normal(size=(rank, shape[1]))
+    if case == "zero column of 4x4":
+        V[:, 2] = 0.0
+    if case == "duplicate rows":
+        U = np.concatenate([U[:3], U[:1]])
+    dU, dV = rng.normal(size=U.shape), rng.normal(size=V.shape)
+    if case == "zero column of 4x4":
+        dV[:, 2] = 0.0
+    W = rng.normal(size=shape[::-1])
+    with jax.enable_x64(True):
+        f = lambda A: jnp.sum(W * linalg.pinv(A))  # noqa: E731
+        A = U @ V
         g = np.asarray(jax.grad(f)(jnp.asarray(A)))
         assert np.all(np.isfinite(g))
+        if rank:
+            h = 1e-6
+            moved = lambda t: jnp.sum(W * linalg.pinv(jnp.asarray((U + t * dU) @ (V + t * dV))))  # noqa: E731
+            fd = (moved(h) - moved(-h)) / (2 * h)
+            np.testing.assert_allclose(np.sum(g * (dU @ V + U @ dV)), fd, rtol=1e-6)
+
+
+def test_rotor_out_table_gradient_matches_the_svds():
+    """The rotor-out table of a quadrotor (three rotors left: rank 3 matrices) differentiated with
+    respect to the thrust coefficient: finite, and the SVD pseudo-inverse's (float64)."""
+    import quadjax as qj
+    from quadjax.vehicle import allocation_matrix, fault_table
+
+    with jax.enable_x64(True):
+        v = qj.astype(qj.IRIS, jnp.float64)
+
+        def loss(k):
+            A = allocation_matrix(v.replace(thrust_coefficient=k * jnp.ones(4)))
+            return sum(jnp.sum(P[:, 0]) for P in fault_table(A, jnp)[0])
+
+        k = jnp.asarray(float(np.asarray(v.thrust_coefficient)[0]))
+        ours = jax.grad(loss)(k)
+        original = linalg.pinv
+        try:
+            linalg.pinv = jnp.linalg.pinv  # the table as it was computed with the SVD
+            svd = jax.grad(loss)(k)
+        finally:
+            linalg.pinv = original
+        assert np.isfinite(float(ours))
+        np.testing.assert_allclose(float(ours), float(svd), rtol=1e-9)
+
+
+def test_pinv_of_badly_scaled_rows():
+    """Allocation-like rows of very different sizes (thrust 1e-5, torques 1e-6, yaw down to 1e-10):
+    numpy's float64 pseudo-inverse, to within float64 rounding times the condition number."""
+    rng = np.random.default_rng(3)
+    with jax.enable_x64(True):
+        for yaw in (1e-6, 1e-8, 1e-10):
+            A = rng.normal(size=(4, 6)) * np.array([1e-5, 1e-6, 1e-6, yaw])[:, None]
+            ref = np.linalg.pinv(A)
+            got = np.asarray(linalg.pinv(jnp.asarray(A)))
+            np.testing.assert_allclose(got, ref, rtol=0, atol=1e-14 * np.linalg.cond(A) * np.abs(ref).max())
+
+
+def test_pinv_of_non_finite_input_is_nan():
+    """A NaN or inf entry gives NaN everywhere (never a silent zero allocation)."""
+    for bad in (np.nan, np.inf):
+        A = np.ones((4, 6), np.float32)
+        A[1, 2] = bad
+        assert np.all(np.isnan(np.asarray(linalg.pinv(jnp.asarray(A)))))
 
 
 def test_vmapped_pinv_compiles_without_a_custom_call():
@@ -97,4 +170,5 @@ def test_pinv_refuses_what_it_is_not_for():
     with pytest.raises(ValueError, match="takes a matrix"):
         linalg.pinv(jnp.ones((2, 3, 4)))
     with pytest.raises(ValueError, match="small matrices"):
-        linalg.pinv(jnp.ones((4, 100)))
+        linalg.pinv(jnp.ones((4, linalg.PINV_MAX + 1)))
+    assert linalg.pinv(jnp.ones((0, 4))).shape == (4, 0)  # an empty matrix: its empty transpose
