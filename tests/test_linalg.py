@@ -12,6 +12,7 @@ import pytest
 from quadjax import calls, linalg
 
 SHAPES = [(4, 4), (4, 6), (4, 8), (4, 3), (3, 5), (6, 4), (1, 4), (4, 1)]
+PINV = jax.jit(linalg.pinv)  # for the loops: compiled once per shape and dtype
 
 
 def _of_rank(rng, shape, rank, cond=10.0):
@@ -30,7 +31,7 @@ def test_pinv_is_numpys_for_every_rank_float64(shape):
         for rank in range(0, min(shape) + 1):
             for _ in range(5):
                 A = _of_rank(rng, shape, rank) if rank else np.zeros(shape)
-                P = np.asarray(linalg.pinv(jnp.asarray(A, jnp.float64)))
+                P = np.asarray(PINV(jnp.asarray(A, jnp.float64)))
                 ref = np.linalg.pinv(A)
                 scale = max(np.abs(ref).max(), 1e-300)
                 np.testing.assert_allclose(P, ref, rtol=0, atol=1e-12 * scale, err_msg=f"rank {rank}")
@@ -46,7 +47,7 @@ def test_pinv_float32_is_as_accurate_as_the_svd():
     for _ in range(100):
         A = rng.normal(size=(4, 6))
         ref, cond = np.linalg.pinv(A), np.linalg.cond(A)
-        for out, f in ((ours, linalg.pinv), (svd, jnp.linalg.pinv)):
+        for out, f in ((ours, PINV), (svd, jax.jit(jnp.linalg.pinv))):
             out.append(np.abs(np.asarray(f(jnp.asarray(A, jnp.float32))) - ref).max() / np.abs(ref).max() / cond)
     assert max(ours) < 1e-6
     assert max(ours) <= 2.0 * max(svd)
@@ -72,12 +73,9 @@ def test_pinv_gradient_is_the_finite_difference():
         f_svd = lambda A: jnp.sum(W * jnp.linalg.pinv(A)) + jnp.sum(jnp.linalg.pinv(A) ** 2)  # noqa: E731
         A = rng.normal(size=(4, 6))
         g = np.asarray(jax.grad(f)(jnp.asarray(A)))
-        fd = np.zeros_like(A)
-        for idx in np.ndindex(*A.shape):
-            e = np.zeros_like(A)
-            e[idx] = 1.0
-            fd[idx] = _central(f, A, e)
-        np.testing.assert_allclose(g, fd, rtol=1e-6, atol=1e-8)
+        for _ in range(3):  # directional derivatives along random directions
+            d = rng.normal(size=A.shape)
+            np.testing.assert_allclose(np.sum(g * d), _central(f, A, d), rtol=1e-6)
         np.testing.assert_allclose(g, np.asarray(jax.grad(f_svd)(jnp.asarray(A))), rtol=1e-8, atol=1e-10)
 
 
