@@ -358,6 +358,11 @@ def quat_integrate(q, w, dt):
 PINV_MAX = 16
 
 
+def _mm(a: Array, b: Array) -> Array:
+    """A matrix product in full float32 (no TF32 on a GPU: the rank test reads its results)."""
+    return jnp.matmul(a, b, precision=jax.lax.Precision.HIGHEST)
+
+
 def _length(v: Array) -> Array:
     """``|v|`` whose gradient is 0, not NaN, at ``v = 0``."""
     return safe_sqrt(jnp.sum(v * v))
@@ -392,14 +397,14 @@ def _pivoted_qr(X: Array, rtol: Array) -> tuple[Array, Array, Array]:
         rest = jnp.stack([jnp.sum(_project_out(X[:, j], qs) ** 2) for j in range(m)])
         j = jnp.argmax(jax.lax.stop_gradient(jnp.where(taken, -1.0, rest)))
         e = (jnp.arange(m) == j).astype(X.dtype)
-        v = _project_out(X @ e, qs)
+        v = _project_out(_mm(X, e), qs)
         alive = alive & (jnp.sum(v * v) > limit)
         qs.append(_unit_or_zero(v, alive))
         picks.append(e)
         kept.append(alive)
         taken = taken | (e > 0)
     Q, E = jnp.stack(qs, axis=1), jnp.stack(picks, axis=1)
-    R = jnp.triu(Q.T @ (X @ E))  # below the diagonal: rounding of exact zeros
+    R = jnp.triu(_mm(Q.T, _mm(X, E)))  # below the diagonal: rounding of exact zeros
     return Q, R, E, jnp.stack(kept)
 
 
@@ -412,7 +417,7 @@ def _qr_of_kept(X: Array, kept: Array) -> tuple[Array, Array]:
         qs.append(_unit_or_zero(_project_out(X[:, t], qs), kept[t]))
     Q = jnp.stack(qs, axis=1)
     both = kept[:, None] & kept[None, :]
-    return Q, jnp.where(both, jnp.triu(Q.T @ X), 0.0)
+    return Q, jnp.where(both, jnp.triu(_mm(Q.T, X)), 0.0)
 
 
 def _inverse_upper(R: Array, kept: Array) -> Array:
@@ -443,9 +448,10 @@ def pinv(A: Array, rtol: float | None = None) -> Array:
     rows, and ``pinv(A) = Q1 R2^-1 Q2^T E^T``. Exact for any rank in exact arithmetic. Against
     numpy's float64 SVD pseudo-inverse (``tests/test_linalg.py``): to 1e-12 of its largest entry
     for every shape and rank at condition number 10 (float64); in float32 no less accurate than
-    ``jnp.linalg.pinv`` on random and allocation matrices. It can differ from the SVD's where a
-    singular value lies within a decade or so of the rank threshold (they draw the line
-    differently). Gradients are finite everywhere (at a rank-deficient ``A`` too: those of the
+    ``jnp.linalg.pinv`` on random and allocation matrices. The rank it finds is that of pivoted
+    QR, which can keep a singular value somewhat below the threshold that the SVD drops (on
+    Kahan's matrix by a factor of about 60): near the threshold the two can differ a lot. An
+    allocation matrix's rank is clear. The matrix products run at full float32 precision. Gradients are finite everywhere (at a rank-deficient ``A`` too: those of the
     rank it has) and exact where the rank does not change. A non-finite entry gives NaN
     everywhere.
     """
@@ -458,10 +464,12 @@ def pinv(A: Array, rtol: float | None = None) -> Array:
     m, n = A.shape
     if A.size == 0:
         return jnp.zeros((n, m), A.dtype)
+    if m > n:  # the pivoted pass takes m steps over the m columns of A^T: the smaller side
+        return pinv(A.T, rtol).T
     tol = 10.0 * max(m, n) * jnp.finfo(A.dtype).eps if rtol is None else rtol
     big = jax.lax.stop_gradient(jnp.max(jnp.abs(A)))
     s = jnp.where(big > 0, big, 1.0)  # pinv(A / s) / s: the same, in a safe range
     Q1, R1, E, kept = _pivoted_qr(A.T / s, tol)
     Q2, R2 = _qr_of_kept(R1.T, kept)
-    P = (Q1 @ _inverse_upper(R2, kept) @ Q2.T @ E.T) / s
+    P = _mm(_mm(Q1, _inverse_upper(R2, kept)), _mm(Q2.T, E.T)) / s
     return jnp.where(jnp.all(jnp.isfinite(A)), P, jnp.nan)
