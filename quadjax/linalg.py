@@ -352,7 +352,6 @@ def quat_integrate(q, w, dt):
     return unit(quat_multiply(q, (s * w[0], s * w[1], s * w[2], c)))
 
 
-
 #: The largest side :func:`pinv` takes (written out per element, a larger matrix compiles slowly:
 #: tens of seconds at 32 x 32).
 PINV_MAX = 16
@@ -382,7 +381,7 @@ def _unit_or_zero(v: Array, keep: Array) -> Array:
     return jnp.where(keep, v / jnp.where(keep, length, 1.0), 0.0)
 
 
-def _pivoted_qr(X: Array, rtol: Array) -> tuple[Array, Array, Array]:
+def _pivoted_qr(X: Array, rtol: Array) -> tuple[Array, Array, Array, Array]:
     """Rank-revealing Gram–Schmidt of the columns of ``X`` (k x m): ``X E = Q R``, each step taking
     the column whose remainder is largest (``E`` (m x m), column ``t`` the one-hot of the column
     taken at step ``t``). The rank ends at the first remainder of at most ``rtol`` times the
@@ -394,10 +393,11 @@ def _pivoted_qr(X: Array, rtol: Array) -> tuple[Array, Array, Array]:
     taken = jnp.zeros(m, bool)
     alive = jnp.asarray(True)
     for _ in range(m):
-        rest = jnp.stack([jnp.sum(_project_out(X[:, j], qs) ** 2) for j in range(m)])
+        projected = [_project_out(X[:, j], qs) for j in range(m)]
+        rest = jnp.stack([jnp.sum(p * p) for p in projected])
         j = jnp.argmax(jax.lax.stop_gradient(jnp.where(taken, -1.0, rest)))
         e = (jnp.arange(m) == j).astype(X.dtype)
-        v = _project_out(_mm(X, e), qs)
+        v = sum(e[i] * projected[i] for i in range(m))  # the chosen column's remainder
         alive = alive & (jnp.sum(v * v) > limit)
         qs.append(_unit_or_zero(v, alive))
         picks.append(e)
@@ -451,8 +451,9 @@ def pinv(A: Array, rtol: float | None = None) -> Array:
     ``jnp.linalg.pinv`` on random and allocation matrices. The rank it finds is that of pivoted
     QR, which can keep a singular value somewhat below the threshold that the SVD drops (on
     Kahan's matrix by a factor of about 60): near the threshold the two can differ a lot. An
-    allocation matrix's rank is clear. The matrix products run at full float32 precision. Gradients are finite everywhere (at a rank-deficient ``A`` too: those of the
-    rank it has) and exact where the rank does not change. A non-finite entry gives NaN
+    allocation matrix's rank is clear. The matrix products run at full float32 precision.
+    Gradients are finite everywhere (at a rank-deficient ``A`` too: those of the rank it has) and
+    exact where the rank does not change. A non-finite entry gives NaN
     everywhere.
     """
     A = jnp.asarray(A)
